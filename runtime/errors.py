@@ -1,0 +1,29 @@
+"""Errors that the CLI turns into a clear message and a non-zero exit, never a traceback."""
+
+from __future__ import annotations
+
+
+class ShopfloorError(Exception):
+    """Base class: a problem the user can act on. `exit_code` is what the CLI returns."""
+
+    exit_code = 1
+
+
+class CellError(ShopfloorError):
+    """Bad cell input: names the file, the field path and what is wrong."""
+
+    exit_code = 2
+
+    def __init__(self, file: str, field: str, problem: str) -> None:
+        self.file, self.field, self.problem = file, field, problem
+        super().__init__(f"{file}: {field}: {problem}")
+
+
+class PlanningError(ShopfloorError):
+    """No plan: the goal is unreachable, the planner failed or ran out of time."""
+
+    exit_code = 3
+
+    def __init__(self, message: str, cause: str | None = None) -> None:
+        self.cause = cause
+        super().__init__(message if cause is None else f"{message}: {cause}")

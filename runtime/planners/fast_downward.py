@@ -1,0 +1,98 @@
+"""Fast Downward, the binary shipped in the `up-fast-downward` wheel, run as a subprocess.
+
+Optimal search is A* with LM-cut; the anytime alternative is LAMA (seq-sat-lama-2011), whose
+last plan is its best. Costs are scaled to integers because Fast Downward needs them.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import re
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import ClassVar
+
+from runtime.pddl import domain, problem
+from runtime.planners.base import BackendResult, parse_plan
+from runtime.task import Task
+
+COST_SCALE = 1000
+# Fast Downward driver exit codes (driver/returncodes.py).
+_UNSOLVABLE = {10, 11}
+_TIMEOUT = {21, 23}
+_MEMORY = {20, 22}
+_PLAN_BUT_LIMIT = {1, 2, 3}
+
+
+def driver() -> Path | None:
+    spec = importlib.util.find_spec("up_fast_downward")
+    if spec is None or spec.origin is None:
+        return None
+    path = Path(spec.origin).parent / "downward" / "fast-downward.py"
+    return path if path.exists() else None
+
+
+class FastDownward:
+    name: ClassVar[str] = "fast-downward"
+    features: ClassVar[frozenset[str]] = frozenset({"optimal", "anytime", "action-costs"})
+
+    @classmethod
+    def available(cls) -> str | None:
+        return None if driver() else "the up-fast-downward package (which ships Fast Downward) is not installed"
+
+    def solve(self, task: Task, time_limit: float, *, optimal: bool = True) -> BackendResult:
+        reason = self.available()
+        if reason:
+            return BackendResult("error", detail=reason)
+        start = time.monotonic()
+        with tempfile.TemporaryDirectory(prefix="shopfloor-fd-") as tmp:
+            work = Path(tmp)
+            (work / "domain.pddl").write_text(domain())
+            (work / "problem.pddl").write_text(problem(task, "task", cost_scale=COST_SCALE))
+            limit = max(1, int(time_limit + 0.999))
+            cmd = [sys.executable, str(driver()), "--overall-time-limit", f"{limit}s",
+                   "--plan-file", str(work / "plan")]
+            if not optimal:
+                cmd += ["--alias", "seq-sat-lama-2011"]
+            cmd += [str(work / "domain.pddl"), str(work / "problem.pddl")]
+            if optimal:
+                cmd += ["--search", "astar(lmcut())"]
+            try:
+                run = subprocess.run(cmd, cwd=work, capture_output=True, text=True,
+                                     timeout=limit + 30)
+            except subprocess.TimeoutExpired:
+                return BackendResult("timeout", detail=f"Fast Downward did not stop after {limit} s",
+                                     seconds=time.monotonic() - start)
+            plans = sorted(work.glob("plan*"), key=_plan_number)
+            text = plans[-1].read_text() if plans else ""
+        seconds = time.monotonic() - start
+        bound = _last_f_bound(run.stdout)
+        if text and (run.returncode == 0 or run.returncode in _PLAN_BUT_LIMIT):
+            # LAMA ends with code 0 or a limit code after its anytime loop; only A* proves.
+            return BackendResult("solved", parse_plan(text), optimal=optimal and run.returncode == 0,
+                                 seconds=seconds, lower_bound=bound)
+        if run.returncode in _UNSOLVABLE:
+            return BackendResult("unsolvable", detail="Fast Downward proved the goal unreachable",
+                                 seconds=seconds)
+        if run.returncode in _TIMEOUT:
+            return BackendResult("timeout", detail=f"no plan within {limit} s", seconds=seconds,
+                                 lower_bound=bound)
+        if run.returncode in _MEMORY:
+            return BackendResult("error", detail="Fast Downward ran out of memory", seconds=seconds)
+        tail = (run.stderr or run.stdout).strip().splitlines()[-3:]
+        return BackendResult("error", seconds=seconds,
+                             detail=f"Fast Downward exited with {run.returncode}: {' | '.join(tail)}")
+
+
+def _plan_number(p: Path) -> int:
+    suffix = p.name.rpartition(".")[2]
+    return int(suffix) if suffix.isdigit() else 0
+
+
+def _last_f_bound(log: str) -> float | None:
+    """A* logs `f = N` each time its f-layer grows: a proven lower bound (scaled back)."""
+    values = re.findall(r"\bf = (\d+)", log)
+    return int(values[-1]) / COST_SCALE if values else None
