@@ -474,7 +474,8 @@ def _pin(r: _Reader, data: Any, where: str, agents: dict, locations: dict, paths
     actions = []
     for i, a in enumerate(r.seq(r.get(data, "actions", where), f"{where}.actions")):
         if a not in ACTIONS:
-            raise r.fail(f"{where}.actions[{i}]", f"unknown action type '{a}' (allowed: {', '.join(ACTIONS)})")
+            raise r.fail(f"{where}.actions[{i}]",
+                         f"unknown action type '{a}' (allowed: {', '.join(ACTIONS)})")
         actions.append(a)
     places = []
     for i, p in enumerate(r.seq(r.get(data, "places", where), f"{where}.places")):

@@ -71,3 +71,21 @@ def validate(task: Task, steps: Iterable[Step]) -> tuple[list[PlanStep], State]:
         shown = ", ".join("(" + " ".join(a) + ")" for a in unmet[:3])
         raise PlanningError("invalid plan", f"goal not reached: {shown}")
     return out, state
+
+
+def describe(step: PlanStep) -> str:
+    """A one-line reading of a step for people (logs, the console, the plan listing)."""
+    a = step.args
+    match step.action:
+        case "pick":
+            return f"{a[0]} picks {a[1]} ({a[2]}) at {a[3]}"
+        case "place":
+            return f"{a[0]} places {a[1]} ({a[2]}) at {a[3]}"
+        case "assemble":
+            return f"{a[0]} mounts {a[1]} on {a[3]} at {a[6]} -> {a[5]}"
+        case "cooperate":
+            return f"{a[0]} guides {a[1]} to mount {a[2]} on {a[4]} at {a[7]} -> {a[6]}"
+        case "move":
+            held = "" if a[1] == "nothing" else f" carrying {a[1]}"
+            return f"{a[0]} moves {a[3]} -> {a[4]} along {a[2]}{held}"
+    return f"{step.action} {' '.join(a)}"

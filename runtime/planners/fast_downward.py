@@ -41,7 +41,9 @@ class FastDownward:
 
     @classmethod
     def available(cls) -> str | None:
-        return None if driver() else "the up-fast-downward package (which ships Fast Downward) is not installed"
+        if driver() is None:
+            return "the up-fast-downward package (which ships Fast Downward) is not installed"
+        return None
 
     def solve(self, task: Task, time_limit: float, *, optimal: bool = True) -> BackendResult:
         reason = self.available()
