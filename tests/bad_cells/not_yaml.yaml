@@ -1,0 +1,3 @@
+# Malformed on purpose: broken YAML
+cell: x
+agents: [unclosed
