@@ -140,13 +140,15 @@ class CostModel:
 
     `knowledge` maps each robot to its known information items (I_k); it defaults to the cell's
     initial `knows`. `computed=True` ignores the cell's pinned terms. `unavailable` agents (lost
-    at run time) get infinite costs.
+    at run time) get infinite costs, and so do `banned` (agent, action, place) combinations
+    (an action that failed there at run time).
     """
 
     cell: Cell
     knowledge: Mapping[str, frozenset[str]] | None = None
     computed: bool = False
     unavailable: frozenset[str] = frozenset()
+    banned: frozenset[tuple[str, str, str]] = frozenset()
     _d_cache: dict[tuple[str, str], tuple[float, ...]] = field(default_factory=dict, repr=False)
 
     def known(self, agent: str) -> frozenset[str]:
@@ -223,6 +225,8 @@ class CostModel:
         origin = dict.fromkeys(TERMS, "computed")
         if agent_name in self.unavailable:
             terms["F_R"], origin["F_R"] = INF, "agent unavailable"
+        if (agent_name, action, place) in self.banned:
+            terms["F_R"], origin["F_R"] = INF, "failed here at run time"
         if not self.computed:
             for pin in cell.pins:
                 if agent_name in pin.agents and action in pin.actions and place in pin.places:

@@ -48,13 +48,14 @@ Progress = Callable[[str], None]
 def solve(cell: Cell, state: State, units: list[Unit], *, planner: str = "fd-opt",
           time_limit: float = 60.0, computed: bool = False,
           unavailable: frozenset[str] = frozenset(),
+          banned: frozenset[tuple[str, str, str]] = frozenset(),
           progress: Progress | None = None) -> Plan:
     """Plan from `state` to every unit of `units`. Raises PlanningError when there is none."""
     if planner not in PLANNERS:
         raise PlanningError(f"unknown planner '{planner}'", f"choose one of {', '.join(PLANNERS)}")
     say = progress or (lambda _msg: None)
     model = CostModel(cell, knowledge=knowledge_of(state), computed=computed,
-                      unavailable=unavailable)
+                      unavailable=unavailable, banned=banned)
     start = time.monotonic()
     bindings = bind_units(cell, state, units)
     if len(bindings) < len(units):

@@ -1,0 +1,342 @@
+"""The adapter protocol: what every agent process (sim arm, Franka, human HMI) does alike.
+
+An adapter listens for `Command`s on its cmd key, runs them one at a time on a worker
+thread and reports accepted -> running -> (progress) -> succeeded/failed. Heartbeats go on
+while an action runs. Subclasses only implement `execute`. The bus contract is in
+docs/bus.md; `serve` runs one adapter as a process for `shopfloor agent KIND`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import queue
+import signal
+import sys
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from runtime.bus import Bus, BusConfig, Command, Heartbeat, Message, Query, Status, check_id
+from runtime.errors import ShopfloorError
+
+log = logging.getLogger(__name__)
+
+Report = Callable[[str, float | None], None]
+"""`report(note, progress)`: publish a progress status; progress is a fraction in [0, 1]."""
+
+
+@dataclass
+class Outcome:
+    """How an action ended. `learned` entries are {"item": str, "value": any}."""
+
+    succeeded: bool
+    reason: str | None = None
+    learned: list[dict[str, Any]] = field(default_factory=list)
+
+
+class Adapter:
+    """Base of every agent adapter. Subclasses implement `execute`.
+
+    Guarantees the dispatcher can rely on: each action_id runs at most once (a repeated
+    command is answered with its recorded status), commands run one at a time in arrival
+    order, an exception in `execute` becomes a failed status, and a `Query` is answered
+    from the record (state "unknown" for an action never seen).
+    """
+
+    def __init__(self, bus: Bus, agent_id: str, heartbeat_period: float = 0.5) -> None:
+        if heartbeat_period <= 0:
+            raise ShopfloorError(f"heartbeat_period must be > 0, got {heartbeat_period}")
+        self.bus = bus
+        self.agent_id = check_id("agent", agent_id)
+        self.heartbeat_period = heartbeat_period
+        self.stopping = threading.Event()  # set by stop()/die(); long actions wait on it
+        self._lock = threading.Lock()
+        self._records: dict[str | None, Status] = {}
+        self._received = 0
+        self._queue: queue.Queue[Command | None] = queue.Queue()
+        self._busy: str | None = None
+        self._beating = threading.Event()
+        self._beating.set()
+        self._muted = False
+        self._dead = False
+        self._seq = 0
+        self._threads: list[threading.Thread] = []
+        self._sub: Any = None
+
+    # -- to implement --------------------------------------------------------------
+
+    def execute(self, cmd: Command, report: Report) -> Outcome:
+        """Carry out one command, blocking until it ends. Long actions should return early
+        (failed) when `self.stopping` is set."""
+        raise NotImplementedError
+
+    def on_receive(self, cmd: Command, count: int) -> None:
+        """Hook called once per new command, in arrival order, before it is accepted;
+        `count` is 1 for the first command this adapter received."""
+
+    # -- lifecycle -----------------------------------------------------------------
+
+    def start(self) -> None:
+        """Listen for commands and queries, start the worker and the heartbeat."""
+        if self._threads:
+            raise ShopfloorError(f"adapter {self.agent_id} already started")
+        for name, target in (("worker", self._work), ("heartbeat", self._heartbeat)):
+            thread = threading.Thread(target=target, name=f"{self.agent_id}-{name}", daemon=True)
+            thread.start()
+            self._threads.append(thread)
+        self._sub = self.bus.subscribe(self.bus.keys.cmd(self.agent_id), self._on_message)
+
+    def stop(self, timeout: float = 5.0) -> None:
+        """Stop taking commands; a running action is asked to end (via `stopping`) and,
+        like every command still queued, reports failed "adapter stopped"."""
+        if self.stopping.is_set():
+            return
+        self._unsubscribe()
+        self.stopping.set()
+        self._queue.put(None)
+        for thread in self._threads:
+            thread.join(timeout)
+        while True:
+            try:
+                cmd = self._queue.get_nowait()
+            except queue.Empty:
+                break
+            if cmd is not None:
+                self._publish(cmd, "failed", reason="adapter stopped")
+
+    def die(self) -> None:
+        """Stop everything at once, as if the process had died: no more statuses,
+        heartbeats or answers, and the running action is abandoned silently."""
+        with self._lock:
+            self._dead = True
+        self._beating.clear()
+        self._unsubscribe()
+        self.stopping.set()
+        self._queue.put(None)
+
+    @property
+    def dead(self) -> bool:
+        return self._dead
+
+    def __enter__(self) -> Adapter:
+        self.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.stop()
+
+    # -- fault injection and unreachable hardware ---------------------------------
+
+    def pause_heartbeats(self) -> None:
+        """Stop heartbeating (the agent looks unreachable) while commands still run."""
+        self._beating.clear()
+
+    def resume_heartbeats(self) -> None:
+        if not self._dead:
+            self._beating.set()
+
+    def mute(self) -> None:
+        """Publish nothing at all (no statuses, heartbeats or answers) while work goes on,
+        as behind a network partition."""
+        with self._lock:
+            self._muted = True
+        self.pause_heartbeats()
+
+    def unmute(self) -> None:
+        with self._lock:
+            self._muted = False
+        self.resume_heartbeats()
+
+    # -- record --------------------------------------------------------------------
+
+    def last_status(self, action_id: str | None) -> Status | None:
+        """The last status this adapter published (or would have) for an action."""
+        with self._lock:
+            return self._records.get(action_id)
+
+    # -- internals -----------------------------------------------------------------
+
+    def _unsubscribe(self) -> None:
+        sub, self._sub = self._sub, None
+        if sub is not None and not self.bus.closed:
+            self.bus.undeclare(sub)
+
+    def _on_message(self, msg: Message) -> None:
+        if self.stopping.is_set():
+            return
+        if isinstance(msg, Query):
+            self._answer(msg)
+        elif isinstance(msg, Command):
+            self._receive(msg)
+        else:
+            log.warning("%s: ignoring %s on the cmd key", self.agent_id, msg.type)
+
+    def _answer(self, query: Query) -> None:
+        if query.agent != self.agent_id:
+            return
+        with self._lock:
+            recorded = self._records.get(query.action_id)
+        if recorded is None:
+            recorded = Status(
+                cell=self.bus.cell, action_id=query.action_id, plan_version=query.plan_version,
+                agent=self.agent_id, state="unknown",
+            )
+        self._send(dataclasses.replace(recorded, stamp=time.time()))
+
+    def _receive(self, cmd: Command) -> None:
+        if cmd.agent != self.agent_id:
+            log.warning("%s: ignoring command addressed to %s", self.agent_id, cmd.agent)
+            return
+        with self._lock:
+            recorded = self._records.get(cmd.action_id)
+            if recorded is None:
+                self._received += 1
+                count = self._received
+                # Reserve the id now so a duplicate arriving meanwhile is not run again.
+                self._records[cmd.action_id] = self._status(cmd, "accepted")
+        if recorded is not None:
+            log.info("%s: duplicate command %s, re-sending its status", self.agent_id,
+                     cmd.action_id)
+            self._send(dataclasses.replace(recorded, stamp=time.time()))
+            return
+        self.on_receive(cmd, count)
+        self._send(self._records[cmd.action_id])
+        self._queue.put(cmd)
+
+    def _work(self) -> None:
+        while True:
+            cmd = self._queue.get()
+            if cmd is None or self.stopping.is_set():
+                if cmd is not None:
+                    self._queue.put(cmd)  # stop() reports it
+                return
+            self._run(cmd)
+
+    def _run(self, cmd: Command) -> None:
+        self._busy = cmd.action_id
+        self._publish(cmd, "running")
+
+        def report(note: str, progress: float | None = None) -> None:
+            if progress is not None:
+                progress = min(1.0, max(0.0, float(progress)))
+            self._publish(cmd, "progress", reason=note, progress=progress)
+
+        try:
+            outcome = self.execute(cmd, report)
+            if not isinstance(outcome, Outcome):
+                raise TypeError(f"execute returned {type(outcome).__name__}, not Outcome")
+        except Exception as err:
+            log.exception("%s: %s %s raised", self.agent_id, cmd.action, cmd.action_id)
+            outcome = Outcome(False, f"{type(err).__name__}: {err}")
+        self._busy = None
+        state = "succeeded" if outcome.succeeded else "failed"
+        self._publish(cmd, state, reason=outcome.reason, learned=outcome.learned)
+
+    def _status(self, cmd: Command, state: str, **fields: Any) -> Status:
+        return Status(
+            cell=self.bus.cell, action_id=cmd.action_id, plan_version=cmd.plan_version,
+            agent=self.agent_id, state=state, **fields,
+        )
+
+    def _publish(self, cmd: Command, state: str, **fields: Any) -> None:
+        status = self._status(cmd, state, **fields)
+        with self._lock:
+            if self._dead:
+                return
+            self._records[cmd.action_id] = status
+        self._send(status)
+
+    def _send(self, msg: Message) -> None:
+        with self._lock:
+            if self._dead or self._muted:
+                return
+        try:
+            self.bus.publish(self._key_for(msg), msg)
+        except Exception as err:  # a closed session must not kill the worker
+            log.warning("%s: cannot publish %s: %s", self.agent_id, msg.type, err)
+
+    def _key_for(self, msg: Message) -> str:
+        if isinstance(msg, Heartbeat):
+            return self.bus.keys.heartbeat(self.agent_id)
+        return self.bus.keys.status(self.agent_id)
+
+    def _heartbeat(self) -> None:
+        while not self.stopping.is_set():
+            if self._beating.is_set():
+                self._seq += 1
+                self._send(Heartbeat(cell=self.bus.cell, agent=self.agent_id, seq=self._seq,
+                                     busy=self._busy))
+            self.stopping.wait(self.heartbeat_period)
+
+
+# --------------------------------------------------------------------------- processes
+
+
+@dataclass
+class AgentConfig:
+    """One agent process's YAML config: `cell`, `agent`, `bus` (a mapping or a path to a
+    bus config file), `heartbeat_period`, and kind-specific keys kept in `options`."""
+
+    cell: str
+    agent: str
+    bus: BusConfig
+    heartbeat_period: float = 0.5
+    options: dict[str, Any] = field(default_factory=dict)
+    source: str = "<config>"
+
+    @classmethod
+    def load(cls, path: str | Path) -> AgentConfig:
+        path = Path(path)
+        try:
+            data = yaml.safe_load(path.read_text())
+        except OSError as err:
+            raise ShopfloorError(f"{path}: cannot read: {err.strerror}") from err
+        except yaml.YAMLError as err:
+            raise ShopfloorError(f"{path}: not YAML: {err}") from err
+        if not isinstance(data, dict):
+            raise ShopfloorError(f"{path}: an agent config must be a mapping")
+        for key in ("cell", "agent"):
+            if not isinstance(data.get(key), str):
+                raise ShopfloorError(f"{path}: {key}: required, a string")
+        bus_conf = data.get("bus", {})
+        if isinstance(bus_conf, str):
+            bus = BusConfig.load(path.parent / bus_conf)
+        else:
+            bus = BusConfig.from_dict(bus_conf, f"{path}: bus")
+        period = data.get("heartbeat_period", 0.5)
+        if type(period) not in (int, float) or period <= 0:
+            raise ShopfloorError(f"{path}: heartbeat_period: must be a number > 0")
+        options = {k: v for k, v in data.items()
+                   if k not in ("cell", "agent", "bus", "heartbeat_period")}
+        return cls(data["cell"], check_id("agent", data["agent"]), bus, float(period), options,
+                   str(path))
+
+
+def serve(config: AgentConfig, make: Callable[[Bus, AgentConfig], Adapter], kind: str) -> int:
+    """Run one adapter until SIGTERM/SIGINT (exit 0) or until it dies (exit 1, as a
+    crashed process would). Prints one "ready" line once commands are accepted."""
+    done = threading.Event()
+    previous = {s: signal.signal(s, lambda *_: done.set()) for s in (signal.SIGTERM,
+                                                                     signal.SIGINT)}
+    try:
+        with Bus.open(config.bus, config.cell) as bus:
+            adapter = make(bus, config)
+            adapter.start()
+            print(f"shopfloor agent {kind} {config.agent}: ready on cell {config.cell} "
+                  f"({config.bus.describe()})", flush=True)
+            while not done.wait(0.2):
+                if adapter.dead:
+                    print(f"shopfloor agent {kind} {config.agent}: died", file=sys.stderr,
+                          flush=True)
+                    return 1
+            adapter.stop()
+            return 0
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# Set up shopfloor on a fresh Debian machine, then run one job:
+#   deploy/setup.sh demo   install, then run the paper cell end to end with simulated agents
+#   deploy/setup.sh test   install, then run ruff and the whole test suite
+#   deploy/setup.sh        install only
+# Safe to run again: it installs only what is missing.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+job="${1:-install}"
+shift || true
+say() { printf '[setup] %s\n' "$*" >&2; }
+
+APT_PACKAGES=(python3 python3-venv python3-dev espeak-ng libespeak-ng1 flite libportaudio2 sox tmux)
+missing=()
+for p in "${APT_PACKAGES[@]}"; do
+  dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+  sudo=""
+  [ "$(id -u)" -eq 0 ] || sudo="sudo"
+  say "installing Debian packages: ${missing[*]}"
+  $sudo apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${missing[@]}" >/dev/null
+fi
+
+PY="${PYTHON:-python3}"
+if [ ! -x .venv/bin/python ]; then
+  say "creating the virtual environment .venv"
+  "$PY" -m venv .venv
+fi
+stamp=.venv/.shopfloor-installed
+if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+  say "installing Python packages (first time takes a few minutes)"
+  .venv/bin/python -m pip install -q --upgrade pip >/dev/null
+  .venv/bin/python -m pip install -q -e '.[franka,test]'
+  touch "$stamp"
+fi
+
+case "$job" in
+  install)
+    say "done: .venv/bin/shopfloor --help" ;;
+  demo)
+    say "running the paper cell (2 cycles) end to end with simulated agents"
+    exec .venv/bin/shopfloor run domains/paper_cell --cycles 2 --sim-agents "$@" ;;
+  test)
+    say "ruff"
+    .venv/bin/ruff check .
+    say "pytest (slow end-to-end tests included)"
+    exec .venv/bin/python -m pytest -ra "$@" ;;
+  *)
+    say "unknown job '$job' (use: demo, test, or nothing)"; exit 2 ;;
+esac

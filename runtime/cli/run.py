@@ -1,0 +1,338 @@
+"""`shopfloor run | status | watch | order | sim-agents`: the factory-floor daemon and its tools."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from pathlib import Path
+
+from runtime import journal as J
+from runtime.bus import Bus, BusConfig, Event, Order
+from runtime.errors import ShopfloorError
+from runtime.model import Cell, load_cell
+from runtime.task import goal_units, initial_state
+
+DAEMON_ENDPOINT = "tcp/127.0.0.1:7448"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "run", help="run a cell's plan live on the bus (the daemon)",
+        description="Plan the goal, dispatch the plan over Zenoh, follow every agent's status "
+        "and heartbeat, and replan on failures, timeouts, lost agents, knowledge updates and "
+        "new orders. Every event goes to an fsync'd journal; --resume continues after a crash "
+        "without redoing or forgetting an action.")
+    p.add_argument("cell")
+    p.add_argument("--cycles", type=int, default=1, help="production cycles (default 1)")
+    p.add_argument("--sim-agents", action="store_true",
+                   help="start simulated arms and a scripted worker in this process")
+    p.add_argument("--time-scale", type=float, default=0.02,
+                   help="multiply the cell's action durations (default 0.02: a fast rehearsal)")
+    p.add_argument("--inject", action="append", default=[], metavar="AGENT:KIND:K",
+                   help="fault for a simulated agent's K-th command: fail, hang, crash, silent "
+                   "(e.g. robot1:fail:2); repeatable")
+    p.add_argument("--journal", help="journal file (default .shopfloor/<cell>.journal)")
+    p.add_argument("--resume", action="store_true",
+                   help="continue the run recorded in the journal")
+    _bus_options(p, listen=True)
+    p.add_argument("--planner", default="fd-opt", choices=("fd-opt", "fd-mono", "lama", "popf"))
+    p.add_argument("--time-limit", type=float, default=60.0, help="planning budget per plan, s")
+    p.add_argument("--computed", action="store_true", help="costs without pinned terms")
+    p.add_argument("--keep-running", action="store_true",
+                   help="stay up after the goal is reached, waiting for orders (until SIGTERM)")
+    p.add_argument("--max-seconds", type=float, help="give up after this long (default: generous)")
+    p.add_argument("--json", action="store_true", help="end with one JSON report on stdout")
+    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.set_defaults(handler=cmd_run)
+
+    p = sub.add_parser("status", help="ask a running daemon for its state",
+                       description="Query the daemon's state over the bus.")
+    p.add_argument("cell")
+    _bus_options(p)
+    p.add_argument("--timeout", type=float, default=3.0)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(handler=cmd_status)
+
+    p = sub.add_parser("watch", help="follow a running daemon's events",
+                       description="Print the daemon's events with a progress line: actions "
+                       "done/total, plan version, cost so far. Ends when the run finishes.")
+    p.add_argument("cell")
+    _bus_options(p)
+    p.add_argument("--seconds", type=float, default=3600.0, help="stop after this long")
+    p.set_defaults(handler=cmd_watch)
+
+    p = sub.add_parser("order", help="add goals to a running daemon",
+                       description="Send new goals to the daemon, which replans for them.")
+    osub = p.add_subparsers(dest="verb", required=True)
+    add = osub.add_parser("add", help="add COUNT parts of KIND at location AT")
+    add.add_argument("cell")
+    add.add_argument("kind")
+    add.add_argument("at")
+    add.add_argument("--count", type=int, default=1)
+    _bus_options(add)
+    add.set_defaults(handler=cmd_order)
+
+    p = sub.add_parser("sim-agents", help="run simulated arms and scripted workers for a cell",
+                       description="The --sim-agents team of `shopfloor run` as its own "
+                       "process, so it survives a daemon restart. Runs until SIGTERM.")
+    p.add_argument("cell")
+    p.add_argument("--time-scale", type=float, default=0.02)
+    p.add_argument("--inject", action="append", default=[], metavar="AGENT:KIND:K")
+    _bus_options(p)
+    p.set_defaults(handler=cmd_sim_agents)
+
+
+def _bus_options(p: argparse.ArgumentParser, listen: bool = False) -> None:
+    p.add_argument("--bus", metavar="FILE", help="bus config (.json5/.json/.yaml), e.g. "
+                   "deploy/zenoh/client.json5 to go through `shopfloor router`")
+    if listen:
+        p.add_argument("--listen", metavar="ENDPOINT",
+                       help=f"where the daemon listens as a peer (default {DAEMON_ENDPOINT})")
+    else:
+        p.add_argument("--connect", metavar="ENDPOINT",
+                       help=f"the daemon's endpoint (default {DAEMON_ENDPOINT})")
+
+
+def _bus_config(args: argparse.Namespace, daemon: bool) -> BusConfig:
+    if args.bus:
+        return BusConfig.load(args.bus)
+    if daemon:
+        return BusConfig(mode="peer", listen=[args.listen or DAEMON_ENDPOINT], connect=[],
+                         source="--listen")
+    return BusConfig(mode="peer", connect=[getattr(args, "connect", None) or DAEMON_ENDPOINT],
+                     source="--connect")
+
+
+def _faults(specs: list[str]) -> dict:
+    from agents.sim import parse_fault
+
+    faults: dict[str, list] = {}
+    for spec in specs:
+        agent, fault = parse_fault(spec)
+        faults.setdefault(agent, []).append(fault)
+    return faults
+
+
+def _team_bus(args: argparse.Namespace, daemon_config: BusConfig, cell: Cell) -> Bus:
+    """The simulated team's own session: a peer connected to the daemon, or the same router."""
+    if daemon_config.mode == "client":
+        return Bus.open(daemon_config, cell.name)
+    return Bus.open(BusConfig(mode="peer", connect=list(daemon_config.listen), source="team"),
+                    cell.name)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from agents.team import start_team, stop_team
+    from runtime.dispatcher import Dispatcher, restore
+    from runtime.knowledge import Knowledge
+
+    cell = load_cell(args.cell)
+    if args.cycles < 1:
+        raise ShopfloorError(f"--cycles must be at least 1, got {args.cycles}")
+    faults = _faults(args.inject)
+    unknown = sorted(set(faults) - set(cell.agents))
+    if unknown:
+        raise ShopfloorError(f"--inject: unknown agent(s) {', '.join(unknown)}")
+    if faults and not args.sim_agents:
+        raise ShopfloorError("--inject needs --sim-agents (faults are injected into simulated agents)")
+    path = Path(args.journal or f".shopfloor/{cell.name}.journal")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    records = J.replay(path) if args.resume else []
+    if args.resume:
+        start = next((r["data"] for r in records if r["kind"] == J.START), None)
+        if start is None:
+            raise ShopfloorError(f"{path}: nothing to resume (no run recorded)")
+        cycles, computed = start["cycles"], start["computed"]
+    else:
+        if path.exists() and path.stat().st_size:
+            kept = path.with_suffix(f".{time.strftime('%Y%m%d-%H%M%S')}.journal")
+            path.rename(kept)  # never lose an earlier run's record
+        cycles, computed = args.cycles, args.computed
+    journal = J.Journal(path)
+
+    def say(msg: str) -> None:
+        if not args.quiet:
+            print(f"[run] {msg}", file=sys.stderr, flush=True)
+
+    kb = Knowledge(cell, initial_state(cell, cycles), goal_units(cell, cycles), computed=computed)
+    config = _bus_config(args, daemon=True)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    team, team_bus = [], None
+    with Bus.open(config, cell.name) as bus:
+        d = Dispatcher(kb, bus, journal, planner=args.planner, time_limit=args.time_limit,
+                       time_scale=args.time_scale, keep_running=args.keep_running, say=say)
+        try:
+            if args.sim_agents:
+                team_bus = _team_bus(args, config, cell)
+                team = start_team(cell, team_bus, time_scale=args.time_scale, faults=faults)
+            say(f"bus: {config.describe()}; waiting for {len(cell.agents)} agents")
+            d.wait_for_agents(timeout=max(5.0, 3 * cell.execution.heartbeat_timeout))
+            for agent in set(cell.agents) - kb.lost:
+                bus.wait_for_subscriber(bus.keys.cmd(agent), timeout=2.0)
+            if args.resume:
+                n = restore(d, records)
+                say(f"resumed from {path}: {len(d.executed)} actions recorded, {n} in flight")
+                d.query_in_flight(timeout=cell.execution.heartbeat_timeout)
+                d.replan("resume", f"restart with {len(d.flights)} actions still running")
+            else:
+                journal.append(J.START, {"cell": cell.name, "source": cell.source,
+                                         "cycles": cycles, "computed": computed,
+                                         "goal": [[u.kind, u.at] for u in kb.goal]})
+                from runtime.replan import replan
+
+                first = replan(kb, kb.state, None, planner=args.planner,
+                               time_limit=args.time_limit, unavailable=frozenset())
+                if first.plan is None:
+                    d.no_plan = first.reason
+                    say(f"NO PLAN: {first.reason}")
+                else:
+                    d.adopt(first.plan.steps, "start", "", first.plan.total_cost)
+            budget = args.max_seconds or 120.0 + 10 * args.time_scale * sum(
+                cell.duration(s.action) for s in d.steps.values())
+            deadline = time.monotonic() + budget
+            reason = _run_until(d, deadline, stop)
+            d.emit("finished", reason=reason, goal_reached=kb.goal_reached())
+        finally:
+            stop_team(team)
+            if team_bus is not None:
+                team_bus.close()
+            d.close()
+    report = {
+        "goal_reached": kb.goal_reached(), "reason": reason, "plan_versions": d.version,
+        "replans": d.replans, "executed": [e.to_json() for e in d.executed],
+        "cost": round(sum(e.step.cost for e in d.executed if e.status == "succeeded"), 6),
+        "final_state": kb.atoms(), "journal": str(path),
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        _print_report(report)
+    return 0 if report["goal_reached"] else 4
+
+
+def _run_until(d, deadline: float, stop: threading.Event) -> str:
+    """Run the dispatcher; a SIGTERM ends the run between events (the journal is complete)."""
+    result: list[str] = []
+    worker = threading.Thread(target=lambda: result.append(d.run(deadline)), daemon=True)
+    worker.start()
+    while worker.is_alive():
+        if stop.wait(0.1):
+            return "stopped by signal"
+    return result[0] if result else "dispatcher stopped"
+
+
+def _print_report(report: dict) -> None:
+    print(f"{'#':>3}  {'agents':<16} {'action':<10} {'status':<10} {'v':>2}  args")
+    for i, e in enumerate(report["executed"], 1):
+        print(f"{i:>3}  {','.join(e['agents']):<16} {e['action']:<10} {e['status']:<10} "
+              f"{e['plan_version']:>2}  {' '.join(e['args'])}"
+              + (f"  ({e['reason']})" if e["reason"] else ""))
+    for r in report["replans"]:
+        print(f"replan -> v{r['plan_version']}: {r['trigger']}: {r['detail']}")
+    stored = [a for a in report["final_state"] if a[0] == "at"]
+    print(f"{'goal reached' if report['goal_reached'] else 'goal NOT reached'}: "
+          f"{report['reason']}; cost {report['cost']:.3f}; {report['plan_versions']} plan version(s)")
+    print("final: " + ", ".join(f"{p} at {loc}" for _, p, loc in stored))
+    print(f"journal: {report['journal']}")
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    cell = load_cell(args.cell)
+    with Bus.open(_bus_config(args, daemon=False), cell.name) as bus:
+        state = bus.query_state(timeout=args.timeout)
+    if state is None:
+        raise ShopfloorError(f"no daemon answered for cell {cell.name} within {args.timeout:g} s")
+    if args.json:
+        print(json.dumps(state, indent=2))
+        return 0
+    print(f"{state['cell']}: plan v{state['plan_version']}, {state['done']}/{state['total']} "
+          f"actions done, cost so far {state['cost_so_far']:.3f}")
+    for r in state["running"]:
+        print(f"  running {r['action_id']}: {r['what']}")
+    if state["lost"]:
+        print(f"  lost: {', '.join(state['lost'])}")
+    if state["no_plan"]:
+        print(f"  NO PLAN: {state['no_plan']}")
+    return 0
+
+
+def cmd_watch(args: argparse.Namespace) -> int:
+    cell = load_cell(args.cell)
+    finished = threading.Event()
+    progress = {"done": 0, "total": 0, "version": 0, "cost": 0.0}
+
+    def on_event(msg) -> None:
+        if not isinstance(msg, Event):
+            return
+        data = msg.data
+        if msg.kind == "dispatch":
+            line = f"-> {data['action_id']} {data['what']}"
+        elif msg.kind == "done":
+            line = f"<- {data['action_id']} {data['result']} {data['what']}"
+        elif msg.kind == "replan":
+            line = f"replan ({data['trigger']}): {data['outcome']} {data['reason']}"
+        elif msg.kind == "finished":
+            line = f"finished: {data['reason']}"
+            finished.set()
+        else:
+            line = f"{msg.kind}: {json.dumps(data)}"
+        print(f"[v{msg.plan_version}] {line}", flush=True)
+
+    with Bus.open(_bus_config(args, daemon=False), cell.name) as bus:
+        bus.subscribe(bus.keys.events(), on_event)
+        end = time.monotonic() + args.seconds
+        while not finished.is_set() and time.monotonic() < end:
+            state = bus.query_state(timeout=1.0)
+            if state:
+                progress.update(done=state["done"], total=state["total"],
+                                version=state["plan_version"], cost=state["cost_so_far"])
+                print(f"[progress] {progress['done']}/{progress['total']} actions, plan "
+                      f"v{progress['version']}, cost {progress['cost']:.3f}", file=sys.stderr,
+                      flush=True)
+            finished.wait(1.0)
+    return 0
+
+
+def cmd_order(args: argparse.Namespace) -> int:
+    cell = load_cell(args.cell)
+    if args.kind not in cell.kinds():
+        raise ShopfloorError(f"unknown kind '{args.kind}' (known: {', '.join(cell.kinds())})")
+    if args.at not in cell.locations:
+        raise ShopfloorError(f"unknown location '{args.at}' (known: {', '.join(cell.locations)})")
+    if args.count < 1:
+        raise ShopfloorError(f"--count must be at least 1, got {args.count}")
+    with Bus.open(_bus_config(args, daemon=False), cell.name) as bus:
+        if not bus.wait_for_subscriber(bus.keys.order(), timeout=5.0):
+            raise ShopfloorError(f"no daemon for cell {cell.name} is listening for orders")
+        bus.publish(bus.keys.order(), Order(cell=cell.name, goal=[
+            {"kind": args.kind, "at": args.at, "count": args.count}]))
+        time.sleep(0.2)  # let the put leave before the session closes
+    print(f"ordered {args.count} {args.kind} at {args.at}")
+    return 0
+
+
+def cmd_sim_agents(args: argparse.Namespace) -> int:
+    from agents.team import start_team, stop_team
+
+    cell = load_cell(args.cell)
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    with Bus.open(_bus_config(args, daemon=False), cell.name) as bus:
+        team = start_team(cell, bus, time_scale=args.time_scale, faults=_faults(args.inject))
+        print(f"shopfloor sim-agents {cell.name}: {', '.join(cell.agents)} ready", flush=True)
+        try:
+            while not stop.wait(0.2):
+                if all(a.dead for a in team):
+                    return 1
+        finally:
+            stop_team(team)
+    return 0
+
+
