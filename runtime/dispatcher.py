@@ -24,7 +24,7 @@ from runtime.knowledge import Knowledge as KnowledgeBase
 from runtime.plan import PlanStep, describe
 from runtime.replan import replan
 from runtime.schedule import precedence
-from runtime.task import Unit
+from runtime.task import Unit, with_supply
 
 TRIGGERS = ("failure", "timeout", "agent_lost", "agent_back", "knowledge", "order", "resume")
 
@@ -258,7 +258,8 @@ class Dispatcher:
                                      "agents": list(flight.step.agents), "cost": flight.step.cost,
                                      "learned": flight.learned})
         self.emit("done", action_id=flight.action_id, result=result, reason=reason,
-                  what=describe(flight.step))
+                  what=describe(flight.step), agents=list(flight.step.agents),
+                  action_version=flight.plan_version)
         self.say(f"<- {flight.action_id} {result}{': ' + reason if reason else ''}")
 
     def on_heartbeat(self, hb: Heartbeat) -> None:
@@ -288,6 +289,7 @@ class Dispatcher:
             self.emit("order_rejected", goal=o.goal)
             return
         self.kb.add_goal(units)
+        self.kb.state = with_supply(self.kb.cell, self.kb.state, units)
         self.journal.append(J.GOAL, {"units": [[u.kind, u.at] for u in units]})
         self.replan("order", f"{len(units)} more: " + ", ".join(
             f"{g['count']} {g['kind']} at {g['at']}" for g in o.goal))
@@ -420,7 +422,9 @@ def restore(d: Dispatcher, records: list[dict[str, Any]]) -> int:
         elif kind == J.KNOWLEDGE:
             d.kb.learn(data["agent"], data["item"], data["known"], data["value"])
         elif kind == J.GOAL:
-            d.kb.add_goal(Unit(k, at) for k, at in data["units"])
+            units = [Unit(k, at) for k, at in data["units"]]
+            d.kb.add_goal(units)
+            d.kb.state = with_supply(d.kb.cell, d.kb.state, units)
     for action_id, data in in_flight.items():
         step = PlanStep(data["index"], data["action"], tuple(data["args"]),
                         tuple(data["agents"]), data["cost"])

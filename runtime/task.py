@@ -54,6 +54,26 @@ def initial_state(cell: Cell, cycles: int = 1) -> State:
     return frozenset(atoms)
 
 
+def with_supply(cell: Cell, state: State, units: Iterable[Unit]) -> State:
+    """The state plus fresh parts for `units` at their supply locations (an order at run time
+    comes with its material), numbered after the parts already there."""
+    atoms = set(state)
+    top: dict[str, int] = {}
+    for atom in state:
+        if atom[0] in ("kind", "mounted"):
+            kind, i = part_index(atom[1])
+            top[kind] = max(top.get(kind, 0), i)
+    for unit in units:
+        product = next((p for p in cell.products.values()
+                        if unit.kind in [s[2] for s in p.stages()]), None)
+        chain = [product.host, *product.add] if product else [unit.kind]
+        for kind in chain:
+            top[kind] = top.get(kind, 0) + 1
+            name = f"{kind}_{top[kind]}"
+            atoms |= {("at", name, cell.parts[kind].at), ("kind", name, kind)}
+    return frozenset(atoms)
+
+
 def goal_units(cell: Cell, cycles: int = 1) -> list[Unit]:
     """The goal as units, cycle by cycle."""
     return [Unit(g.kind, g.at) for _ in range(cycles) for g in cell.goal for _ in range(g.count)]
