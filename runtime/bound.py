@@ -7,7 +7,7 @@ cycles. This bound needs no search. It relaxes the task to counts:
   node is left as often as it is entered, except where the walk starts and ends;
 - per (kind, location), the parts taken away never exceed what was there plus what was brought;
 - a robot's solo action that needs information it lacks is allowed only if some guided action
-  teaches it that information.
+  teaches it that information (split into cases, see `lower_bound`).
 
 Every valid plan satisfies these constraints (orderings, the guide's presence and the agents'
 schedules are dropped), so the integer optimum is a lower bound. When it equals the cost of a
@@ -16,13 +16,14 @@ plan we have, that plan is proven optimal.
 
 from __future__ import annotations
 
-import math
 from collections import defaultdict
 from dataclasses import dataclass, field
+from itertools import combinations
+from typing import Any
 
 import numpy as np
-from scipy.optimize import LinearConstraint, milp
-from scipy.sparse import lil_matrix
+from scipy.optimize import Bounds, LinearConstraint, milp
+from scipy.sparse import lil_matrix, vstack
 
 from runtime.actions import NO_INFO, NOTHING
 from runtime.task import State, Task, Unit, parts_in
@@ -81,7 +82,71 @@ def _edges(task: Task) -> list[_Edge]:
 def lower_bound(task: Task, state: State, units: list[Unit],
                 upper: float | None = None) -> float | None:
     """The bound for reaching `units` from `state`; None when even the relaxation is infeasible
-    (then no plan exists). `upper`, a known plan cost, caps how many actions a plan can need."""
+    (then no plan exists).
+
+    Learning is handled by cases rather than a big-M constraint, which would make the linear
+    relaxation weak: for each set S of learnable items, the items in S are taught at least once
+    and may then be used freely, the others are never used. The bound is the least case. Each
+    case is first solved as a linear program (milliseconds); only when that does not reach
+    `upper` (a known plan cost) is it solved with integrality.
+    """
+    problem = _flow_problem(task, state, units)
+    cases = [set(c) for r in range(len(problem.learn) + 1)
+             for c in combinations(problem.learn, r)]
+    if len(cases) > _MAX_CASES:
+        raise ValueError(f"too many learnable items for the case split: {len(problem.learn)}")
+    best: float | None = None
+    for case in cases:
+        value = problem.solve(case, integral=False)
+        if value is not None and upper is not None and value < upper - _TOL:
+            value = problem.solve(case, integral=True)
+        if value is not None and (best is None or value < best):
+            best = value
+    return best
+
+
+_MAX_CASES = 64
+_TOL = 1e-7
+
+
+@dataclass
+class _FlowProblem:
+    edges: list[_Edge]
+    A: Any  # constraint matrix without the learning rows
+    lo: np.ndarray
+    hi: np.ndarray
+    n_vars: int
+    learn: list[tuple[str, str]]
+
+    def solve(self, taught: set[tuple[str, str]], integral: bool) -> float | None:
+        ub = np.array([np.inf] * len(self.edges) + [1.0] * (self.n_vars - len(self.edges)))
+        for j, e in enumerate(self.edges):
+            if e.needs is not None and e.needs not in taught:
+                ub[j] = 0.0  # never learned: the action that needs it is never done
+        rows = [self.A]
+        lo, hi = [self.lo], [self.hi]
+        for item in sorted(taught):
+            row = np.zeros((1, self.n_vars))
+            row[0, [j for j, e in enumerate(self.edges) if e.teaches == item]] = 1.0
+            rows.append(row)
+            lo.append(np.array([1.0]))
+            hi.append(np.array([np.inf]))
+        c = np.array([e.cost for e in self.edges] + [0.0] * (self.n_vars - len(self.edges)))
+        res = milp(c, integrality=np.ones(self.n_vars) if integral else np.zeros(self.n_vars),
+                   bounds=Bounds(np.zeros(self.n_vars), ub),
+                   constraints=LinearConstraint(vstack(rows).tocsr(), np.concatenate(lo),
+                                                np.concatenate(hi)),
+                   options={"mip_rel_gap": 0.0, "time_limit": 30.0})
+        if res.status == 2:  # infeasible
+            return None
+        bound = getattr(res, "mip_dual_bound", None) if integral else None
+        if bound is not None and np.isfinite(bound):
+            return float(bound)
+        return float(res.fun) if res.fun is not None else 0.0
+
+
+def _flow_problem(task: Task, state: State, units: list[Unit]) -> _FlowProblem:
+    """Walk conservation per agent and part counts per (kind, location), as a sparse matrix."""
     edges = _edges(task)
     agents = task.objects["agent"]
     start = {}
@@ -103,11 +168,7 @@ def lower_bound(task: Task, state: State, units: list[Unit],
     for u in units:
         wanted[(u.kind, u.at)] += 1
     places = sorted(set(counts) | set(wanted) | {k for e in edges for k in e.delta})
-    learn = sorted({e.needs for e in edges if e.needs} | {e.teaches for e in edges if e.teaches})
-    min_cost = min((e.cost for e in edges if e.cost > 0), default=1.0)
-    big = math.floor(upper / min_cost) + 1 if upper is not None else 10_000
-
-    rows = n_nodes + len(agents) + len(places) + len(learn)
+    rows = n_nodes + len(agents) + len(places)
     A = lil_matrix((rows, n_vars))
     lo, hi = np.zeros(rows), np.zeros(rows)
     for j, e in enumerate(edges):
@@ -121,28 +182,10 @@ def lower_bound(task: Task, state: State, units: list[Unit],
             if b == a:
                 A[r, n_edges + i] = 1
         lo[r] = hi[r] = 1
-    base = n_nodes + len(agents)
-    for r, key in enumerate(places, base):
+    for r, key in enumerate(places, n_nodes + len(agents)):
         for j, e in enumerate(edges):
             if key in e.delta:
                 A[r, j] = e.delta[key]
         lo[r], hi[r] = wanted[key] - counts[key], np.inf
-    base += len(places)
-    for r, item in enumerate(learn, base):
-        for j, e in enumerate(edges):
-            if e.needs == item:
-                A[r, j] += 1
-            if e.teaches == item:
-                A[r, j] -= big
-        lo[r], hi[r] = -np.inf, 0
-    c = np.array([e.cost for e in edges] + [0.0] * n_nodes)
-    bounds_hi = np.array([np.inf] * n_edges + [1.0] * n_nodes)
-    from scipy.optimize import Bounds
-
-    res = milp(c, integrality=np.ones(n_vars), bounds=Bounds(np.zeros(n_vars), bounds_hi),
-               constraints=LinearConstraint(A.tocsr(), lo, hi),
-               options={"mip_rel_gap": 0.0, "time_limit": 30.0})
-    if res.status == 2:  # infeasible
-        return None
-    bound = getattr(res, "mip_dual_bound", None)
-    return float(bound if bound is not None and np.isfinite(bound) else res.fun)
+    learn = sorted({e.needs for e in edges if e.needs})
+    return _FlowProblem(edges, A.tocsr(), lo, hi, n_vars, learn)

@@ -17,6 +17,7 @@ is Fast Downward's anytime LAMA on it, `popf` is POPF on its temporal form.
 from __future__ import annotations
 
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import replace
 
@@ -41,6 +42,8 @@ from runtime.task import (
 )
 
 PLANNERS = ("fd-opt", "fd-mono", "lama", "popf")
+_CACHE_SIZE = 512
+_SOLVED: OrderedDict[str, BackendResult] = OrderedDict()  # unit task text -> optimal result
 _TOLERANCE = 1e-6
 Progress = Callable[[str], None]
 
@@ -111,10 +114,11 @@ def _by_unit(cell: Cell, model: CostModel, state: State, units: list[Unit],
     """Plan goal units one at a time, each optimally, carrying the state forward.
 
     Parts of units already done stay out of later tasks, so from the third cycle on the tasks
-    repeat up to part names; a repeated task reuses its plan instead of searching again.
+    repeat up to part names; a repeated task reuses its plan instead of searching again (also
+    across calls: replanning at run time meets the same tasks again).
     """
     start, steps, current = time.monotonic(), [], state
-    all_optimal, seen = True, {}
+    all_optimal = True
     for j in range(len(units)):
         if achieved(current, units[j], bindings[j]):
             continue
@@ -126,13 +130,18 @@ def _by_unit(cell: Cell, model: CostModel, state: State, units: list[Unit],
         parts = needed_parts(cell, current, [p for _, p in goal]) - done
         sub, names = _canonical(build_task(cell, model, current, goal, parts))
         key = problem(sub, "unit")
-        if key in seen:
-            result = seen[key]
+        result = _SOLVED.get(key)
+        if result is not None:
+            _SOLVED.move_to_end(key)
             say(f"fd-opt: unit {j + 1}/{len(units)} repeats an earlier task: plan reused")
         else:
-            result = seen[key] = FastDownward().solve(sub, left, optimal=True)
+            result = FastDownward().solve(sub, left, optimal=True)
             say(f"fd-opt: unit {j + 1}/{len(units)} ({units[j].kind} at {units[j].at}) "
                 f"{result.status} in {result.seconds:.2f} s")
+            if result.status == "solved" and result.optimal:
+                _SOLVED[key] = result
+                if len(_SOLVED) > _CACHE_SIZE:
+                    _SOLVED.popitem(last=False)
         if result.status != "solved":
             raise PlanningError("no plan", result.detail if result.status != "unsolvable"
                                 else explain_unreachable(cell, model, current, units[j:]))
