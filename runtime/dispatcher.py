@@ -6,6 +6,10 @@ the steps it waits for in the schedule have succeeded and its agents are free, s
 in parallel. Each step is tracked by its action id; a status for an action that is not in
 flight (a duplicate, a late one, one of an abandoned plan) is journaled and otherwise ignored,
 so no effect is ever applied twice.
+
+The journal is written ahead: a command leaves only once its dispatch record is on disk.
+Statuses and results are synced with the next dispatch (group commit); after a crash the
+agents are asked about whatever was in flight, so nothing needs them on disk sooner.
 """
 
 from __future__ import annotations
@@ -114,6 +118,7 @@ class Dispatcher:
         self.last_beat: dict[str, float] = {}
         self.stuck: dict[str, str] = {}  # agent -> action id it timed out on
         self.no_plan: str | None = None
+        self.planning_seconds = 0.0  # time spent replanning inside the loop
         self.events: queue.Queue = bus.queue_subscribe(
             [bus.keys.all_status(), bus.keys.all_heartbeats(), bus.keys.all_knowledge(),
              bus.keys.order()])
@@ -133,6 +138,7 @@ class Dispatcher:
         decision = replan(self.kb, self.projected(), remaining, planner=self.planner,
                           time_limit=self.time_limit, unavailable=frozenset(self.stuck),
                           keep_if_no_worse=keep_if_no_worse)
+        self.planning_seconds += decision.seconds
         self.journal.append(J.REPLAN, {"trigger": trigger, "detail": detail,
                                        "outcome": decision.outcome, "reason": decision.reason,
                                        "seconds": round(decision.seconds, 4)})
@@ -184,19 +190,33 @@ class Dispatcher:
         return {a for f in self.flights.values() for a in f.step.agents}
 
     def dispatch_ready(self) -> None:
+        """Send every step that may start now. Their dispatch records are made durable
+        together, before any command leaves (write-ahead)."""
         busy = self.busy() | set(self.kb.lost) | set(self.stuck)
-        for index in list(self.pending):
+        ready = []
+        for index in self.pending:
             step = self.steps[index]
             if not self.after[index] <= self.done_steps or self.waits.get(index, set()) & set(
                     self.flights):
                 continue
             if set(step.agents) & busy:
                 continue
-            self.send(step)
+            ready.append(step)
             busy |= set(step.agents)
-            self.pending.remove(index)
+        if not ready:
+            return
+        commands = [self.prepare(step) for step in ready]
+        self.journal.sync()
+        for step, batch in zip(ready, commands):
+            self.pending.remove(step.index)
+            for key, cmd in batch:
+                self.bus.publish(key, cmd)
+            self.emit("dispatch", action_id=batch[0][1].action_id, step=step.index,
+                      what=describe(step))
+            self.say(f"-> {batch[0][1].action_id} {describe(step)}")
 
-    def send(self, step: PlanStep) -> None:
+    def prepare(self, step: PlanStep) -> list[tuple[str, Command]]:
+        """Record a step as in flight and build its commands (one per participant)."""
         action_id = f"v{self.version}s{step.index}"
         cell = self.kb.cell
         duration = cell.duration(step.action) * self.time_scale
@@ -210,14 +230,11 @@ class Dispatcher:
         self.journal.append(J.DISPATCH, {"action_id": action_id, "plan_version": self.version,
                                          "index": step.index, "action": step.action,
                                          "args": list(step.args), "agents": list(step.agents),
-                                         "cost": step.cost, "timeout": timeout})
-        for agent, role in roles.items():
-            self.bus.publish(self.bus.keys.cmd(agent), Command(
-                cell=self.bus.cell, action_id=action_id, plan_version=self.version, agent=agent,
-                action=step.action, args=list(step.args), agents=list(step.agents), role=role,
-                duration=duration, timeout=timeout, details=details))
-        self.emit("dispatch", action_id=action_id, step=step.index, what=describe(step))
-        self.say(f"-> {action_id} {describe(step)}")
+                                         "cost": step.cost, "timeout": timeout}, sync=False)
+        return [(self.bus.keys.cmd(agent), Command(
+            cell=self.bus.cell, action_id=action_id, plan_version=self.version, agent=agent,
+            action=step.action, args=list(step.args), agents=list(step.agents), role=role,
+            duration=duration, timeout=timeout, details=details)) for agent, role in roles.items()]
 
     # -- events --------------------------------------------------------------------
 
@@ -227,7 +244,8 @@ class Dispatcher:
             st.agent not in flight.states
         self.journal.append(J.STATUS, {"action_id": st.action_id, "agent": st.agent,
                                        "state": st.state, "reason": st.reason,
-                                       "plan_version": st.plan_version, "ignored": ignored})
+                                       "plan_version": st.plan_version, "ignored": ignored},
+                            sync=False)
         if st.agent in self.stuck and self.stuck[st.agent] == st.action_id and st.final:
             del self.stuck[st.agent]  # the hung agent has come back
             self.say(f"{st.agent} answered again after its timeout")
@@ -256,7 +274,7 @@ class Dispatcher:
                                      "reason": reason, "plan_version": flight.plan_version,
                                      "action": flight.step.action, "args": list(flight.step.args),
                                      "agents": list(flight.step.agents), "cost": flight.step.cost,
-                                     "learned": flight.learned})
+                                     "learned": flight.learned}, sync=False)
         self.emit("done", action_id=flight.action_id, result=result, reason=reason,
                   what=describe(flight.step), agents=list(flight.step.agents),
                   action_version=flight.plan_version)
@@ -395,6 +413,7 @@ class Dispatcher:
 
     def close(self) -> None:
         self.bus.undeclare(self._state_queryable)
+        self.journal.close()
 
 
 def restore(d: Dispatcher, records: list[dict[str, Any]]) -> int:

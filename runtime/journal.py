@@ -14,7 +14,7 @@ import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 from runtime.errors import ShopfloorError
 
@@ -43,9 +43,14 @@ class Journal:
         self.path = Path(path)
         self._lock = threading.Lock()
         self._seq: int | None = None  # last seq, found lazily on first append
+        self._fh: BinaryIO | None = None
 
-    def append(self, kind: str, data: dict[str, Any]) -> dict[str, Any]:
-        """Write one record and fsync it; returns the record as written."""
+    def append(self, kind: str, data: dict[str, Any], *, sync: bool = True) -> dict[str, Any]:
+        """Write one record and fsync it; returns the record as written.
+
+        `sync=False` defers the fsync to the next synced append or `sync()` (group commit):
+        for records that can be recovered otherwise, so a busy run is not bound by the disk.
+        """
         if kind not in KINDS:
             raise JournalError(f"unknown journal record kind {kind!r} (one of {KINDS})")
         with self._lock:
@@ -57,14 +62,29 @@ class Journal:
             except (TypeError, ValueError) as err:
                 raise JournalError(f"journal record {kind!r} is not JSON data: {err}") from err
             try:
-                with open(self.path, "ab") as fh:
-                    fh.write(line.encode())
-                    fh.flush()
-                    os.fsync(fh.fileno())
+                if self._fh is None:
+                    self._fh = open(self.path, "ab")
+                self._fh.write(line.encode())
+                self._fh.flush()
+                if sync:
+                    os.fsync(self._fh.fileno())
             except OSError as err:
                 raise JournalError(f"{self.path}: cannot append: {err.strerror}") from err
             self._seq += 1
             return record
+
+    def sync(self) -> None:
+        """Make every record appended so far durable."""
+        with self._lock:
+            if self._fh is not None:
+                os.fsync(self._fh.fileno())
+
+    def close(self) -> None:
+        with self._lock:
+            if self._fh is not None:
+                os.fsync(self._fh.fileno())
+                self._fh.close()
+                self._fh = None
 
     def records(self) -> Iterator[dict[str, Any]]:
         """Every complete record in order. A torn last line is skipped with a warning; a

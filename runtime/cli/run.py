@@ -188,6 +188,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
                 first = replan(kb, kb.state, None, planner=args.planner,
                                time_limit=args.time_limit, unavailable=frozenset())
+                d.planning_seconds += first.seconds
                 if first.plan is None:
                     d.no_plan = first.reason
                     say(f"NO PLAN: {first.reason}")
@@ -195,8 +196,9 @@ def cmd_run(args: argparse.Namespace) -> int:
                     d.adopt(first.plan.steps, "start", "", first.plan.total_cost)
             budget = args.max_seconds or 120.0 + 10 * args.time_scale * sum(
                 cell.duration(s.action) for s in d.steps.values())
-            deadline = time.monotonic() + budget
-            reason = _run_until(d, deadline, stop)
+            began, planned_before = time.monotonic(), d.planning_seconds
+            reason = _run_until(d, began + budget, stop)
+            loop_s = time.monotonic() - began - (d.planning_seconds - planned_before)
             d.emit("finished", reason=reason, goal_reached=kb.goal_reached())
         finally:
             stop_team(team)
@@ -208,6 +210,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         "replans": d.replans, "executed": [e.to_json() for e in d.executed],
         "cost": round(sum(e.step.cost for e in d.executed if e.status == "succeeded"), 6),
         "final_state": kb.atoms(), "journal": str(path),
+        "timing": {"planning_s": round(d.planning_seconds, 4),
+                   "execution_s": round(loop_s, 4)},
     }
     if args.json:
         print(json.dumps(report, indent=2))
