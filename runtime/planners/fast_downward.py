@@ -55,16 +55,8 @@ class FastDownward:
             (work / "domain.pddl").write_text(domain())
             (work / "problem.pddl").write_text(problem(task, "task", cost_scale=COST_SCALE))
             limit = max(1, int(time_limit + 0.999))
-            cmd = [sys.executable, str(driver()), "--overall-time-limit", f"{limit}s",
-                   "--plan-file", str(work / "plan")]
-            if not optimal:
-                cmd += ["--alias", "seq-sat-lama-2011"]
-            cmd += [str(work / "domain.pddl"), str(work / "problem.pddl")]
-            if optimal:
-                cmd += ["--search", "astar(lmcut())"]
             try:
-                run = subprocess.run(cmd, cwd=work, capture_output=True, text=True,
-                                     timeout=limit + 30)
+                run = _optimal(work, limit) if optimal else _lama(work, limit)
             except subprocess.TimeoutExpired:
                 return BackendResult("timeout", detail=f"Fast Downward did not stop after {limit} s",
                                      seconds=time.monotonic() - start)
@@ -79,7 +71,7 @@ class FastDownward:
         if run.returncode in _UNSOLVABLE:
             return BackendResult("unsolvable", detail="Fast Downward proved the goal unreachable",
                                  seconds=seconds)
-        if run.returncode in _TIMEOUT:
+        if run.returncode in _TIMEOUT or "time limit reached" in run.stdout.lower():
             return BackendResult("timeout", detail=f"no plan within {limit} s", seconds=seconds,
                                  lower_bound=bound)
         if run.returncode in _MEMORY:
@@ -87,6 +79,30 @@ class FastDownward:
         tail = (run.stderr or run.stdout).strip().splitlines()[-3:]
         return BackendResult("error", seconds=seconds,
                              detail=f"Fast Downward exited with {run.returncode}: {' | '.join(tail)}")
+
+
+def _optimal(work: Path, limit: int) -> subprocess.CompletedProcess:
+    """A* + LM-cut: the translator and the search binary called directly. The driver script
+    would do the same in a third Python process, which costs a replan ~0.1 s."""
+    translate = subprocess.run(
+        [sys.executable, "-m", "fast_downward.translate", "domain.pddl", "problem.pddl",
+         "--sas-file", "output.sas"], cwd=work, capture_output=True, text=True, timeout=limit + 30)
+    if translate.returncode != 0:
+        return translate
+    search = Path(driver()).parent / "builds" / "release" / "bin" / "downward"
+    with open(work / "output.sas") as sas:
+        return subprocess.run(
+            [str(search), "--search", f"astar(lmcut(), max_time={limit})",
+             "--internal-plan-file", "plan"], cwd=work, stdin=sas, capture_output=True, text=True,
+            timeout=limit + 30)
+
+
+def _lama(work: Path, limit: int) -> subprocess.CompletedProcess:
+    """Anytime LAMA through the driver, which runs its iterated configurations."""
+    return subprocess.run(
+        [sys.executable, str(driver()), "--overall-time-limit", f"{limit}s", "--plan-file", "plan",
+         "--alias", "seq-sat-lama-2011", "domain.pddl", "problem.pddl"],
+        cwd=work, capture_output=True, text=True, timeout=limit + 30)
 
 
 def _plan_number(p: Path) -> int:
