@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import queue
-import signal
 import sys
 import threading
 import time
@@ -22,7 +21,17 @@ from typing import Any
 
 import yaml
 
-from runtime.bus import Bus, BusConfig, Command, Heartbeat, Message, Query, Status, check_id
+from runtime.bus import (
+    Bus,
+    BusConfig,
+    Command,
+    Heartbeat,
+    Message,
+    Query,
+    Shutdown,
+    Status,
+    check_id,
+)
 from runtime.errors import ShopfloorError
 
 log = logging.getLogger(__name__)
@@ -97,8 +106,8 @@ class Adapter:
         like every command still queued, reports failed "adapter stopped"."""
         if self.stopping.is_set():
             return
+        self.stopping.set()  # first: a message still in flight is then ignored
         self._unsubscribe()
-        self.stopping.set()
         self._queue.put(None)
         for thread in self._threads:
             thread.join(timeout)
@@ -116,12 +125,13 @@ class Adapter:
         with self._lock:
             self._dead = True
         self._beating.clear()
-        self._unsubscribe()
         self.stopping.set()
+        self._unsubscribe()
         self._queue.put(None)
 
     @property
     def dead(self) -> bool:
+        """True after `die()`: a process serving this adapter exits non-zero."""
         return self._dead
 
     def __enter__(self) -> Adapter:
@@ -138,6 +148,7 @@ class Adapter:
         self._beating.clear()
 
     def resume_heartbeats(self) -> None:
+        """Heartbeat again (the hardware is back); a dead adapter stays silent."""
         if not self._dead:
             self._beating.set()
 
@@ -149,6 +160,7 @@ class Adapter:
         self.pause_heartbeats()
 
     def unmute(self) -> None:
+        """End `mute()`: publish and heartbeat again; queries get the true record."""
         with self._lock:
             self._muted = False
         self.resume_heartbeats()
@@ -163,7 +175,8 @@ class Adapter:
     # -- internals -----------------------------------------------------------------
 
     def _unsubscribe(self) -> None:
-        sub, self._sub = self._sub, None
+        with self._lock:  # stop() and die() may race; undeclare once, outside the lock
+            sub, self._sub = self._sub, None
         if sub is not None and not self.bus.closed:
             self.bus.undeclare(sub)
 
@@ -231,12 +244,14 @@ class Adapter:
             outcome = self.execute(cmd, report)
             if not isinstance(outcome, Outcome):
                 raise TypeError(f"execute returned {type(outcome).__name__}, not Outcome")
+            # Built here so that a malformed outcome (say, bad `learned`) also fails cleanly.
+            final = self._status(cmd, "succeeded" if outcome.succeeded else "failed",
+                                 reason=outcome.reason, learned=outcome.learned)
         except Exception as err:
             log.exception("%s: %s %s raised", self.agent_id, cmd.action, cmd.action_id)
-            outcome = Outcome(False, f"{type(err).__name__}: {err}")
+            final = self._status(cmd, "failed", reason=f"{type(err).__name__}: {err}")
         self._busy = None
-        state = "succeeded" if outcome.succeeded else "failed"
-        self._publish(cmd, state, reason=outcome.reason, learned=outcome.learned)
+        self._record(final)
 
     def _status(self, cmd: Command, state: str, **fields: Any) -> Status:
         return Status(
@@ -245,11 +260,13 @@ class Adapter:
         )
 
     def _publish(self, cmd: Command, state: str, **fields: Any) -> None:
-        status = self._status(cmd, state, **fields)
+        self._record(self._status(cmd, state, **fields))
+
+    def _record(self, status: Status) -> None:
         with self._lock:
             if self._dead:
                 return
-            self._records[cmd.action_id] = status
+            self._records[status.action_id] = status
         self._send(status)
 
     def _send(self, msg: Message) -> None:
@@ -292,6 +309,7 @@ class AgentConfig:
 
     @classmethod
     def load(cls, path: str | Path) -> AgentConfig:
+        """Read and check an agent YAML; errors name the file and the field."""
         path = Path(path)
         try:
             data = yaml.safe_load(path.read_text())
@@ -321,22 +339,13 @@ class AgentConfig:
 def serve(config: AgentConfig, make: Callable[[Bus, AgentConfig], Adapter], kind: str) -> int:
     """Run one adapter until SIGTERM/SIGINT (exit 0) or until it dies (exit 1, as a
     crashed process would). Prints one "ready" line once commands are accepted."""
-    done = threading.Event()
-    previous = {s: signal.signal(s, lambda *_: done.set()) for s in (signal.SIGTERM,
-                                                                     signal.SIGINT)}
-    try:
-        with Bus.open(config.bus, config.cell) as bus:
-            adapter = make(bus, config)
-            adapter.start()
-            print(f"shopfloor agent {kind} {config.agent}: ready on cell {config.cell} "
-                  f"({config.bus.describe()})", flush=True)
-            while not done.wait(0.2):
-                if adapter.dead:
-                    print(f"shopfloor agent {kind} {config.agent}: died", file=sys.stderr,
-                          flush=True)
-                    return 1
-            adapter.stop()
-            return 0
-    finally:
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    with Shutdown() as shutdown, Bus.open(config.bus, config.cell) as bus:
+        adapter = make(bus, config)
+        adapter.start()
+        print(f"shopfloor agent {kind} {config.agent}: ready on cell {config.cell} "
+              f"({config.bus.describe()})", flush=True)
+        if not shutdown.wait(until=lambda: adapter.dead):
+            print(f"shopfloor agent {kind} {config.agent}: died", file=sys.stderr, flush=True)
+            return 1
+        adapter.stop()
+        return 0

@@ -8,10 +8,12 @@ string conventions. The wire format is documented in docs/bus.md.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import ipaddress
 import json
 import logging
 import queue
+import signal
 import socket
 import threading
 import time
@@ -99,12 +101,15 @@ class Keys:
         return f"{self.prefix}/order"
 
     def all_status(self) -> str:
+        """Every agent's statuses: what the dispatcher follows."""
         return self.status("*")
 
     def all_heartbeats(self) -> str:
+        """Every agent's heartbeats: how the dispatcher tells who is alive."""
         return self.heartbeat("*")
 
     def all_knowledge(self) -> str:
+        """Every agent's knowledge updates: what triggers replanning."""
         return self.knowledge("*")
 
     def everything(self) -> str:
@@ -137,8 +142,8 @@ class Message:
                 raise BusMessageError(
                     f"{self.type}: field {f!r} must be {_hint_name(hint)}, got {value!r}"
                 )
-            if hint is float and isinstance(value, int):
-                setattr(self, f, float(value))
+            if type(value) is int and (hint is float or float in typing.get_args(hint)):
+                setattr(self, f, float(value))  # JSON writes 2.0 as 2
         if self.schema != SCHEMA_VERSION:
             raise BusMessageError(
                 f"{self.type}: schema version {self.schema} not supported "
@@ -150,6 +155,7 @@ class Message:
         """Checks beyond field types; subclasses override."""
 
     def to_dict(self) -> dict[str, Any]:
+        """The message as JSON data, `type` first (the wire form before encoding)."""
         data = {"type": self.type}
         data.update({f.name: getattr(self, f.name) for f in dataclasses.fields(self)})
         return data
@@ -250,6 +256,7 @@ class Status(Message):
 
     @property
     def final(self) -> bool:
+        """True for succeeded/failed: nothing more will come for this action."""
         return self.state in FINAL_STATES
 
 
@@ -324,6 +331,7 @@ def decode(data: bytes | str) -> Message:
     return Message.from_json(data)
 
 
+@functools.cache
 def _hints(cls: type) -> dict[str, Any]:
     names = {f.name for f in dataclasses.fields(cls)}
     return {k: v for k, v in typing.get_type_hints(cls).items() if k in names}
@@ -464,6 +472,7 @@ class BusConfig:
         return conf
 
     def describe(self) -> str:
+        """One line for progress output and error messages."""
         parts = [self.mode]
         if self.listen:
             parts.append("listen " + ",".join(self.listen))
@@ -530,6 +539,41 @@ def open_session(config: BusConfig) -> zenoh.Session:
         raise ShopfloorError(f"cannot open bus session ({config.describe()}){hint}: {err}") from err
 
 
+class Shutdown:
+    """SIGINT/SIGTERM as a flag, for processes that serve the bus until told to stop.
+
+    The handler only sets an attribute: calling `Event.set()` from a signal handler can
+    deadlock, because the handler runs in the main thread, possibly while that thread
+    holds the same event's lock inside `Event.wait()`.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous: dict[int, Any] = {}
+
+    def __enter__(self) -> Shutdown:
+        for sig in self.SIGNALS:
+            self._previous[sig] = signal.signal(sig, self._on_signal)
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        self.signum = signum
+
+    def wait(self, until: Callable[[], bool] = lambda: False, period: float = 0.1) -> bool:
+        """Block until a signal arrives (True) or `until()` holds (False)."""
+        while self.signum is None:
+            if until():
+                return False
+            time.sleep(period)
+        return True
+
+
 # --------------------------------------------------------------------------- bus
 
 
@@ -562,6 +606,7 @@ class Bus:
 
     @property
     def closed(self) -> bool:
+        """True after `close()`: adapters stop publishing rather than raise."""
         return self._closed
 
     def publish(self, key: str, msg: Message) -> None:

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
 import threading
 import time
 from pathlib import Path
 
 from runtime import journal as J
-from runtime.bus import Bus, BusConfig, Event, Order
+from runtime.bus import Bus, BusConfig, Event, Order, Shutdown
 from runtime.errors import ShopfloorError
 from runtime.model import Cell, load_cell
 from runtime.task import goal_units, initial_state
@@ -160,11 +159,8 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     kb = Knowledge(cell, initial_state(cell, cycles), goal_units(cell, cycles), computed=computed)
     config = _bus_config(args, daemon=True)
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
     team, team_bus = [], None
-    with Bus.open(config, cell.name) as bus:
+    with Shutdown() as stop, Bus.open(config, cell.name) as bus:
         d = Dispatcher(kb, bus, journal, planner=args.planner, time_limit=args.time_limit,
                        time_scale=args.time_scale, keep_running=args.keep_running, say=say)
         try:
@@ -220,14 +216,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0 if report["goal_reached"] else 4
 
 
-def _run_until(d, deadline: float, stop: threading.Event) -> str:
+def _run_until(d, deadline: float, stop: Shutdown) -> str:
     """Run the dispatcher; a SIGTERM ends the run between events (the journal is complete)."""
     result: list[str] = []
     worker = threading.Thread(target=lambda: result.append(d.run(deadline)), daemon=True)
     worker.start()
-    while worker.is_alive():
-        if stop.wait(0.1):
-            return "stopped by signal"
+    if stop.wait(until=lambda: not worker.is_alive()):
+        return "stopped by signal"
     return result[0] if result else "dispatcher stopped"
 
 
@@ -325,16 +320,12 @@ def cmd_sim_agents(args: argparse.Namespace) -> int:
     from agents.team import start_team, stop_team
 
     cell = load_cell(args.cell)
-    stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.set())
-    with Bus.open(_bus_config(args, daemon=False), cell.name) as bus:
+    with Shutdown() as stop, Bus.open(_bus_config(args, daemon=False), cell.name) as bus:
         team = start_team(cell, bus, time_scale=args.time_scale, faults=_faults(args.inject))
         print(f"shopfloor sim-agents {cell.name}: {', '.join(cell.agents)} ready", flush=True)
         try:
-            while not stop.wait(0.2):
-                if all(a.dead for a in team):
-                    return 1
+            if not stop.wait(until=lambda: all(a.dead for a in team)):
+                return 1
         finally:
             stop_team(team)
     return 0

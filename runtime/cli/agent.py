@@ -1,0 +1,47 @@
+"""`shopfloor agent KIND --config FILE`: run one agent adapter as its own process."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+from runtime.errors import ShopfloorError
+
+KINDS = {
+    "sim": "simulated arm (agents.sim): sleeps each action's duration, injects faults",
+    "franka": "Franka arm through libfranka (agents.franka)",
+    "human": "human worker proxy (agents.human): orders through a responder",
+}
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "agent", help="run one agent adapter on the bus until SIGTERM",
+        description="Run one agent adapter as a process: it takes commands on "
+        "shopfloor/<cell>/agent/<id>/cmd, answers on .../status and heartbeats. Kinds: "
+        + "; ".join(f"{k}: {v}" for k, v in KINDS.items())
+        + ". Arguments after the config go to the kind (try: shopfloor agent sim "
+        "--config FILE --help).",
+    )
+    p.add_argument("kind", choices=sorted(KINDS), help="which adapter to run")
+    p.add_argument("--config", metavar="FILE",
+                   help="agent YAML (required): cell, agent, bus, heartbeat_period and kind "
+                   "options")
+    p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+    p.set_defaults(handler=cmd_agent)
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    # After KIND, argparse hands everything on unparsed; --config may be among it.
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--config")
+    found, rest = pre.parse_known_args(args.rest)
+    config = args.config or found.config
+    if not config:
+        raise ShopfloorError("agent: --config FILE is required")
+    # Import only the requested kind: franka pulls in hardware bindings the others avoid.
+    try:
+        module = importlib.import_module(f"agents.{args.kind}")
+    except ImportError as err:
+        raise ShopfloorError(f"agent kind {args.kind!r} is not available: {err}") from err
+    return int(module.main(config, rest))
