@@ -2,25 +2,50 @@
 
 It reads the temporal form of the same PDDL. Its plans are parsed and validated like any other;
 POPF cannot prove optimality, so its results are never marked optimal here.
+
+Two dialects of output are read: POPF 1 (the PlanSys2 build) prints one plan after
+`;;;; Solution Found`; POPF2 and OPTIC with `-n` print `; Plan found with metric ...` before each
+of a series of improving plans. Plan lines are `<start>: (<action> <args>)  [<duration>]`.
 """
 
 from __future__ import annotations
 
+import functools
 import os
 import shutil
 import subprocess
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import ClassVar
 
+from runtime.errors import PlanningError
 from runtime.pddl import domain, problem
-from runtime.planners.base import BackendResult, parse_plan
+from runtime.planners.base import BackendResult, Step, parse_plan
 from runtime.task import Task
+
+_PLAN_MARKS = (";;;; Solution Found", "; Plan found")
 
 
 def binary() -> str | None:
     return shutil.which(os.environ.get("SHOPFLOOR_POPF", "popf"))
+
+
+@functools.cache
+def _anytime(exe: str) -> bool:
+    """Whether `exe` takes `-n` (POPF2, OPTIC). POPF 1 rejects it and exits without planning."""
+    try:
+        run = subprocess.run([exe, "-n"], stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                             timeout=10)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return "Unrecognised command-line switch" not in run.stdout + run.stderr
+
+
+def _text(out: str | bytes | None) -> str:
+    # TimeoutExpired carries the bytes read so far even when the run asked for text.
+    return out.decode(errors="replace") if isinstance(out, bytes) else (out or "")
 
 
 class Popf:
@@ -39,33 +64,64 @@ class Popf:
         if exe is None:
             return BackendResult("error", detail=self.available() or "")
         start = time.monotonic()
+        # -n: keep searching for better plans (anytime), where the binary has it.
+        cmd = [exe, *(["-n"] if _anytime(exe) else []), "domain.pddl", "problem.pddl"]
+        stdbuf = shutil.which("stdbuf")
+        if stdbuf:  # line-buffered, so plans printed before a kill at the time limit survive it
+            cmd = [stdbuf, "-oL", *cmd]
         with tempfile.TemporaryDirectory(prefix="shopfloor-popf-") as tmp:
             work = Path(tmp)
             (work / "domain.pddl").write_text(domain(temporal=True, durations=self.durations))
             (work / "problem.pddl").write_text(problem(task, "task", temporal=True))
             try:
-                # -n: keep searching for better plans (anytime); the last plan printed is best.
-                run = subprocess.run([exe, "-n", "domain.pddl", "problem.pddl"], cwd=work,
-                                     capture_output=True, text=True, timeout=time_limit)
-                out, timed_out = run.stdout, False
+                run = subprocess.run(cmd, cwd=work, stdin=subprocess.DEVNULL, capture_output=True, text=True,
+                                     timeout=max(time_limit - (time.monotonic() - start), 0.1))
+                out, errs, timed_out = run.stdout, run.stderr, False
             except subprocess.TimeoutExpired as err:
-                out = (err.stdout or b"").decode() if isinstance(err.stdout, bytes) else (err.stdout or "")
-                timed_out = True
+                out, errs, timed_out = _text(err.stdout), _text(err.stderr), True
         seconds = time.monotonic() - start
-        plans = out.split("; Plan found")[1:] or out.split("; Solution Found")[1:]
+        plans = [steps for steps in map(_steps, _plan_texts(out)) if steps]
         if plans:
-            steps = sorted(_timed(plans[-1]), key=lambda ts: ts[0])
-            return BackendResult("solved", [s for _, s in steps], seconds=seconds,
+            return BackendResult("solved", _best(task, plans), seconds=seconds,
                                  detail="anytime search stopped at the time limit" if timed_out else "")
         if timed_out:
             return BackendResult("timeout", detail=f"no plan within {time_limit:g} s", seconds=seconds)
-        if "unsolvable" in out.lower() or "problem unsolvable" in out.lower():
+        if "unsolvable" in out.lower():
             return BackendResult("unsolvable", detail="POPF found the goal unreachable", seconds=seconds)
-        tail = (out or "").strip().splitlines()[-3:]
+        tail = (out + errs).strip().splitlines()[-3:]
         return BackendResult("error", detail=f"popf failed: {' | '.join(tail)}", seconds=seconds)
 
 
-def _timed(text: str):
+def _best(task: Task, plans: list[list[Step]]) -> list[Step]:
+    """The last plan that validates: each printed plan improves on the one before, but a kill at
+    the time limit can cut the last one short. With none valid, the last, so its error is shown."""
+    from runtime.plan import validate  # here, not at the top: runtime.plan imports this package
+
+    for steps in reversed(plans):
+        try:
+            validate(task, steps)
+        except PlanningError:
+            continue
+        return steps
+    return plans[-1]
+
+
+def _plan_texts(out: str) -> list[str]:
+    """The text after each plan header; the last one may be cut short by a kill."""
+    for mark in _PLAN_MARKS:
+        if mark in out:
+            return out.split(mark)[1:]
+    return []
+
+
+def _steps(text: str) -> list[Step]:
+    """The plan's steps in order of start time. POPF separates dependent starts by an epsilon,
+    so steps that start together are independent and keep the order printed."""
+    timed = sorted(_timed(text), key=lambda ts: ts[0])
+    return [s for _, s in timed]
+
+
+def _timed(text: str) -> Iterator[tuple[float, Step]]:
     for line in text.splitlines():
         head = line.split(":", 1)
         if len(head) == 2 and head[0].strip().replace(".", "", 1).isdigit():
