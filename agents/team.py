@@ -1,7 +1,8 @@
-"""Start the adapters for a whole cell in one process: simulated arms and human proxies.
+"""Start the adapters for a whole cell in one process: arms and human proxies.
 
 `shopfloor run --sim-agents` uses this so one command runs a cell end to end; `shopfloor
 sim-agents` runs the same team as a separate process (it then survives a daemon restart).
+A robot with a Franka config gets the libfranka adapter instead of a simulated arm.
 """
 
 from __future__ import annotations
@@ -15,12 +16,17 @@ from runtime.model import Cell
 
 
 def start_team(cell: Cell, bus: Bus, *, time_scale: float, faults: dict[str, list[Fault]],
-               human_delay: float | None = None) -> list[Adapter]:
-    """One SimArm per robot and one scripted HumanProxy per human, all started."""
+               human_delay: float | None = None,
+               franka: dict[str, tuple[str, str | None]] | None = None) -> list[Adapter]:
+    """Per robot a SimArm, or a FrankaAdapter where `franka` maps it to (config file, host or
+    None); per human a scripted HumanProxy. All started."""
     period = cell.execution.heartbeat_period
     team: list[Adapter] = []
     for name, agent in cell.agents.items():
         mine = faults.get(name, [])
+        if agent.is_robot and franka and name in franka:
+            team.append(_franka(bus, name, *franka[name], period))
+            continue
         if agent.is_robot:
             team.append(SimArm(bus, name, period, time_scale=time_scale, faults=mine))
             continue
@@ -33,6 +39,18 @@ def start_team(cell: Cell, bus: Bus, *, time_scale: float, faults: dict[str, lis
     for adapter in team:
         adapter.start()
     return team
+
+
+def _franka(bus: Bus, name: str, config: str, host: str | None, period: float) -> Adapter:
+    from dataclasses import replace
+
+    from agents.franka import FrankaAdapter  # imports franky: only when a Franka is asked for
+    from agents.franka_motion import ArmConfig
+
+    arm = ArmConfig.load(config)
+    if arm.arm != name:
+        raise ShopfloorError(f"{config}: agent is {arm.arm!r}, but it was given for {name!r}")
+    return FrankaAdapter(bus, replace(arm, host=host) if host else arm, period)
 
 
 def stop_team(team: list[Adapter]) -> None:

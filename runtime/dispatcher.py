@@ -88,7 +88,10 @@ def command_details(kb: KnowledgeBase, step: PlanStep) -> dict[str, Any]:
             return {"part": a[2], "kind": a[3], "host": a[4], "result": a[6], "location": a[7],
                     "info": None if a[8] == "none" else a[8], "guide": a[0], "lead": a[1]}
     path = cell.paths[a[2]]
-    points = list(path.points) if (a[3], a[4]) == path.ends else list(reversed(path.points))
+    # Only the points between the two locations: the adapter knows each location's own
+    # approach pose, and the location points themselves lie on the table surface.
+    inner = list(path.points[1:-1])
+    points = inner if (a[3], a[4]) == path.ends else inner[::-1]
     return {"kind": a[1], "path": a[2], "from": a[3], "to": a[4],
             "waypoints": [list(p) for p in points]}
 

@@ -56,7 +56,7 @@ def test_paper_cell_two_cycles(tmp_path, free_port):
 
 def test_knowledge_message_removes_the_cooperation(tmp_path, free_port):
     port = free_port()
-    proc = daemon(tmp_path, port, "--sim-agents", "--time-scale", "0.3")
+    proc = daemon(tmp_path, port, "--sim-agents", "--time-scale", "0.5")
     with Bus.open(BusConfig(mode="peer", connect=[endpoint(port)]), "paper_cell") as bus:
         plans = bus.queue_subscribe([bus.keys.plan()])
         first = plans.get(timeout=60)

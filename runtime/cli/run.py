@@ -34,6 +34,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--inject", action="append", default=[], metavar="AGENT:KIND:K",
                    help="fault for a simulated agent's K-th command: fail, hang, crash, silent "
                    "(e.g. robot1:fail:2); repeatable")
+    p.add_argument("--franka", action="append", default=[], metavar="ROBOT=CONFIG[@HOST]",
+                   help="with --sim-agents: drive ROBOT through libfranka with this adapter "
+                   "config (e.g. robot1=deploy/franka_robot1.yaml@127.0.0.2); repeatable. "
+                   "Use --time-scale 1: real arms take real time")
     p.add_argument("--journal", help="journal file (default .shopfloor/<cell>.journal)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run recorded in the journal")
@@ -136,8 +140,16 @@ def cmd_run(args: argparse.Namespace) -> int:
     unknown = sorted(set(faults) - set(cell.agents))
     if unknown:
         raise ShopfloorError(f"--inject: unknown agent(s) {', '.join(unknown)}")
-    if faults and not args.sim_agents:
-        raise ShopfloorError("--inject needs --sim-agents (faults are injected into simulated agents)")
+    if (faults or args.franka) and not args.sim_agents:
+        raise ShopfloorError("--inject and --franka need --sim-agents (the in-process team)")
+    franka = {}
+    for spec in args.franka:
+        robot, sep, rest = spec.partition("=")
+        config, _, host = rest.partition("@")
+        if not sep or robot not in cell.agents or not cell.agents[robot].is_robot:
+            raise ShopfloorError(f"--franka {spec!r}: expected ROBOT=CONFIG[@HOST] for a robot "
+                                 "of the cell")
+        franka[robot] = (config, host or None)
     path = Path(args.journal or f".shopfloor/{cell.name}.journal")
     path.parent.mkdir(parents=True, exist_ok=True)
     records = J.replay(path) if args.resume else []
@@ -166,7 +178,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         try:
             if args.sim_agents:
                 team_bus = _team_bus(args, config, cell)
-                team = start_team(cell, team_bus, time_scale=args.time_scale, faults=faults)
+                team = start_team(cell, team_bus, time_scale=args.time_scale, faults=faults,
+                                  franka=franka)
             say(f"bus: {config.describe()}; waiting for {len(cell.agents)} agents")
             d.wait_for_agents(timeout=max(5.0, 3 * cell.execution.heartbeat_timeout))
             for agent in set(cell.agents) - kb.lost:
