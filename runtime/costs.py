@@ -106,6 +106,8 @@ class Cost:
     terms: dict[str, float]
     origin: dict[str, str]
     required: str | None = None  # information item, if any
+    d: tuple[float, ...] = ()  # reachability index at each point (robots only)
+    d_source: str | None = None  # "capability map" or "cell file"
 
     @property
     def total(self) -> float:
@@ -204,6 +206,7 @@ class CostModel:
         weight = 0.0 if kind is None else cell.weight(kind)
         terms: dict[str, float] = {}
         required = agent.requires.get((action, place)) if agent.is_robot else None
+        ds: tuple[float, ...] = ()
         terms["F_S"] = strength_term(weight, agent.limit)
         if agent.is_robot:
             terms["F_I"] = 0.0 if waive_information else information_term(
@@ -232,7 +235,11 @@ class CostModel:
                 if agent_name in pin.agents and action in pin.actions and place in pin.places:
                     for term, value in pin.terms.items():
                         terms[term], origin[term] = value, "pinned"
-        return Cost(agent_name, action, kind or "nothing", place, terms, origin, required)
+        source = None
+        if ds:
+            source = "capability map" if agent.computed_reachability else "cell file"
+        return Cost(agent_name, action, kind or "nothing", place, terms, origin, required, ds,
+                    source)
 
     def team(self, guide: str, lead: str, kind: str, place: str, action: str = "place") -> TeamCost:
         """A guided action: a human guide supplies the lead's missing information."""
@@ -266,6 +273,8 @@ def cost_table(model: CostModel) -> dict:
                     "agent": agent, "action": action, "place": place, "kind": c.kind,
                     "total": _num(c.total), "informed_total": _num(c.informed_total),
                     "requires": c.required,
+                    "D": {"values": [round(d, 3) for d in c.d], "source": c.d_source}
+                    if c.d else None,
                     "terms": {t: _num(v) for t, v in c.terms.items()},
                     "origin": c.origin,
                 })

@@ -372,7 +372,7 @@ def _risk_table(r: _Reader, data: Any, where: str) -> dict[str, dict[str, float]
 def _agent(r: _Reader, name: str, spec: dict, where: str, locations: dict,
            paths: dict) -> Agent:
     r.only(spec, {"kind", "payload", "strength", "reach", "base", "at", "knows", "requires",
-                  "risk", "reachability", "model"}, where)
+                  "risk", "reachability", "model", "urdf"}, where)
     kind = r.text(r.get(spec, "kind", where), f"{where}.kind")
     if kind not in AGENT_KINDS:
         raise r.fail(f"{where}.kind", f"unknown agent kind '{kind}' (allowed: robot, human)")
@@ -385,7 +385,7 @@ def _agent(r: _Reader, name: str, spec: dict, where: str, locations: dict,
             raise r.fail(f"{where}.risk.{action}", f"unknown action type (allowed: {', '.join(ACTIONS)})")
         risk[action] = r.number(gain, f"{where}.risk.{action}", minimum=0)
     if kind == "human":
-        for key in ("reach", "base", "reachability", "requires", "knows", "model"):
+        for key in ("reach", "base", "reachability", "requires", "knows", "model", "urdf"):
             if key in spec:
                 raise r.fail(f"{where}.{key}", "applies to robots only")
         return Agent(name, kind, limit, at, risk=risk)
@@ -423,6 +423,14 @@ def _agent(r: _Reader, name: str, spec: dict, where: str, locations: dict,
                              f"no D for {loc.name}, which is within reach "
                              f"({dist:.3f} m <= {reach} m); give it or say 'computed'")
     model = r.text(spec.get("model", "panda"), f"{where}.model")
+    if "urdf" in spec:  # a robot described by its own URDF, relative to the cell file
+        if "model" in spec:
+            raise r.fail(f"{where}.urdf", "give either model or urdf, not both")
+        urdf, _, frame = r.text(spec["urdf"], f"{where}.urdf").partition("#")
+        path = (Path(r.file).parent / urdf).resolve()
+        if not path.exists():
+            raise r.fail(f"{where}.urdf", f"no such file: {path}")
+        model = f"{path}#{frame}" if frame else str(path)
     return Agent(name, kind, limit, at, reach, position, rpy, model, knows, requires, risk,
                  computed, given)
 

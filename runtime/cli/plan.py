@@ -140,7 +140,8 @@ def cmd_costs(args: argparse.Namespace) -> int:
               f"C_P {_fmt(t['C_P'])} x mean({members}) = {_fmt(t['total'])}")
     print("\nTERMS (* pinned; pick/place rows are merged where they agree)")
     print(f"  {'agent':<8} {'action':<10} {'place':<10} " +
-          " ".join(f"{t:>7}" for t in ("F_S", "F_I", "F_R", "R_R", "C_I", "C_S")) + "    total")
+          " ".join(f"{t:>7}" for t in ("F_S", "F_I", "F_R", "R_R", "C_I", "C_S")) +
+          "    total  D (g: cell file, m: capability map)")
     for e in doc["entries"]:
         twin = by.get((e["agent"], "place", e["place"])) if e["action"] == "pick" else None
         if e["action"] == "place" and by[(e["agent"], "pick", e["place"])]["terms"] == e["terms"]:
@@ -148,7 +149,11 @@ def cmd_costs(args: argparse.Namespace) -> int:
         action = "pick/place" if twin and twin["terms"] == e["terms"] else e["action"]
         terms = " ".join(f"{_fmt(v) + ('*' if e['origin'][t] == 'pinned' else ''):>7}"
                          for t, v in e["terms"].items())
-        print(f"  {e['agent']:<8} {action:<10} {e['place']:<10} {terms} {_fmt(e['total']):>8}")
+        d = ""
+        if e["D"]:
+            tag = "m" if e["D"]["source"] == "capability map" else "g"
+            d = "  " + ",".join(_fmt(v) for v in e["D"]["values"]) + f" {tag}"
+        print(f"  {e['agent']:<8} {action:<10} {e['place']:<10} {terms} {_fmt(e['total']):>8}{d}")
     return 0
 
 
