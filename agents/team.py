@@ -17,9 +17,12 @@ from runtime.model import Cell
 
 def start_team(cell: Cell, bus: Bus, *, time_scale: float, faults: dict[str, list[Fault]],
                human_delay: float | None = None,
-               franka: dict[str, tuple[str, str | None]] | None = None) -> list[Adapter]:
+               franka: dict[str, tuple[str, str | None]] | None = None,
+               human: str = "scripted", audio_in: str | None = None,
+               audio_out: str | None = None) -> list[Adapter]:
     """Per robot a SimArm, or a FrankaAdapter where `franka` maps it to (config file, host or
-    None); per human a scripted HumanProxy. All started."""
+    None); per human a HumanProxy answered by a script, the text console or speech
+    (`human`). All started."""
     period = cell.execution.heartbeat_period
     team: list[Adapter] = []
     for name, agent in cell.agents.items():
@@ -33,8 +36,15 @@ def start_team(cell: Cell, bus: Bus, *, time_scale: float, faults: dict[str, lis
         if any(f.kind != "fail" for f in mine):
             raise ShopfloorError(f"--inject {name}: a scripted worker can only 'fail' "
                                  "(answer 'problem'); hang/crash/silent are for robots")
-        delay = human_delay if human_delay is not None else time_scale * cell.duration("pick")
-        responder = ScriptedResponder(delay, [f.at for f in mine])
+        if human == "scripted":
+            delay = human_delay if human_delay is not None else time_scale * cell.duration("pick")
+            responder = ScriptedResponder(delay, [f.at for f in mine])
+        else:
+            from hmi.node import build_responder  # the speech stack loads only when asked for
+            from hmi.phrasing import Phrasebook
+
+            responder = build_responder(Phrasebook(cell.hmi_templates), console=human == "console",
+                                        audio_in=audio_in, audio_out=audio_out)
         team.append(HumanProxy(bus, name, responder, period))
     for adapter in team:
         adapter.start()

@@ -1,6 +1,6 @@
 """Franka adapter benchmark on franky-sim: wall time per primitive and command->motion latency.
 
-    .venv/bin/python benchmarks/franka.py [--rounds 3] [--realtime 1] [--dynamics 0.2] [--json]
+    .venv/bin/python -m benchmarks.franka [--rounds 3] [--realtime 1] [--dynamics 0.2] [--json]
 
 One simulated arm (robot1 of deploy/franka_robot1.yaml, its part on storage_1) runs rounds of
 PICK storage_1, MOVE path_1, PLACE workspace, PICK workspace, MOVE back, PLACE storage_1,

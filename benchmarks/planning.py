@@ -1,6 +1,6 @@
 """Planning benchmark: cost, proven optimality, time and peak memory per planner and cycle count.
 
-    .venv/bin/python benchmarks/planning.py [--cycles 1,2,5,10,20] [--mono-limit 60]
+    .venv/bin/python -m benchmarks.planning [--cycles 1,2,5,10,20] [--mono-limit 60]
 
 Each configuration runs in its own process so that peak memory (of Python and of the planner
 subprocesses it starts) is measured per run. Plain monolithic A* stops being run for larger
@@ -16,8 +16,10 @@ import shutil
 import subprocess
 import sys
 import time
+from pathlib import Path
 
-CELL = "domains/paper_cell"
+REPO = Path(__file__).resolve().parent.parent
+CELL = str(REPO / "domains" / "paper_cell")
 
 
 def one(planner: str, cycles: int, limit: float) -> None:
@@ -45,8 +47,9 @@ def one(planner: str, cycles: int, limit: float) -> None:
 
 def run(planner: str, cycles: int, limit: float) -> dict:
     start = time.monotonic()
-    out = subprocess.run([sys.executable, __file__, "--one", planner, str(cycles), str(limit)],
-                         capture_output=True, text=True, timeout=limit + 120)
+    out = subprocess.run([sys.executable, "-m", "benchmarks.planning", "--one", planner,
+                          str(cycles), str(limit)], cwd=REPO, capture_output=True, text=True,
+                         timeout=limit + 120)
     rec = json.loads(out.stdout.strip().splitlines()[-1])
     rec["wall_s"] = time.monotonic() - start
     return rec

@@ -1,6 +1,6 @@
 """Runtime benchmark: bus round trip, replanning latency after a knowledge update, throughput.
 
-    .venv/bin/python benchmarks/runtime.py [--n 500] [--cycles 100] [--replans 3]
+    .venv/bin/python -m benchmarks.runtime [--n 500] [--cycles 100] [--replans 3]
 
 - round trip: command -> succeeded status, daemon and a time_scale-0 SimArm as two peer
   sessions in one process (target p50 < 1 ms); benchmarks/runtime_bus.py has more topologies.
@@ -21,18 +21,15 @@ import sys
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parent.parent
-sys.path[0] = str(REPO)  # this file is benchmarks/runtime.py: keep it from shadowing `runtime`
-sys.path.insert(1, str(REPO / "benchmarks"))
+from benchmarks import runtime_bus
+from runtime.bus import Bus, BusConfig, Knowledge, free_port
 
-from runtime.bus import Bus, BusConfig, Knowledge, free_port  # noqa: E402
+REPO = Path(__file__).resolve().parent.parent
 
 CLI = [sys.executable, "-c", "import sys; from runtime.cli import main; sys.exit(main())"]
 
 
 def round_trip(n: int) -> dict:
-    import runtime_bus
-
     with runtime_bus.peer_in_process() as daemon:
         t = runtime_bus.round_trips(daemon, n, 50)
     return {"p50_ms": 1e3 * statistics.median(t), "p99_ms": 1e3 * runtime_bus.percentile(t, 0.99)}

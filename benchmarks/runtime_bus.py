@@ -1,6 +1,6 @@
 """Command -> final status round trip over loopback Zenoh, with a SimArm at time_scale 0.
 
-    .venv/bin/python benchmarks/runtime_bus.py [--n 1000] [--json]
+    .venv/bin/python -m benchmarks.runtime_bus [--n 1000] [--json]
 
 Three topologies: two peer sessions in one process, two clients through a `shopfloor
 router` process, and the arm in its own `shopfloor agent sim` process. Target: p50 < 1 ms
@@ -23,9 +23,6 @@ from contextlib import contextmanager
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-# Run as a script, benchmarks/ is sys.path[0] and its runtime.py would shadow the package.
-if Path(sys.path[0]).resolve() == REPO / "benchmarks":
-    sys.path[0] = str(REPO)
 
 import yaml  # noqa: E402
 

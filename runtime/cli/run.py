@@ -38,6 +38,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="with --sim-agents: drive ROBOT through libfranka with this adapter "
                    "config (e.g. robot1=deploy/franka_robot1.yaml@127.0.0.2); repeatable. "
                    "Use --time-scale 1: real arms take real time")
+    p.add_argument("--human", choices=("scripted", "console", "speech"), default="scripted",
+                   help="with --sim-agents: how the worker gets orders and answers: a script "
+                   "(default), the text console, or speech (falls back to the console when "
+                   "no audio device is found)")
+    p.add_argument("--audio-in", metavar="DIR",
+                   help="with --human speech: the worker's answers, one WAV per order")
+    p.add_argument("--audio-out", metavar="DIR",
+                   help="with --human speech: write each spoken order as a WAV here")
     p.add_argument("--journal", help="journal file (default .shopfloor/<cell>.journal)")
     p.add_argument("--resume", action="store_true",
                    help="continue the run recorded in the journal")
@@ -140,8 +148,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     unknown = sorted(set(faults) - set(cell.agents))
     if unknown:
         raise ShopfloorError(f"--inject: unknown agent(s) {', '.join(unknown)}")
-    if (faults or args.franka) and not args.sim_agents:
-        raise ShopfloorError("--inject and --franka need --sim-agents (the in-process team)")
+    if (faults or args.franka or args.human != "scripted") and not args.sim_agents:
+        raise ShopfloorError("--inject, --franka and --human need --sim-agents (the in-process team)")
+    if args.audio_in and args.human != "speech":
+        raise ShopfloorError("--audio-in goes with --human speech")
     franka = {}
     for spec in args.franka:
         robot, sep, rest = spec.partition("=")
@@ -179,7 +189,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             if args.sim_agents:
                 team_bus = _team_bus(args, config, cell)
                 team = start_team(cell, team_bus, time_scale=args.time_scale, faults=faults,
-                                  franka=franka)
+                                  franka=franka, human=args.human, audio_in=args.audio_in,
+                                  audio_out=args.audio_out)
             say(f"bus: {config.describe()}; waiting for {len(cell.agents)} agents")
             d.wait_for_agents(timeout=max(5.0, 3 * cell.execution.heartbeat_timeout))
             for agent in set(cell.agents) - kb.lost:

@@ -24,7 +24,6 @@ COST_SCALE = 1000
 _UNSOLVABLE = {10, 11}
 _TIMEOUT = {21, 23}
 _MEMORY = {20, 22}
-_PLAN_BUT_LIMIT = {1, 2, 3}
 
 
 def driver() -> Path | None:
@@ -64,10 +63,12 @@ class FastDownward:
             text = plans[-1].read_text() if plans else ""
         seconds = time.monotonic() - start
         bound = _last_f_bound(run.stdout)
-        if text and (run.returncode == 0 or run.returncode in _PLAN_BUT_LIMIT):
-            # LAMA ends with code 0 or a limit code after its anytime loop; only A* proves.
-            return BackendResult("solved", parse_plan(text), optimal=optimal and run.returncode == 0,
-                                 seconds=seconds, lower_bound=bound)
+        if text and (run.returncode == 0 or not optimal):
+            # Anytime LAMA is stopped by the time limit (exit 23) with its plans written so far;
+            # the last one is its best. Only A* finishing (exit 0) proves optimality.
+            detail = "" if run.returncode == 0 else "anytime search stopped at the time limit"
+            return BackendResult("solved", parse_plan(text), optimal=optimal, seconds=seconds,
+                                 lower_bound=bound, detail=detail)
         if run.returncode in _UNSOLVABLE:
             return BackendResult("unsolvable", detail="Fast Downward proved the goal unreachable",
                                  seconds=seconds)
