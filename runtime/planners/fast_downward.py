@@ -6,7 +6,9 @@ last plan is its best. Costs are scaled to integers because Fast Downward needs 
 
 from __future__ import annotations
 
+import contextlib
 import importlib.util
+import io
 import re
 import subprocess
 import sys
@@ -83,11 +85,9 @@ class FastDownward:
 
 
 def _optimal(work: Path, limit: int) -> subprocess.CompletedProcess:
-    """A* + LM-cut: the translator and the search binary called directly. The driver script
-    would do the same in a third Python process, which costs a replan ~0.1 s."""
-    translate = subprocess.run(
-        [sys.executable, "-m", "fast_downward.translate", "domain.pddl", "problem.pddl",
-         "--sas-file", "output.sas"], cwd=work, capture_output=True, text=True, timeout=limit + 30)
+    """A* + LM-cut: Fast Downward's translator (Python) in this process, then its search
+    binary. The driver would start two more interpreters, which costs a replan ~0.1 s."""
+    translate = _translate(work)
     if translate.returncode != 0:
         return translate
     search = Path(driver()).parent / "builds" / "release" / "bin" / "downward"
@@ -96,6 +96,22 @@ def _optimal(work: Path, limit: int) -> subprocess.CompletedProcess:
             [str(search), "--search", f"astar(lmcut(), max_time={limit})",
              "--internal-plan-file", "plan"], cwd=work, stdin=sas, capture_output=True, text=True,
             timeout=limit + 30)
+
+
+def _translate(work: Path) -> subprocess.CompletedProcess:
+    """PDDL -> output.sas with the translator's own entry point; its log is captured."""
+    from fast_downward.translate import options as translate_options
+    from fast_downward.translate.main import main as translate_main
+
+    translate_options.set_options([str(work / "domain.pddl"), str(work / "problem.pddl"),
+                                   "--sas-file", str(work / "output.sas")])
+    log, code = io.StringIO(), 0
+    try:
+        with contextlib.redirect_stdout(log):
+            translate_main()
+    except SystemExit as err:  # the translator exits on input errors
+        code = err.code if isinstance(err.code, int) else 31
+    return subprocess.CompletedProcess(["translate"], code, log.getvalue(), "")
 
 
 def _lama(work: Path, limit: int) -> subprocess.CompletedProcess:
