@@ -46,7 +46,13 @@ def replan_latency(tmp: Path) -> dict:
     try:
         with Bus.open(BusConfig(mode="peer", connect=[ep]), "paper_cell") as bus:
             plans = bus.queue_subscribe([bus.keys.plan()])
-            plans.get(timeout=60)
+            deadline = time.monotonic() + 60  # plan v1 may go out before we subscribe
+            while (bus.query_state(timeout=0.5) or {}).get("plan_version", 0) < 1:
+                if time.monotonic() > deadline:
+                    raise SystemExit("the daemon never planned")
+            bus.wait_for_subscriber(bus.keys.knowledge("robot2"), 10)
+            while not plans.empty():
+                plans.get()
             start = time.perf_counter()
             bus.publish(bus.keys.knowledge("robot2"), Knowledge(
                 cell="paper_cell", agent="robot2", item="base_pose_at_workspace", known=True,

@@ -54,21 +54,31 @@ def test_paper_cell_two_cycles(tmp_path, free_port):
     assert len(done) == len(set(done)) == len(rep["executed"])
 
 
+def plans_in(journal: Path) -> list[dict]:
+    return [r["data"] for r in replay(journal) if r["kind"] == PLAN]
+
+
+def wait_for_plan(bus: Bus, timeout: float) -> None:
+    """Until the daemon answers its state query with a plan (so it subscribes to everything)."""
+    wait_until(lambda: (bus.query_state(timeout=0.5) or {}).get("plan_version", 0) >= 1,
+               timeout, "the daemon's first plan")
+
+
 def test_knowledge_message_removes_the_cooperation(tmp_path, free_port):
     port = free_port()
     proc = daemon(tmp_path, port, "--sim-agents", "--time-scale", "0.5")
     with Bus.open(BusConfig(mode="peer", connect=[endpoint(port)]), "paper_cell") as bus:
-        plans = bus.queue_subscribe([bus.keys.plan()])
-        first = plans.get(timeout=60)
-        assert any(s["action"] == "cooperate" for s in first.steps)
+        wait_for_plan(bus, 60)
+        assert bus.wait_for_subscriber(bus.keys.knowledge("robot2"), 10)
         bus.publish(bus.keys.knowledge("robot2"), Knowledge(
             cell="paper_cell", agent="robot2", item="base_pose_at_workspace", known=True,
             value=[0.5, 0.0, 0.1], source="calibration"))
-        second = plans.get(timeout=60)
-    rep, _ = report(proc, tmp_path)
-    assert second.plan_version == 2
-    assert not any(s["action"] == "cooperate" for s in second.steps)
-    assert rep["goal_reached"]
+        rep, log = report(proc, tmp_path)
+    first, second = plans_in(tmp_path / "cell.journal")
+    assert any(s["action"] == "cooperate" for s in first["steps"])
+    assert second["plan_version"] == 2 and second["trigger"] == "knowledge"
+    assert not any(s["action"] == "cooperate" for s in second["steps"])
+    assert rep["goal_reached"], log[-3000:]
     assert [r["trigger"] for r in rep["replans"]] == ["knowledge"]
     assert not any(e["action"] == "cooperate" for e in rep["executed"])
     assert any(e["action"] == "assemble" and e["agents"] == ["robot2"] for e in rep["executed"])

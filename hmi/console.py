@@ -1,0 +1,100 @@
+"""The text fallback HMI: the same dialogue as the speech node, typed at a terminal.
+
+Used on demand (`--console`) and automatically when no audio input device exists. It shows
+the current order and accepts `finish`, `repeat`, `problem <reason>`, `status` and `help`.
+Input is polled, so a stopping proxy can cancel a pending order without a keypress.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import sys
+import threading
+import time
+from typing import TextIO
+
+from agents.human import PROBLEM_REASON
+from agents.protocol import Outcome
+from hmi.node import order_request
+from hmi.phrasing import Phrasebook
+from runtime.bus import Command
+
+HELP = "commands: finish | repeat | problem <reason> | status | help"
+
+
+class ConsoleResponder:
+    """Shows each order on a terminal and waits for the worker to type the answer."""
+
+    def __init__(self, phrasebook: Phrasebook | None = None, stdin: TextIO | None = None,
+                 stdout: TextIO | None = None, addressee: str = "Worker",
+                 poll_s: float = 0.2) -> None:
+        self.phrasebook = phrasebook or Phrasebook()
+        self.stdin = stdin or sys.stdin
+        self.stdout = stdout or sys.stdout
+        self.addressee = addressee
+        self.poll_s = poll_s
+        self.orders = 0
+        self._cancel = threading.Event()
+        self._buffer = b""
+
+    def order(self, cmd: Command) -> Outcome:
+        """Print the order, then read lines until finish or problem (or cancel)."""
+        self.orders += 1
+        text = self.phrasebook.order(order_request(cmd), self.addressee)
+        started = time.monotonic()
+        self._show(f"ORDER {self.orders} [{cmd.action_id}]: {text}")
+        self._show(HELP)
+        while not self._cancel.is_set():
+            line = self._readline()
+            if line is None:
+                continue
+            if line == "":  # end of input: nobody can answer any more
+                return Outcome(False, "console input closed")
+            word, _, rest = line.strip().partition(" ")
+            word = word.lower()
+            if word == "finish":
+                self._show("Got it, finished.")
+                return Outcome(True)
+            if word in ("problem", "cannot"):
+                reason = rest.strip()
+                self._show("Got it, problem reported.")
+                return Outcome(False, f"{PROBLEM_REASON}: {reason}" if reason else PROBLEM_REASON)
+            if word == "repeat":
+                self._show(f"ORDER {self.orders} [{cmd.action_id}]: {text}")
+            elif word == "status":
+                waited = time.monotonic() - started
+                self._show(f"current order {self.orders} ({cmd.action} by {cmd.agent}, "
+                           f"role {cmd.role}), waiting {waited:.0f} s: {text}")
+            elif word:
+                self._show(HELP if word == "help" else f"unknown command {word!r}; {HELP}")
+        return Outcome(False, "order cancelled")
+
+    def cancel(self) -> None:
+        """End a pending order at once (the proxy is stopping)."""
+        self._cancel.set()
+
+    def _readline(self) -> str | None:
+        """One line, "" at end of input, or None if nothing arrived within `poll_s`.
+
+        Reads the descriptor itself: a buffered text stream can hold typed lines that
+        `select` no longer sees, which would leave the worker's answer unread.
+        """
+        try:
+            fd = self.stdin.fileno()
+        except (OSError, ValueError):  # not a real file (e.g. StringIO): plain blocking read
+            return self.stdin.readline()
+        while b"\n" not in self._buffer:
+            ready, _, _ = select.select([fd], [], [], self.poll_s)
+            if not ready:
+                return None
+            data = os.read(fd, 4096)
+            if not data:  # end of input; a last unterminated line still counts
+                line, self._buffer = self._buffer, b""
+                return line.decode(errors="replace") + "\n" if line else ""
+            self._buffer += data
+        line, _, self._buffer = self._buffer.partition(b"\n")
+        return line.decode(errors="replace") + "\n"
+
+    def _show(self, text: str) -> None:
+        print(text, file=self.stdout, flush=True)

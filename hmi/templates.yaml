@@ -1,0 +1,40 @@
+# Default spoken orders for human workers, one entry per action (and role where it matters).
+#
+# A value is a template or a list of templates; the first one whose {placeholders} are all
+# present in the order's details is used, so put the most specific wording first.
+# Placeholders: {addressee} {part} {location} {from} {to} {path} {partner} {base} {agent}.
+# Identifiers are spoken nicely before they are filled in: storage_3 -> "storage three",
+# workspace -> "the workspace" (numbered names are proper names and take no article).
+# A cell overrides any entry with a `templates:` mapping in its cell file.
+
+pick:
+  - "{addressee}, please pick {part} at {location} and take it to {to}."
+  - "{addressee}, please pick {part} at {location}."
+place:
+  - "{addressee}, please place {part} on {base} at {location}."
+  - "{addressee}, please place {part} at {location}."
+move:
+  - "{addressee}, please carry {part} from {from} to {to} by way of {path}."
+  - "{addressee}, please carry {part} from {from} to {to}."
+  - "{addressee}, please go from {from} to {to}."
+assemble:
+  - "{addressee}, please assemble {part} on {base} at {location}."
+  - "{addressee}, please assemble {part} at {location}."
+cooperate.partner:
+  - "{addressee}, please guide {partner} to place {part} on {base} at {location}."
+  - "{addressee}, please guide {partner} to handle {part} at {location}."
+  - "{addressee}, please guide {partner} at {location}."
+cooperate.lead:
+  - "{addressee}, please work with {partner} on {part} at {location}."
+  - "{addressee}, please work with {partner} at {location}."
+
+# For an action that has no template of its own.
+default:
+  - "{addressee}, please {action} {part} at {location}."
+
+# What the HMI says back, so the worker knows what was heard.
+confirm.finish: "Got it, finished."
+confirm.problem: "Got it, you reported a problem. Stopping this task."
+confirm.repeat: "I will repeat the order."
+reprompt: "I did not hear you. Say finish when you are done, or repeat to hear the order again."
+help: "Say finish when you are done, repeat to hear the order again, or problem if you cannot do it."
