@@ -7,6 +7,8 @@ A robot with a Franka config gets the libfranka adapter instead of a simulated a
 
 from __future__ import annotations
 
+import sys
+
 from agents.human import HumanProxy, ScriptedResponder
 from agents.protocol import Adapter
 from agents.sim import Fault, SimArm
@@ -44,7 +46,8 @@ def start_team(cell: Cell, bus: Bus, *, time_scale: float, faults: dict[str, lis
             from hmi.phrasing import Phrasebook
 
             responder = build_responder(Phrasebook(cell.hmi_templates), console=human == "console",
-                                        audio_in=audio_in, audio_out=audio_out)
+                                        audio_in=audio_in, audio_out=audio_out,
+                                        console_out=sys.stderr)
         team.append(HumanProxy(bus, name, responder, period))
     for adapter in team:
         adapter.start()
