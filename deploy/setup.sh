@@ -32,8 +32,10 @@ fi
 stamp=.venv/.shopfloor-installed
 if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
   say "installing Python packages (first time takes a few minutes)"
-  .venv/bin/python -m pip install -q --upgrade pip >/dev/null
-  .venv/bin/python -m pip install -q -e '.[franka,test]'
+  # this machine's pip config names local mirrors that may be absent: drop that noise only
+  quiet() { "$@" 2> >(grep -v "is ignored: it is neither a file nor a directory" >&2); }
+  quiet .venv/bin/python -m pip install -q --upgrade pip >/dev/null
+  quiet .venv/bin/python -m pip install -q -e '.[franka,test]'
   touch "$stamp"
 fi
 

@@ -10,7 +10,6 @@ import subprocess
 import time
 import uuid
 import wave
-from pathlib import Path
 
 import pytest
 from conftest import REPO, SHOPFLOOR, endpoint, wait_until
