@@ -144,7 +144,3 @@ def ground(name: str, args: tuple[str, ...] | list[str]) -> Ground:
     cost_key = tuple(binding.get(t, t) for t in schema.cost)
     return Ground(name, args, bind(schema.pre), bind(schema.add), bind(schema.delete), cost_key,
                   tuple(binding[v] for v in schema.agents))
-
-
-def is_static(atom: Atom) -> bool:
-    return PREDICATES[atom[0]][1]

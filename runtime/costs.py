@@ -118,10 +118,6 @@ class Cost:
         """The total once the required information is known: what the planner pays."""
         return agent_total({**self.terms, "F_I": 0.0})
 
-    @property
-    def feasible(self) -> bool:
-        return not math.isinf(self.total)
-
 
 @dataclass(frozen=True)
 class TeamCost:

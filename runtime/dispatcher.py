@@ -30,8 +30,6 @@ from runtime.replan import replan
 from runtime.schedule import precedence
 from runtime.task import Unit, with_supply
 
-TRIGGERS = ("failure", "timeout", "agent_lost", "agent_back", "knowledge", "order", "resume")
-
 
 @dataclass
 class Flight:

@@ -43,9 +43,6 @@ class Knowledge:
         self.state = self.state | {atom} if known else self.state - {atom}
         return True
 
-    def knows(self, agent: str) -> frozenset[str]:
-        return knowledge_of(self.state).get(agent, frozenset())
-
     def add_goal(self, units: Iterable[Unit]) -> None:
         self.goal.extend(units)
 
