@@ -189,3 +189,21 @@ def test_order_added_at_run_time(tmp_path, free_port):
     assert rep["goal_reached"], log[-3000:]
     assert "order" in [r["trigger"] for r in rep["replans"]]
     assert len(stored(rep)) == 2
+
+
+def test_status_and_watch_follow_a_running_daemon(tmp_path, free_port):
+    port = free_port()
+    proc = daemon(tmp_path, port, "--sim-agents", "--time-scale", "0.3")
+    with Bus.open(BusConfig(mode="peer", connect=[endpoint(port)]), "paper_cell") as bus:
+        wait_for_plan(bus, 60)
+    status = subprocess.run([*SHOPFLOOR, "status", CELL, "--connect", endpoint(port), "--json"],
+                            cwd=REPO, capture_output=True, text=True, timeout=60)
+    watch = subprocess.run([*SHOPFLOOR, "watch", CELL, "--connect", endpoint(port),
+                            "--seconds", "90"], cwd=REPO, capture_output=True, text=True,
+                           timeout=120)
+    rep, log = report(proc, tmp_path)
+    assert rep["goal_reached"], log[-3000:]
+    state = json.loads(status.stdout)
+    assert state["plan_version"] == 1 and state["total"] == len(rep["executed"])
+    assert "finished: goal reached" in watch.stdout
+    assert "<- v1s" in watch.stdout and "[progress]" in watch.stderr
