@@ -193,7 +193,7 @@ def test_order_added_at_run_time(tmp_path, free_port):
 
 def test_status_and_watch_follow_a_running_daemon(tmp_path, free_port):
     port = free_port()
-    proc = daemon(tmp_path, port, "--sim-agents", "--time-scale", "0.3")
+    proc = daemon(tmp_path, port, "--sim-agents", "--time-scale", "0.6")
     with Bus.open(BusConfig(mode="peer", connect=[endpoint(port)]), "paper_cell") as bus:
         wait_for_plan(bus, 60)
     status = subprocess.run([*SHOPFLOOR, "status", CELL, "--connect", endpoint(port), "--json"],
