@@ -130,13 +130,21 @@ class Ground:
         return (state - self.delete) | self.add
 
 
+def bindings(name: str, args: tuple[str, ...] | list[str]) -> dict[str, str]:
+    """Variable -> value for a step, e.g. {"?a": "robot1", "?l": "storage_1", ...}. The schemas
+    name alike roles alike (?a acting agent, ?p part, ?k its kind, ?l location, ?w path), so
+    callers read a step by role, not by argument position. Raises KeyError/ValueError."""
+    schema = BY_NAME[name]
+    if len(args) != len(schema.params):
+        raise ValueError(f"{name} takes {len(schema.params)} arguments, got {len(args)}")
+    return dict(zip(schema.variables, args))
+
+
 def ground(name: str, args: tuple[str, ...] | list[str]) -> Ground:
     """Bind a schema's parameters. Raises KeyError/ValueError on a wrong name or arity."""
     schema = BY_NAME[name]
     args = tuple(args)
-    if len(args) != len(schema.params):
-        raise ValueError(f"{name} takes {len(schema.params)} arguments, got {len(args)}")
-    binding = dict(zip(schema.variables, args))
+    binding = bindings(name, args)
 
     def bind(atoms: tuple[Atom, ...]) -> frozenset[Atom]:
         return frozenset(tuple(binding.get(t, t) for t in atom) for atom in atoms)

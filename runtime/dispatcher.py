@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from runtime import journal as J
-from runtime.actions import ground
+from runtime.actions import BY_NAME, NO_INFO, bindings, ground
 from runtime.bus import Bus, Command, Event, Heartbeat, Knowledge, Order, Query, Status
 from runtime.bus import Plan as PlanMessage
 from runtime.knowledge import Knowledge as KnowledgeBase
@@ -59,39 +59,35 @@ class Executed:
 
 
 def cost_place(step: PlanStep) -> tuple[str, str, str]:
-    """The (agent, action, place) cost entry a step used: what to ban if it fails."""
-    a = step.args
-    match step.action:
-        case "pick":
-            return (a[0], "pick", a[3])
-        case "place":
-            return (a[0], "place", a[3])
-        case "assemble":
-            return (a[0], "place", a[6])
-        case "cooperate":
-            return (a[1], "place", a[7])
-    return (a[0], "move", a[2])
+    """The (agent, action, place) cost entry a step used: what to ban if it fails. A guided
+    or mounting step is the acting agent's PLACE there."""
+    b = bindings(step.action, step.args)
+    kind = BY_NAME[step.action].kind
+    if kind == "move":
+        return (b["?a"], "move", b["?w"])
+    return (b["?a"], "pick" if kind == "pick" else "place", b["?l"])
+
+
+_DETAILS = {"?p": "part", "?k": "kind", "?h": "host", "?r": "result", "?l": "location",
+            "?i": "info", "?g": "guide", "?w": "path", "?from": "from", "?to": "to"}
 
 
 def command_details(kb: KnowledgeBase, step: PlanStep) -> dict[str, Any]:
     """What an adapter needs beyond the PDDL arguments: places, parts, waypoints, info."""
-    a, cell = step.args, kb.cell
-    match step.action:
-        case "pick" | "place":
-            return {"part": a[1], "kind": a[2], "location": a[3]}
-        case "assemble":
-            return {"part": a[1], "kind": a[2], "host": a[3], "result": a[5], "location": a[6],
-                    "info": None if a[7] == "none" else a[7]}
-        case "cooperate":
-            return {"part": a[2], "kind": a[3], "host": a[4], "result": a[6], "location": a[7],
-                    "info": None if a[8] == "none" else a[8], "guide": a[0], "lead": a[1]}
-    path = cell.paths[a[2]]
-    # Only the points between the two locations: the adapter knows each location's own
-    # approach pose, and the location points themselves lie on the table surface.
-    inner = list(path.points[1:-1])
-    points = inner if (a[3], a[4]) == path.ends else inner[::-1]
-    return {"kind": a[1], "path": a[2], "from": a[3], "to": a[4],
-            "waypoints": [list(p) for p in points]}
+    b = bindings(step.action, step.args)
+    details: dict[str, Any] = {key: b[var] for var, key in _DETAILS.items() if var in b}
+    if details.get("info") == NO_INFO:
+        details["info"] = None
+    if "guide" in details:
+        details["lead"] = b["?a"]
+    if step.action == "move":
+        path = kb.cell.paths[b["?w"]]
+        # Only the points between the two locations: the adapter knows each location's own
+        # approach pose, and the location points themselves lie on the table surface.
+        inner = list(path.points[1:-1])
+        points = inner if (b["?from"], b["?to"]) == path.ends else inner[::-1]
+        details["waypoints"] = [list(p) for p in points]
+    return details
 
 
 class Dispatcher:

@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-from runtime.actions import BY_NAME, ground
+from runtime.actions import BY_NAME, bindings, ground
 from runtime.errors import PlanningError
 from runtime.planners.base import Step
 from runtime.task import State, Task
@@ -75,17 +75,18 @@ def validate(task: Task, steps: Iterable[Step]) -> tuple[list[PlanStep], State]:
 
 def describe(step: PlanStep) -> str:
     """A one-line reading of a step for people (logs, the console, the plan listing)."""
-    a = step.args
+    b = bindings(step.action, step.args)
     match step.action:
         case "pick":
-            return f"{a[0]} picks {a[1]} ({a[2]}) at {a[3]}"
+            return f"{b['?a']} picks {b['?p']} ({b['?k']}) at {b['?l']}"
         case "place":
-            return f"{a[0]} places {a[1]} ({a[2]}) at {a[3]}"
+            return f"{b['?a']} places {b['?p']} ({b['?k']}) at {b['?l']}"
         case "assemble":
-            return f"{a[0]} mounts {a[1]} on {a[3]} at {a[6]} -> {a[5]}"
+            return f"{b['?a']} mounts {b['?p']} on {b['?h']} at {b['?l']} -> {b['?r']}"
         case "cooperate":
-            return f"{a[0]} guides {a[1]} to mount {a[2]} on {a[4]} at {a[7]} -> {a[6]}"
+            return (f"{b['?g']} guides {b['?a']} to mount {b['?p']} on {b['?h']} at {b['?l']}"
+                    f" -> {b['?r']}")
         case "move":
-            held = "" if a[1] == "nothing" else f" carrying {a[1]}"
-            return f"{a[0]} moves {a[3]} -> {a[4]} along {a[2]}{held}"
-    return f"{step.action} {' '.join(a)}"
+            held = "" if b["?k"] == "nothing" else f" carrying {b['?k']}"
+            return f"{b['?a']} moves {b['?from']} -> {b['?to']} along {b['?w']}{held}"
+    return f"{step.action} {' '.join(step.args)}"
