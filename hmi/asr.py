@@ -24,6 +24,8 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Protocol
 
+import numpy as np
+
 from hmi.audio import CHUNK_SECONDS, SAMPLE_RATE, AudioSource
 from runtime.errors import ShopfloorError
 
@@ -38,6 +40,9 @@ PHRASES: dict[str, str] = {
 }
 BACKENDS = ("pocketsphinx", "vosk")
 VOSK_MODEL_ENV = "SHOPFLOOR_VOSK_MODEL"
+# Commands whose false accept is unsafe get the strict verification (see PocketsphinxDecoder).
+STRICT = frozenset({"finish"})
+FRAME_SAMPLES = SAMPLE_RATE // 100  # pocketsphinx decodes 10 ms frames
 
 
 @dataclass(frozen=True)
@@ -85,17 +90,23 @@ class Recognizer:
 
     def __init__(self, decoder: Decoder, vad_window: float = 0.2,
                  preroll_s: float = 0.25) -> None:
+        self.decoder = decoder
+        self._vad_window = vad_window
+        self._preroll = preroll_s
+        self.new_stream()
+
+    def new_stream(self) -> None:
+        """Forget the previous stream: the VAD's state and the pre-roll frames. Call it when
+        the audio source changes, or a new file would start with the last one's tail."""
         from pocketsphinx import Endpointer  # the VAD is backend independent
 
-        self.decoder = decoder
-        self._endpointer = Endpointer(window=vad_window, sample_rate=SAMPLE_RATE,
+        self._endpointer = Endpointer(window=self._vad_window, sample_rate=SAMPLE_RATE,
                                       frame_length=CHUNK_SECONDS)
         self._frame_s = self._endpointer.frame_length
         self._frame_bytes = self._endpointer.frame_bytes
-        self._preroll = preroll_s
         # Raw frames of the last VAD window plus pre-roll, as (end time, frame).
         self._recent: deque[tuple[float, bytes]] = deque(
-            maxlen=int((vad_window + preroll_s) / self._frame_s) + 2)
+            maxlen=int((self._vad_window + self._preroll) / self._frame_s) + 2)
         self._pending = b""
         self._position = 0.0  # seconds of audio consumed so far
 
@@ -138,6 +149,7 @@ class Recognizer:
 
     def recognize(self, source: AudioSource, timeout_s: float | None = None) -> Recognition:
         """The first utterance of a source; an empty Recognition if there is no speech."""
+        self.new_stream()
         heard = self.listen(source.chunks(), timeout_s)
         return heard or Recognition(None, "", 0.0)
 
@@ -165,59 +177,115 @@ class PocketsphinxDecoder:
     1. Search: a unigram language model of the command words plus the most frequent words
        of the shipped en-us model, so that other speech has somewhere to go.
        `command_prior` is each command word's share of the probability mass.
-    2. Verification, only when pass 1 found a command: a grammar of that command word and
-       its *cohort*: the background words that sound nearly the same (phone edit distance
-       of at most `cohort_distance`: "finished", "fish", "fine" for "finish"). The command
-       stands only if it beats its whole cohort on the same audio, so a near miss is
-       rejected, not taken for the nearest command.
+    2. Verification, when pass 1 found a command or a word that sounds like one: a grammar
+       of the command's phrases and its *cohort*, the background words at most
+       `cohort_distance` phone edits away ("finished", "fish" for "finish"). The command
+       stands only if it beats its whole cohort on the same audio.
+
+    A *strict* command (`STRICT`: "finish", the one whose false accept silently marks
+    unfinished work done) is held to more: its cohort is drawn from the
+    `cohort_vocabulary` most frequent words and adds the rhymes ("punish", "spanish"), and
+    nothing may follow it: energy after the aligned phrase more than `isolation_db` above
+    the utterance's noise floor (the faint /t/ release of "finished", another word) rejects
+    it. pocketsphinx's en-us model hears a weak final stop as silence, so the words alone
+    cannot tell "finished" from "finish". The other commands keep the lighter check, which
+    misses fewer of them; a false "repeat" or "problem" only costs a repeat or a replan.
     """
 
-    def __init__(self, background_words: int = 3000, command_prior: float = 0.05,
-                 cohort_distance: int = 2, cache_dir: str | Path | None = None) -> None:
+    def __init__(self, background_words: int = 3000, command_prior: float = 0.1,
+                 cohort_distance: int = 2, cohort_vocabulary: int = 30000,
+                 command_weight: float = 10.0, isolation_db: float = 6.0,
+                 cache_dir: str | Path | None = None) -> None:
         from pocketsphinx import Config
         from pocketsphinx import Decoder as PsDecoder
 
-        # Dither: WAVs from files and TTS hold digital silence, whose log energy breaks the
-        # features at utterance edges; a microphone's noise floor never does that.
-        config = Config(loglevel="FATAL", dither=True, seed=1)  # fixed seed: reproducible
+        # No built-in dither: its random stream runs on across utterances, so a verdict
+        # would depend on what was heard before. feed() dithers with a per-utterance seed.
+        config = Config(loglevel="FATAL", dither=False)
         cache = Path(cache_dir or os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
         cache = cache / "shopfloor"
-        background = _background(config, background_words)
-        cohorts = _cohorts(config["dict"], background, cohort_distance, cache)
-        config["lm"] = str(_command_lm(config, background, command_prior, cache))
+        ranked = _ranked_words(config)
+        cohorts = _cohorts(config["dict"], ranked[:background_words], cohort_distance,
+                           rhymes=False, cache=cache)
+        strict = {w for phrase, cmd in PHRASES.items() if cmd in STRICT for w in phrase.split()}
+        wide = _cohorts(config["dict"], ranked[:cohort_vocabulary], cohort_distance,
+                        rhymes=True, cache=cache)
+        cohorts.update({w: wide[w] for w in strict})
+        config["lm"] = str(_command_lm(config, ranked[:background_words], command_prior, cache))
         try:
             self._decoder = PsDecoder(config)
         except RuntimeError as err:
             raise ShopfloorError(f"pocketsphinx could not load its model: {err}") from err
         self._search = self._decoder.current_search()
+        # Pass-1 word -> the command word whose verification it triggers.
+        self._trigger = {w: word for word, cohort in cohorts.items() for w in cohort}
+        self._trigger.update({word: word for word in cohorts})
         for word, cohort in cohorts.items():
-            alternatives = " | ".join([word, *cohort])
+            phrases = [p for p in PHRASES if word in p.split()]
+            weight = command_weight if word in strict else 1
+            alternatives = " | ".join([*(f"/{weight:g}/ {p}" for p in phrases),
+                                       *(f"/1/ {w}" for w in cohort)])
             self._decoder.add_jsgf_string(
                 f"verify_{word}", f"#JSGF V1.0;\ngrammar v;\npublic <w> = {alternatives};\n")
+        self._isolation_db = isolation_db
         self._pcm = bytearray()
+        self._dither = np.random.default_rng(1)
 
     def start(self) -> None:
         self._pcm.clear()
+        self._dither = np.random.default_rng(1)
+        self._fresh_utterance()
+
+    def _fresh_utterance(self) -> None:
+        # Reset the feature state (noise estimate, cepstral mean): left to adapt across
+        # utterances, it made one recording's verdict depend on what was heard before it.
+        self._decoder.reinit_feat()
         self._decoder.start_utt()
 
     def feed(self, pcm: bytes) -> None:
+        # One LSB of dither: TTS WAVs hold digital silence, whose log energy breaks the
+        # features at utterance edges; a microphone's noise floor never does that.
+        samples = np.frombuffer(pcm, dtype=np.int16).astype(np.int32)
+        samples += self._dither.integers(-1, 2, samples.size)
+        pcm = np.clip(samples, -32768, 32767).astype(np.int16).tobytes()
         self._pcm += pcm
         self._decoder.process_raw(pcm, False, False)
 
     def finish(self) -> str:
         text = self._end()
-        command = command_for(text)
-        if command is None:
+        words = text.split()
+        word = self._trigger.get(words[-1]) if words else None
+        if word is None or (command_for(text) is None and len(words) > 1):
             return text
-        word = text.split()[-1]  # "i cannot" is verified on "cannot"
         self._decoder.activate_search(f"verify_{word}")
         try:
-            self._decoder.start_utt()
+            self._fresh_utterance()
             self._decoder.process_raw(bytes(self._pcm), False, True)
             verdict = self._end()
+            span = [(s.start_frame, s.end_frame) for s in self._decoder.seg()
+                    if not s.word.startswith(("<", "[", "+"))]  # words, not fillers
         finally:
             self._decoder.activate_search(self._search)
-        return text if verdict == word else verdict or text + "?"
+        if command_for(verdict) is None:
+            return verdict or text + "?"
+        if command_for(verdict) in STRICT and span and not self._quiet_after(span[-1][1]):
+            return verdict + " [unk]"  # something more was said
+        return verdict
+
+    def _quiet_after(self, last: int, guard: int = 3) -> bool:
+        """Whether the audio after frame `last` (10 ms frames, `guard` frames of slack)
+        stays within `isolation_db` of the utterance's noise floor. Only the tail is
+        checked: a soft fricative onset often starts before the aligned word does."""
+        samples = np.frombuffer(bytes(self._pcm), dtype=np.int16).astype(np.float64)
+        frames = len(samples) // FRAME_SAMPLES
+        if frames == 0:
+            return True
+        power = (samples[: frames * FRAME_SAMPLES].reshape(frames, FRAME_SAMPLES) ** 2).mean(1)
+        level = 10 * np.log10(power + 1.0)
+        outside = level[last + 1 + guard :]
+        if outside.size == 0:
+            return True
+        return float(outside.max() - np.percentile(level, 10)) < self._isolation_db
 
     def _end(self) -> str:
         self._decoder.end_utt()
@@ -225,12 +293,13 @@ class PocketsphinxDecoder:
         return hyp.hypstr if hyp is not None else ""
 
 
-def _cohorts(dict_path: str, candidates: list[str], distance: int, cache: Path
+def _cohorts(dict_path: str, candidates: list[str], distance: int, rhymes: bool, cache: Path
              ) -> dict[str, list[str]]:
-    """For each command word, the candidate words within `distance` phone edits of it, or
-    fewer for short words (homophones excluded: no recognizer can tell them apart).
-    Cached as JSON."""
-    path = cache / f"cohorts-v2-{len(candidates)}-{distance}.json"
+    """For each command word, the candidate words that sound nearly like it: within
+    `distance` phone edits (fewer for short words) or, with `rhymes`, sharing its last three
+    phones with at most two phones more or less. Homophones are excluded: no recognizer can
+    tell them apart. Cached as JSON."""
+    path = cache / f"cohorts-v3-{len(candidates)}-{distance}-{'r' if rhymes else 'e'}.json"
     if path.exists():
         return json.loads(path.read_text(encoding="utf-8"))
     wanted = set(candidates) | {w for phrase in PHRASES for w in phrase.split()}
@@ -248,11 +317,17 @@ def _cohorts(dict_path: str, candidates: list[str], distance: int, cache: Path
         limit = min(distance, (min(len(o) for o in own) + 1) // 3)
         cohorts[target] = sorted(
             word for word in candidates
-            if not any(v in own for v in prons.get(word, []))  # homophone
-            and any(_within(v, o, limit) for v in prons.get(word, []) for o in own)
+            if word != target and not any(v in own for v in prons.get(word, []))  # homophone
+            and any(_within(v, o, limit) or (rhymes and _rhymes(v, o))
+                    for v in prons.get(word, []) for o in own)
         )
     _write_atomic(path, json.dumps(cohorts))
     return cohorts
+
+
+def _rhymes(a: tuple[str, ...], b: tuple[str, ...]) -> bool:
+    """Same last three phones and a similar length: "spanish" and "punish" for "finish"."""
+    return len(b) >= 3 and a[-3:] == b[-3:] and abs(len(a) - len(b)) <= 2
 
 
 def _within(a: tuple[str, ...], b: tuple[str, ...], limit: int) -> bool:
@@ -269,8 +344,8 @@ def _within(a: tuple[str, ...], b: tuple[str, ...], limit: int) -> bool:
     return row[-1] <= limit
 
 
-def _background(config, count: int) -> list[str]:
-    """The `count` most frequent plain words of the shipped en-us model, commands excluded:
+def _ranked_words(config) -> list[str]:
+    """The plain words of the shipped en-us model, most frequent first, commands excluded:
     what a worker might plausibly say instead of a command."""
     from pocketsphinx import LogMath, NGramModel
 
@@ -279,7 +354,7 @@ def _background(config, count: int) -> list[str]:
     with open(config["dict"], encoding="utf-8") as f:
         vocab = {line.split(maxsplit=1)[0] for line in f if line.strip()}
     words = (w for w in vocab if w.isalpha() and w not in command_words)
-    return sorted(words, key=lambda w: (-lm.prob([w]), w))[:count]
+    return sorted(words, key=lambda w: (-lm.prob([w]), w))
 
 
 def _command_lm(config, background: list[str], command_prior: float, cache: Path) -> Path:

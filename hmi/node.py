@@ -91,6 +91,8 @@ class SpeechResponder:
         source = self.next_audio()
         if source is None:
             return Outcome(False, "no audio input left for the worker's answer")
+        if source is not self._source:
+            self.recognizer.new_stream()
         self._source = source
         chunks = source.chunks()
         prompts = 0

@@ -2,6 +2,8 @@
 
 Each utterance is padded with half a second of room noise on both sides, as a headset
 microphone would deliver it; digital silence is not what a recognizer meets in a cell.
+The noise comes from a seeded generator, so a test hears the same audio on every run;
+benchmarks/asr.py draws several seeds to measure how much a verdict depends on the noise.
 Used by the ASR tests and by benchmarks/asr.py, so both measure the same audio.
 """
 
@@ -10,8 +12,12 @@ from __future__ import annotations
 import re
 import subprocess
 import tempfile
+import wave
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
+
+import numpy as np
 
 FLITE_VOICES = ("kal16", "awb", "rms", "slt")  # 16 kHz voices; plain kal is 8 kHz
 FLITE_STRETCH = (0.85, 1.0, 1.2)  # duration stretch: fast, normal, slow
@@ -50,8 +56,10 @@ def some_voices(n: int) -> list[Voice]:
     return voices[::step][:n]
 
 
-def synthesize(text: str, voice: Voice, out: Path, noise_level: float = 0.003) -> Path:
-    """Speak `text` with `voice` into `out` as a 16 kHz mono 16-bit WAV with noise padding."""
+def synthesize(text: str, voice: Voice, out: Path, noise_level: float = 0.003,
+               seed: int = 0) -> Path:
+    """Speak `text` with `voice` into `out` as a 16 kHz mono 16-bit WAV with noise padding.
+    The noise depends on `seed`, the text and the voice only."""
     with tempfile.TemporaryDirectory() as tmp:
         raw = Path(tmp) / "raw.wav"
         if voice.engine == "flite":
@@ -64,32 +72,47 @@ def synthesize(text: str, voice: Voice, out: Path, noise_level: float = 0.003) -
         speech = Path(tmp) / "speech.wav"
         _sox(str(raw), "-r", "16000", "-c", "1", "-b", "16", str(speech),
              "gain", "-n", "-6", "pad", "0.5", "0.7")
-        seconds = float(_sox_out("soxi", "-D", str(speech)))
-        noise = Path(tmp) / "noise.wav"
-        _sox("-n", "-r", "16000", "-c", "1", "-b", "16", str(noise),
-             "synth", f"{seconds}", "whitenoise", "vol", f"{noise_level}")
-        _sox("-m", "-v", "1", str(speech), "-v", "1", str(noise), str(out))
+        with wave.open(str(speech), "rb") as w:
+            pcm = np.frombuffer(w.readframes(w.getnframes()), dtype=np.int16)
+    key = zlib.crc32(f"{seed}|{text}|{voice.label}".encode())
+    _write(out, pcm.astype(np.float64) + _noise(len(pcm), noise_level, key))
     return out
 
 
-def silence(out: Path, seconds: float = 2.0, noise_level: float = 0.003) -> Path:
+def silence(out: Path, seconds: float = 2.0, noise_level: float = 0.003, seed: int = 0
+            ) -> Path:
     """Room noise and nothing else: must never be taken for a command."""
-    _sox("-n", "-r", "16000", "-c", "1", "-b", "16", str(out),
-         "synth", f"{seconds}", "whitenoise", "vol", f"{noise_level}")
+    _write(out, _noise(int(seconds * 16000), noise_level, seed))
     return out
 
 
-def corpus(words: tuple[str, ...] | list[str], voices: list[Voice], out_dir: Path
-           ) -> list[tuple[str, Voice, Path]]:
+def _noise(samples: int, level: float, seed: int) -> np.ndarray:
+    """White noise peaking at `level` of full scale (RMS level/3), as sox's `synth
+    whitenoise vol level` makes it."""
+    noise = np.random.default_rng(seed).normal(0.0, level / 3, samples)
+    return np.clip(noise, -level, level) * 32767
+
+
+def _write(out: Path, signal: np.ndarray) -> None:
+    with wave.open(str(out), "wb") as w:
+        w.setnchannels(1)
+        w.setsampwidth(2)
+        w.setframerate(16000)
+        w.writeframes(np.clip(np.round(signal), -32768, 32767).astype(np.int16).tobytes())
+
+
+def corpus(words: tuple[str, ...] | list[str], voices: list[Voice], out_dir: Path,
+           seed: int = 0) -> list[tuple[str, Voice, Path]]:
     """Synthesize every word with every voice; returns (word, voice, path) triples."""
     out_dir.mkdir(parents=True, exist_ok=True)
     items = []
     for word in words:
-        slug = "_".join(re.findall(r"[a-z0-9]+", word.lower()))
+        # "finished?" and "finished" are different texts: keep the "?" in the file name.
+        slug = "_".join(re.findall(r"[a-z0-9]+", word.lower())) + ("_q" if "?" in word else "")
         for voice in voices:
-            path = out_dir / f"{slug}__{voice.label}.wav"
+            path = out_dir / f"{slug}__{voice.label}__s{seed}.wav"
             if not path.exists():
-                synthesize(word, voice, path)
+                synthesize(word, voice, path, seed=seed)
             items.append((word, voice, path))
     return items
 
@@ -98,5 +121,3 @@ def _sox(*args: str) -> None:
     subprocess.run(["sox", "-q", *args], check=True, capture_output=True)
 
 
-def _sox_out(*args: str) -> str:
-    return subprocess.run(list(args), check=True, capture_output=True, text=True).stdout.strip()
