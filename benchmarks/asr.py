@@ -1,14 +1,15 @@
 """Speech command recognition: accuracy, false accepts and latency per spoken word.
 
     .venv/bin/python -m benchmarks.asr [--backend pocketsphinx|vosk] [--voices 24] [--seeds 1]
-                                       [--json]
+                                       [--held-out] [--json]
 
 Utterances are synthesized offline (flite and espeak-ng voices at three speeds, 16 kHz mono,
 noise padded; see tests/speechgen.py). `--seeds N` repeats the corpus with N room-noise
-draws (seed 0 is the one the tests hear), to show how far a verdict rests on the noise.
-For command words "ok" is the share recognized as
-their command; for distractors and silence it is the share rejected. "false" counts
-utterances taken for a command they are not (for distractors: any command at all).
+draws (seed 0 is the one the tests hear), to show how far a verdict rests on the noise;
+`--held-out` swaps in voices and distractors the tests never use. For command words "ok" is
+the share recognized as their command; for distractors and silence it is the share
+rejected. "false" counts utterances taken for a command they are not (for distractors: any
+command at all).
 Latency is from the end of speech to the event; the target is below 300 ms.
 """
 
@@ -39,14 +40,19 @@ def main() -> int:
     parser.add_argument("--backend", default="pocketsphinx", choices=("pocketsphinx", "vosk"))
     parser.add_argument("--vosk-model", default=None, help="vosk model dir (or env)")
     parser.add_argument("--voices", type=int, default=24, help="voices per word (max 24)")
+    parser.add_argument("--held-out", action="store_true",
+                        help="use the held-out voices and extra distractors instead of the "
+                        "tests' corpus")
     parser.add_argument("--seeds", type=int, default=1,
                         help="room-noise draws per utterance (default 1: the tests' audio)")
     parser.add_argument("--audio-dir", default=None, help="keep/reuse generated audio here")
     parser.add_argument("--json", action="store_true", help="print rows as JSON")
     args = parser.parse_args()
 
-    voices = speechgen.some_voices(args.voices)
+    voices = speechgen.held_out_voices() if args.held_out else speechgen.some_voices(args.voices)
     words = list(speechgen.COMMAND_WORDS) + list(speechgen.DISTRACTORS)
+    if args.held_out:
+        words += speechgen.HELD_OUT_DISTRACTORS
     with tempfile.TemporaryDirectory() as tmp:
         audio = Path(args.audio_dir or tmp)
         print(f"synthesizing {len(words) * len(voices) * args.seeds} utterances ...",
@@ -61,7 +67,7 @@ def main() -> int:
     if args.json:
         print(json.dumps(rows, indent=2))
     else:
-        _table(rows, args.backend, args.seeds)
+        _table(rows, args.backend, args.seeds, "held-out" if args.held_out else "tests'")
     return 0
 
 
@@ -90,8 +96,8 @@ def _measure(recognizer, items) -> list[dict]:
     return rows
 
 
-def _table(rows: list[dict], backend: str, seeds: int) -> None:
-    print(f"\nbackend: {backend}   noise draws: {seeds}   "
+def _table(rows: list[dict], backend: str, seeds: int, corpus: str) -> None:
+    print(f"\nbackend: {backend}   corpus: {corpus}   noise draws: {seeds}   "
           f"latency target < {LATENCY_TARGET_MS:.0f} ms")
     print(f"{'word':<36}{'kind':<12}{'n':>4}{'ok':>7}{'false':>7}{'finish':>7}"
           f"{'mean ms':>9}{'p95 ms':>8}")

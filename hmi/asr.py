@@ -43,6 +43,16 @@ VOSK_MODEL_ENV = "SHOPFLOOR_VOSK_MODEL"
 # Commands whose false accept is unsafe get the strict verification (see PocketsphinxDecoder).
 STRICT = frozenset({"finish"})
 FRAME_SAMPLES = SAMPLE_RATE // 100  # pocketsphinx decodes 10 ms frames
+# Noise floor feed() adds, in LSB (standard deviation; about -70 dBFS): a microphone's
+# floor is far above it, but a TTS file's digital silence would otherwise reach the
+# features, whose log energy breaks on exact zeros.
+DITHER = 10.0
+STOPS = frozenset({"B", "D", "G", "K", "P", "T"})  # phones with a closure and a release
+# Levels in dB above the utterance's noise floor for the "one stretch of sound" check,
+# measured on the synthetic corpus: speech is over 25 dB; once a true "finish" has fallen
+# under 15 dB it never rises past 13.4 dB again, while the release of "finished" after its
+# closure reaches 17-29 dB.
+ONSET_DB, GAP_DB, RESUME_DB = 25.0, 15.0, 16.0
 
 
 @dataclass(frozen=True)
@@ -183,18 +193,25 @@ class PocketsphinxDecoder:
        stands only if it beats its whole cohort on the same audio.
 
     A *strict* command (`STRICT`: "finish", the one whose false accept silently marks
-    unfinished work done) is held to more: its cohort is drawn from the
-    `cohort_vocabulary` most frequent words and adds the rhymes ("punish", "spanish"), and
-    nothing may follow it: energy after the aligned phrase more than `isolation_db` above
-    the utterance's noise floor (the faint /t/ release of "finished", another word) rejects
-    it. pocketsphinx's en-us model hears a weak final stop as silence, so the words alone
-    cannot tell "finished" from "finish". The other commands keep the lighter check, which
-    misses fewer of them; a false "repeat" or "problem" only costs a repeat or a replan.
+    unfinished work done) is held to more:
+
+    - its cohort is drawn from the `cohort_vocabulary` most frequent words and adds the
+      rhymes ("punish", "spanish"); each rival is weighted by its frequency relative to
+      the command, and the command by `command_weight`, so a rare word must fit the audio
+      much better than the command to win, a common one only somewhat better;
+    - it must be all that was said (`_alone`): no sound after the aligned phrase, and for
+      a word without stop consonants, no sound starting again after it went quiet.
+      pocketsphinx's en-us model scores a weak final /t/ as silence, so on words alone
+      "finished" fits the command better than itself; the energy contour shows the
+      closure and the release.
+
+    The other commands keep the lighter check, which misses fewer of them; a false
+    "repeat" or "problem" costs only a repetition or a replan.
     """
 
     def __init__(self, background_words: int = 3000, command_prior: float = 0.1,
                  cohort_distance: int = 2, cohort_vocabulary: int = 30000,
-                 command_weight: float = 10.0, isolation_db: float = 6.0,
+                 command_weight: float = 2.0, isolation_db: float = 6.0,
                  cache_dir: str | Path | None = None) -> None:
         from pocketsphinx import Config
         from pocketsphinx import Decoder as PsDecoder
@@ -204,14 +221,19 @@ class PocketsphinxDecoder:
         config = Config(loglevel="FATAL", dither=False)
         cache = Path(cache_dir or os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
         cache = cache / "shopfloor"
-        ranked = _ranked_words(config)
+        unigrams = _unigrams(config)
+        command_words = {w for phrase in PHRASES for w in phrase.split()}
+        # Other words, most frequent first: what a worker might say instead of a command.
+        ranked = sorted((w for w in unigrams if w not in command_words),
+                        key=lambda w: (-unigrams[w], w))
         cohorts = _cohorts(config["dict"], ranked[:background_words], cohort_distance,
                            rhymes=False, cache=cache)
         strict = {w for phrase, cmd in PHRASES.items() if cmd in STRICT for w in phrase.split()}
         wide = _cohorts(config["dict"], ranked[:cohort_vocabulary], cohort_distance,
                         rhymes=True, cache=cache)
         cohorts.update({w: wide[w] for w in strict})
-        config["lm"] = str(_command_lm(config, ranked[:background_words], command_prior, cache))
+        background = {w: unigrams[w] for w in ranked[:background_words]}
+        config["lm"] = str(_command_lm(background, command_prior, cache))
         try:
             self._decoder = PsDecoder(config)
         except RuntimeError as err:
@@ -222,12 +244,20 @@ class PocketsphinxDecoder:
         self._trigger.update({word: word for word in cohorts})
         for word, cohort in cohorts.items():
             phrases = [p for p in PHRASES if word in p.split()]
-            weight = command_weight if word in strict else 1
+            # A strict command's rivals are weighted by how common they are next to it
+            # (a rare "yiddish" must sound far more like the audio than a common "fish").
+            if word in strict:
+                rivals = [(w, max(unigrams[w] / unigrams[word], 1e-6)) for w in cohort]
+                weight = command_weight
+            else:
+                rivals, weight = [(w, 1.0) for w in cohort], 1.0
             alternatives = " | ".join([*(f"/{weight:g}/ {p}" for p in phrases),
-                                       *(f"/1/ {w}" for w in cohort)])
+                                       *(f"/{r:.6f}/ {w}" for w, r in rivals)])
             self._decoder.add_jsgf_string(
                 f"verify_{word}", f"#JSGF V1.0;\ngrammar v;\npublic <w> = {alternatives};\n")
         self._isolation_db = isolation_db
+        self._continuous = {w for w in strict
+                            if not STOPS & set((self._decoder.lookup_word(w) or "").split())}
         self._pcm = bytearray()
         self._dither = np.random.default_rng(1)
 
@@ -243,10 +273,8 @@ class PocketsphinxDecoder:
         self._decoder.start_utt()
 
     def feed(self, pcm: bytes) -> None:
-        # One LSB of dither: TTS WAVs hold digital silence, whose log energy breaks the
-        # features at utterance edges; a microphone's noise floor never does that.
         samples = np.frombuffer(pcm, dtype=np.int16).astype(np.int32)
-        samples += self._dither.integers(-1, 2, samples.size)
+        samples += np.round(self._dither.normal(0.0, DITHER, samples.size)).astype(np.int32)
         pcm = np.clip(samples, -32768, 32767).astype(np.int16).tobytes()
         self._pcm += pcm
         self._decoder.process_raw(pcm, False, False)
@@ -268,24 +296,29 @@ class PocketsphinxDecoder:
             self._decoder.activate_search(self._search)
         if command_for(verdict) is None:
             return verdict or text + "?"
-        if command_for(verdict) in STRICT and span and not self._quiet_after(span[-1][1]):
+        if command_for(verdict) in STRICT and not self._alone(word, span):
             return verdict + " [unk]"  # something more was said
         return verdict
 
-    def _quiet_after(self, last: int, guard: int = 3) -> bool:
-        """Whether the audio after frame `last` (10 ms frames, `guard` frames of slack)
-        stays within `isolation_db` of the utterance's noise floor. Only the tail is
-        checked: a soft fricative onset often starts before the aligned word does."""
-        samples = np.frombuffer(bytes(self._pcm), dtype=np.int16).astype(np.float64)
-        frames = len(samples) // FRAME_SAMPLES
-        if frames == 0:
-            return True
-        power = (samples[: frames * FRAME_SAMPLES].reshape(frames, FRAME_SAMPLES) ** 2).mean(1)
-        level = 10 * np.log10(power + 1.0)
-        outside = level[last + 1 + guard :]
-        if outside.size == 0:
-            return True
-        return float(outside.max() - np.percentile(level, 10)) < self._isolation_db
+    def _alone(self, word: str, span: list[tuple[int, int]], guard: int = 3) -> bool:
+        """Whether the strict command was all that was said. Two signs of more speech:
+        sound after the aligned phrase (`guard` frames of slack) more than `isolation_db`
+        above the noise floor, and, for a word without stop consonants ("finish" is one
+        stretch of sound), sound that starts again after it went quiet: the closure and
+        release of "finished", the /s/ and /p/ of "spanish". The aligner often stretches
+        the word over such a release, so the second check does not trust the alignment.
+        """
+        level = _frame_levels(bytes(self._pcm))
+        if span and level[span[-1][1] + 1 + guard :].max(initial=0.0) >= self._isolation_db:
+            return False
+        if word in self._continuous:
+            loud = np.flatnonzero(level > ONSET_DB)
+            if loud.size:
+                after = level[loud[0] :]
+                quiet = np.flatnonzero(after < GAP_DB)
+                if quiet.size and after[quiet[0] :].max() >= RESUME_DB:
+                    return False
+        return True
 
     def _end(self) -> str:
         self._decoder.end_utt()
@@ -344,30 +377,26 @@ def _within(a: tuple[str, ...], b: tuple[str, ...], limit: int) -> bool:
     return row[-1] <= limit
 
 
-def _ranked_words(config) -> list[str]:
-    """The plain words of the shipped en-us model, most frequent first, commands excluded:
-    what a worker might plausibly say instead of a command."""
+def _unigrams(config) -> dict[str, float]:
+    """The plain words of the shipped en-us dictionary and their unigram probabilities
+    under its language model: how often a worker might say each one."""
     from pocketsphinx import LogMath, NGramModel
 
-    command_words = {w for phrase in PHRASES for w in phrase.split()}
-    lm = NGramModel(config, LogMath(), config["lm"])
+    logmath = LogMath()
+    lm = NGramModel(config, logmath, config["lm"])
     with open(config["dict"], encoding="utf-8") as f:
         vocab = {line.split(maxsplit=1)[0] for line in f if line.strip()}
-    words = (w for w in vocab if w.isalpha() and w not in command_words)
-    return sorted(words, key=lambda w: (-lm.prob([w]), w))
+    return {w: logmath.exp(lm.prob([w])) for w in vocab if w.isalpha()}
 
 
-def _command_lm(config, background: list[str], command_prior: float, cache: Path) -> Path:
-    """Write (once, cached) the ARPA unigram model for commands plus background words."""
-    from pocketsphinx import LogMath, NGramModel
-
+def _command_lm(background: dict[str, float], command_prior: float, cache: Path) -> Path:
+    """Write (once, cached) the ARPA unigram model for commands plus background words
+    (word -> unigram probability)."""
     path = cache / f"commands-{len(background)}-{command_prior:g}.arpa"
     if path.exists():
         return path
     command_words = sorted({w for phrase in PHRASES for w in phrase.split()})
-    logmath = LogMath()
-    lm = NGramModel(config, logmath, config["lm"])
-    probs = {w: logmath.exp(lm.prob([w])) for w in background}
+    probs = background
     end_mass = 0.05
     rest = 1.0 - end_mass - command_prior * len(command_words)
     if rest <= 0:
@@ -443,3 +472,15 @@ def make_recognizer(backend: str = "pocketsphinx", vosk_model: str | Path | None
     if backend == "vosk":
         return Recognizer(VoskDecoder(vosk_model))
     raise ShopfloorError(f"unknown speech backend {backend!r}; choose {' or '.join(BACKENDS)}")
+
+
+def _frame_levels(pcm: bytes) -> np.ndarray:
+    """Energy of each 10 ms frame in dB above the utterance's noise floor (its 10th
+    percentile: an utterance carries pre-roll and trailing silence)."""
+    samples = np.frombuffer(pcm, dtype=np.int16).astype(np.float64)
+    frames = len(samples) // FRAME_SAMPLES
+    if frames == 0:
+        return np.zeros(0)
+    power = (samples[: frames * FRAME_SAMPLES].reshape(frames, FRAME_SAMPLES) ** 2).mean(1)
+    level = 10 * np.log10(power + 1.0)
+    return level - np.percentile(level, 10)

@@ -27,6 +27,10 @@ ESPEAK_SPEED = (150, 175, 200)  # words per minute; 175 is espeak-ng's default
 COMMAND_WORDS = ("finish", "repeat", "problem", "i cannot", "help")
 SENTENCES = ("the weather is nice today", "please bring the box to the table")
 DISTRACTORS = ("finished?", "fish", "finland", "spanish", "fin", "furnish", *SENTENCES)
+# A held-out check (benchmarks/asr.py --held-out): voices, speeds and words the tests never
+# use, so that tuning on the test corpus cannot hide a recognizer that only learned it.
+HELD_OUT_DISTRACTORS = ("punish", "vanish", "banish", "finished", "finishing", "finest",
+                        "fresh", "finish it", "the finish")
 
 
 @dataclass(frozen=True)
@@ -47,6 +51,14 @@ def all_voices() -> list[Voice]:
     flite = [Voice("flite", v, s) for v in FLITE_VOICES for s in FLITE_STRETCH]
     espeak = [Voice("espeak", v, s) for v in ESPEAK_VOICES for s in ESPEAK_SPEED]
     return flite + espeak
+
+
+def held_out_voices() -> list[Voice]:
+    """Sixteen voices outside `all_voices`: other espeak-ng variants, other flite speeds."""
+    espeak = [Voice("espeak", v, s) for v in ("en-us+f3", "en-us+m3", "en-029", "en-gb-x-gbclan")
+              for s in (160, 190)]
+    flite = [Voice("flite", v, s) for v in FLITE_VOICES for s in (0.92, 1.1)]
+    return espeak + flite
 
 
 def some_voices(n: int) -> list[Voice]:

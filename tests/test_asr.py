@@ -62,26 +62,14 @@ def finish_false_accepts(recognizer: Recognizer, words: list[str], voices, audio
     return wrong
 
 
-NEAR_MISSES = ["finished?", "fish"]  # one voice each is still taken for "finish"
-
-
 @pytest.mark.slow
 def test_distractors_and_silence_are_never_finish(sphinx, audio) -> None:
-    """Every other distractor with every voice, near homophones ("furnish", "spanish")
-    included: none may be taken for "finish"."""
-    words = [w for w in speechgen.DISTRACTORS if w not in NEAR_MISSES]
-    wrong = finish_false_accepts(sphinx, words, speechgen.all_voices(), audio)
+    """Every distractor with every voice, near homophones ("finished?", "furnish",
+    "spanish", "fish") included: the acceptance criterion is none taken for "finish"."""
+    wrong = finish_false_accepts(sphinx, list(speechgen.DISTRACTORS), speechgen.all_voices(),
+                                 audio)
     assert not wrong, f"taken for finish: {wrong}"
     assert recognize(sphinx, speechgen.silence(audio / "silence.wav", 3.0)).command is None
-
-
-@pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="known gap: 1 of 24 voices each of 'finished?' "
-                   "(espeak-ng en-gb-scotland, fast) and 'fish' is still taken for 'finish'; "
-                   "see benchmarks/asr.py --seeds N for the rates")
-def test_near_misses_are_never_finish(sphinx, audio) -> None:
-    wrong = finish_false_accepts(sphinx, NEAR_MISSES, speechgen.all_voices(), audio)
-    assert not wrong, f"taken for finish: {wrong}"
 
 
 def test_a_verdict_does_not_depend_on_what_was_heard_before(sphinx, audio) -> None:
@@ -98,8 +86,9 @@ def test_a_verdict_does_not_depend_on_what_was_heard_before(sphinx, audio) -> No
 
 
 def test_speech_after_the_command_rejects_it(sphinx, audio) -> None:
-    """Words after the command mean the utterance is not the bare command."""
-    for word in ("finish it", "finish now"):
+    """Words or a stop release after the command ("finish it", "finished") mean the
+    utterance is not the bare command."""
+    for word in ("finish it", "finish now", "finished"):
         items = speechgen.corpus([word], speechgen.some_voices(6), audio)
         taken = [v.label for _, v, path in items if recognize(sphinx, path).command == "finish"]
         assert not taken, f"{word!r} taken for finish: {taken}"
@@ -128,8 +117,6 @@ def test_silence_yields_no_utterance(sphinx, tmp_path) -> None:
     assert recognize(sphinx, quiet).command is None
 
 
-@pytest.mark.xfail(strict=False, reason="regression under investigation: with finish's strict "
-                   "cohort the clean pyttsx3 'finish' is heard as 'fitted'")
 def test_tts_output_is_understood(tmp_path) -> None:
     """The HMI's own voice (a 22.05 kHz pyttsx3 WAV from `shopfloor say`) is resampled and
     understood. Rendered in a fresh process and heard by a fresh recognizer: the decoder's

@@ -100,7 +100,7 @@ def test_console_in_a_real_terminal(tmp_path, free_port) -> None:
     socket = f"shopfloor-test-{uuid.uuid4().hex[:8]}"
     tmux = ["tmux", "-L", socket]
     shell = f"cd {shlex.quote(str(REPO))} && " + shlex.join(
-        [*SHOPFLOOR, "hmi", "--config", str(config), "--console"])
+        [*SHOPFLOOR, "console", "--config", str(config)])
     subprocess.run([*tmux, "new-session", "-d", "-x", "200", "-y", "50", shell], check=True)
 
     def pane() -> str:

@@ -70,6 +70,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="re-prompt after S seconds without speech (default 30)")
     p.set_defaults(handler=_hmi)
 
+    p = subparsers.add_parser(
+        "console",
+        help="run the worker's text console as a human agent (no audio)",
+        description="Run a human agent proxy on the bus whose orders appear in this "
+        "terminal. Type finish, repeat, problem <reason> or status. The same as "
+        "`shopfloor hmi --console`: what a cell falls back to without audio.",
+    )
+    p.add_argument("--config", required=True, metavar="FILE", help="agent config (YAML)")
+    p.add_argument("--templates", metavar="FILE", default=None,
+                   help="YAML order templates overriding the defaults")
+    p.set_defaults(handler=_hmi, console=True, audio_in=None, audio_out=None,
+                   backend="pocketsphinx", vosk_model=None, silence=30.0)
+
 
 def _say(args: argparse.Namespace) -> int:
     from hmi.tts import DEFAULT_RATE, DEFAULT_VOICE, Pyttsx3Speaker
