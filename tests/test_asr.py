@@ -73,16 +73,16 @@ def test_distractors_and_silence_are_never_finish(sphinx, audio) -> None:
 
 
 def test_a_verdict_does_not_depend_on_what_was_heard_before(sphinx, audio) -> None:
-    """The decoder's feature state is reset per utterance, so one recording gets one
-    verdict whatever preceded it (it once flipped "fish" to "finish")."""
-    voice = speechgen.Voice("flite", "slt", 1.2)
-    fish = speechgen.synthesize("fish", voice, audio / "order-fish.wav")
-    heard = recognize(sphinx, fish)
-    first = (heard.command, heard.text)
-    for word in ("finish", "the weather is nice today"):
-        recognize(sphinx, speechgen.synthesize(word, voice, audio / f"order-{word[:6]}.wav"))
-    again = recognize(sphinx, fish)
-    assert (again.command, again.text) == first
+    """Decoder and VAD state are reset per source, so a recording gets one verdict in any
+    order (pocketsphinx's adapting noise estimate once flipped "fish" to "finish")."""
+    items = speechgen.corpus(["fish", "finish", "finished?", "spanish"],
+                             speechgen.some_voices(3), audio)
+
+    def verdicts(order):
+        return {path: (h.command, h.text)
+                for _, _, path in order for h in [recognize(sphinx, path)]}
+
+    assert verdicts(items) == verdicts(items[::-1])
 
 
 def test_speech_after_the_command_rejects_it(sphinx, audio) -> None:
