@@ -29,7 +29,7 @@ sys.path[0] = str(Path(__file__).resolve().parents[1] / "tests")
 
 import speechgen  # noqa: E402  (test fixture generator, shared with the tests)
 
-from hmi.asr import PHRASES, make_recognizer  # noqa: E402
+from hmi.asr import BACKENDS, PHRASES, make_recognizer  # noqa: E402
 from hmi.audio import PcmSource  # noqa: E402
 
 LATENCY_TARGET_MS = 300.0
@@ -37,7 +37,7 @@ LATENCY_TARGET_MS = 300.0
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--backend", default="pocketsphinx", choices=("pocketsphinx", "vosk"))
+    parser.add_argument("--backend", default="pocketsphinx", choices=BACKENDS)
     parser.add_argument("--vosk-model", default=None, help="vosk model dir (or env)")
     parser.add_argument("--voices", type=int, default=24, help="voices per word (max 24)")
     parser.add_argument("--held-out", action="store_true",

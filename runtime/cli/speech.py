@@ -37,10 +37,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "none when the speech is not a command. Use - to read the WAV from standard input.",
     )
     p.add_argument("wav", metavar="FILE.wav", help="recorded answer, or - for stdin")
-    p.add_argument("--backend", choices=("pocketsphinx", "vosk"), default="pocketsphinx",
-                   help="recognizer: pocketsphinx (built-in model, default) or vosk")
-    p.add_argument("--vosk-model", metavar="DIR", default=None,
-                   help="vosk model directory (default: $SHOPFLOOR_VOSK_MODEL)")
+    _recognizer_options(p)
     p.add_argument("--json", action="store_true",
                    help='print {"command": ..., "text": ..., "latency_ms": ...}')
     p.set_defaults(handler=_hear)
@@ -54,18 +51,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "so once and uses the console. The YAML config holds cell, agent, bus and "
         "heartbeat_period, like `shopfloor agent human`.",
     )
-    p.add_argument("--config", required=True, metavar="FILE", help="agent config (YAML)")
+    _agent_options(p)
     p.add_argument("--console", action="store_true", help="use the text console")
     p.add_argument("--audio-in", metavar="DIR",
                    help="answer each order with the next WAV of DIR (headless runs, tests)")
     p.add_argument("--audio-out", metavar="DIR",
                    help="keep spoken orders as WAVs in DIR instead of playing them")
-    p.add_argument("--backend", choices=("pocketsphinx", "vosk"), default="pocketsphinx",
-                   help="speech recognizer (default pocketsphinx)")
-    p.add_argument("--vosk-model", metavar="DIR", default=None,
-                   help="vosk model directory (default: $SHOPFLOOR_VOSK_MODEL)")
-    p.add_argument("--templates", metavar="FILE", default=None,
-                   help="YAML order templates overriding the defaults")
+    _recognizer_options(p)
     p.add_argument("--silence", type=float, default=30.0, metavar="S",
                    help="re-prompt after S seconds without speech (default 30)")
     p.set_defaults(handler=_hmi)
@@ -77,11 +69,23 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "terminal. Type finish, repeat, problem <reason> or status. The same as "
         "`shopfloor hmi --console`: what a cell falls back to without audio.",
     )
+    _agent_options(p)
+    p.set_defaults(handler=_hmi, console=True, audio_in=None, audio_out=None,
+                   backend="pocketsphinx", vosk_model=None, silence=30.0)
+
+
+def _recognizer_options(p: argparse.ArgumentParser) -> None:
+    # The names repeat hmi.asr.BACKENDS: importing it here would load scipy on every call.
+    p.add_argument("--backend", choices=("pocketsphinx", "vosk"), default="pocketsphinx",
+                   help="recognizer: pocketsphinx (built-in model, default) or vosk")
+    p.add_argument("--vosk-model", metavar="DIR", default=None,
+                   help="vosk model directory (default: $SHOPFLOOR_VOSK_MODEL)")
+
+
+def _agent_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, metavar="FILE", help="agent config (YAML)")
     p.add_argument("--templates", metavar="FILE", default=None,
                    help="YAML order templates overriding the defaults")
-    p.set_defaults(handler=_hmi, console=True, audio_in=None, audio_out=None,
-                   backend="pocketsphinx", vosk_model=None, silence=30.0)
 
 
 def _say(args: argparse.Namespace) -> int:
@@ -110,7 +114,6 @@ def _hear(args: argparse.Namespace) -> int:
     else:
         print(f"no command  (heard {heard.text!r})" if heard.text else "no speech")
     return 0
-
 
 
 def _hmi(args: argparse.Namespace) -> int:
