@@ -19,6 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
+from hmi.audio import read_wav
+
 FLITE_VOICES = ("kal16", "awb", "rms", "slt")  # 16 kHz voices; plain kal is 8 kHz
 FLITE_STRETCH = (0.85, 1.0, 1.2)  # duration stretch: fast, normal, slow
 ESPEAK_VOICES = ("en-us", "en-gb", "en-gb-scotland", "en-gb-x-rp")
@@ -84,8 +86,7 @@ def synthesize(text: str, voice: Voice, out: Path, noise_level: float = 0.003,
         speech = Path(tmp) / "speech.wav"
         _sox(str(raw), "-r", "16000", "-c", "1", "-b", "16", str(speech),
              "gain", "-n", "-6", "pad", "0.5", "0.7")
-        with wave.open(str(speech), "rb") as w:
-            pcm = np.frombuffer(w.readframes(w.getnframes()), dtype=np.int16)
+        pcm = np.frombuffer(read_wav(speech), dtype=np.int16)
     key = zlib.crc32(f"{seed}|{text}|{voice.label}".encode())
     _write(out, pcm.astype(np.float64) + _noise(len(pcm), noise_level, key))
     return out
@@ -130,6 +131,7 @@ def corpus(words: tuple[str, ...] | list[str], voices: list[Voice], out_dir: Pat
 
 
 def _sox(*args: str) -> None:
-    subprocess.run(["sox", "-q", *args], check=True, capture_output=True)
+    # -R: sox dithers when it writes 16 bits; repeatable mode keeps that dither the same.
+    subprocess.run(["sox", "-R", "-q", *args], check=True, capture_output=True)
 
 
