@@ -32,6 +32,8 @@ from runtime.kinematics import Robot as KinematicChain
 log = logging.getLogger(__name__)
 FLANGE_FRAME = "link8"
 POLL_S = 0.02
+PLANNER_FAILED = "Motion planner failed"  # franky's message for a trajectory it cannot plan
+PLANNER_ATTEMPTS, PLANNER_SETTLE_S = 2, 0.2
 KNOWN_KEYS = {
     "cell", "agent", "bus", "heartbeat_period",  # the agent process (agents.protocol)
     "robot", "base", "locations", "paths", "parts", "motion", "gripper", "cooperate",
@@ -387,28 +389,46 @@ class FrankaArm:
         result = self._ik.solve_ik(flange[None, :3, 3], flange[None, :3, :3], seed_q=seed)
         return bool(result.success[0])
 
-    def _run(self, motion: Any, label: str, targets: Sequence[np.ndarray] = ()) -> None:
-        """Execute one franky motion, bounded in time, then check the last target was reached."""
+    def _run(self, make_motion: Callable[[], Any], label: str,
+             targets: Sequence[np.ndarray] = ()) -> None:
+        """Execute one franky motion, bounded in time, then check the last target was reached.
+        `make_motion` builds it: franky motions run once, so a retry needs a new one."""
         robot, _ = self._require()
         for target in targets:
             if not self.reachable(target):
                 xyz = ", ".join(f"{v:.3f}" for v in self.config.to_cell(target)[:3, 3])
                 raise MotionError(f"{label}: pose ({xyz}) is out of reach (no IK solution)")
-        try:
-            robot.move(motion, asynchronous=True)
-            self._announce_start(robot, label)
-            deadline = time.monotonic() + self.config.motion_timeout_s
-            while not robot.join_motion(timeout=POLL_S * 5):
-                if time.monotonic() > deadline:
-                    robot.stop()
-                    raise MotionError(f"{label}: timed out after {self.config.motion_timeout_s}s")
-        except (franky.ControlException, franky.CommandException,
-                franky.InvalidOperationException) as err:
-            self._recover()
-            raise MotionError(f"{label}: control exception: {err}") from err
-        except (franky.NetworkException, RuntimeError) as err:
-            self.disconnect()
-            raise ConnectionLost(f"{label}: lost robot at {self.config.host}: {err}") from err
+        for attempt in range(PLANNER_ATTEMPTS):
+            try:
+                robot.move(make_motion(), asynchronous=True)
+                self._announce_start(robot, label)
+                deadline = time.monotonic() + self.config.motion_timeout_s
+                while not robot.join_motion(timeout=POLL_S * 5):
+                    if time.monotonic() > deadline:
+                        robot.stop()
+                        raise MotionError(
+                            f"{label}: timed out after {self.config.motion_timeout_s}s")
+                break
+            except (franky.ControlException, franky.CommandException,
+                    franky.InvalidOperationException) as err:
+                self._recover()
+                raise MotionError(f"{label}: control exception: {err}") from err
+            except RuntimeError as err:
+                # franky reports Ruckig's numerical failures (e.g. -111, synchronization)
+                # as a RuntimeError: the link is fine, and the absolute targets can be
+                # retried from wherever the arm stopped once it has settled.
+                if PLANNER_FAILED not in str(err):
+                    self.disconnect()
+                    raise ConnectionLost(
+                        f"{label}: lost robot at {self.config.host}: {err}") from err
+                self._recover()
+                if attempt + 1 == PLANNER_ATTEMPTS:
+                    raise MotionError(f"{label}: {err}") from err
+                log.warning("%s: %s; retrying", label, err)
+                time.sleep(PLANNER_SETTLE_S)
+            except franky.NetworkException as err:
+                self.disconnect()
+                raise ConnectionLost(f"{label}: lost robot at {self.config.host}: {err}") from err
         if targets:
             reached = self.pose()
             error = _translation_error(reached, targets[-1])
@@ -433,10 +453,9 @@ class FrankaArm:
 
     def go(self, base_pose: np.ndarray, label: str, factor: float | None = None) -> None:
         """Point-to-point Cartesian motion to a base-frame pose."""
-        motion = franky.CartesianMotion(
+        self._run(lambda: franky.CartesianMotion(
             franky.Affine(base_pose), relative_dynamics_factor=factor or 1.0
-        )
-        self._run(motion, label, [base_pose])
+        ), label, [base_pose])
 
     def _gripper_call(self, label: str, call: Callable[[], franky.BoolFuture]) -> bool:
         """Run a gripper command with a deadline; a hung gripper becomes a MotionError."""
@@ -530,11 +549,10 @@ class FrankaArm:
         targets.append(end)
         robot, _ = self._require()
         factor = self._cruise_factor(robot)
-        motion = franky.CartesianWaypointMotion(
+        self._run(lambda: franky.CartesianWaypointMotion(
             [franky.CartesianWaypoint(franky.Affine(t)) for t in targets],
             relative_dynamics_factor=factor,
-        )
-        self._run(motion, f"{label}: path", targets)
+        ), f"{label}: path", targets)
 
     def _cruise_factor(self, robot: franky.Robot) -> franky.RelativeDynamicsFactor:
         """Scale franky's velocity limit so the path cruises at `move_speed`."""
