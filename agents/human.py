@@ -13,7 +13,8 @@ from collections.abc import Iterable
 from typing import Protocol
 
 from agents.protocol import Adapter, AgentConfig, Outcome, Report, serve
-from runtime.bus import Bus, Command
+from runtime.bus.interface import Bus
+from runtime.bus.messages import Command
 from runtime.errors import ShopfloorError
 
 PROBLEM_REASON = "worker reported a problem"

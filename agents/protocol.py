@@ -21,18 +21,13 @@ from typing import Any
 
 import yaml
 
-from runtime.bus import (
-    Bus,
-    BusConfig,
-    Command,
-    Heartbeat,
-    Message,
-    Query,
-    Shutdown,
-    Status,
-    check_id,
-)
+from runtime.bus.config import BusConfig
+from runtime.bus.interface import Bus
+from runtime.bus.keys import check_id
+from runtime.bus.messages import Command, Heartbeat, Message, Query, Status
+from runtime.bus.session import ZenohBus
 from runtime.errors import ShopfloorError
+from runtime.signals import Shutdown
 
 log = logging.getLogger(__name__)
 
@@ -339,7 +334,7 @@ class AgentConfig:
 def serve(config: AgentConfig, make: Callable[[Bus, AgentConfig], Adapter], kind: str) -> int:
     """Run one adapter until SIGTERM/SIGINT (exit 0) or until it dies (exit 1, as a
     crashed process would). Prints one "ready" line once commands are accepted."""
-    with Shutdown() as shutdown, Bus.open(config.bus, config.cell) as bus:
+    with Shutdown() as shutdown, ZenohBus.open(config.bus, config.cell) as bus:
         adapter = make(bus, config)
         adapter.start()
         print(f"shopfloor agent {kind} {config.agent}: ready on cell {config.cell} "

@@ -14,7 +14,9 @@ from dataclasses import dataclass
 from typing import Any
 
 from agents.protocol import Adapter, AgentConfig, Outcome, Report, serve
-from runtime.bus import Bus, Command, check_id
+from runtime.bus.interface import Bus
+from runtime.bus.keys import check_id
+from runtime.bus.messages import Command
 from runtime.errors import ShopfloorError
 
 FAULT_KINDS = ("fail", "hang", "crash", "silent")

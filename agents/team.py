@@ -7,24 +7,23 @@ A robot with a Franka config gets the libfranka adapter instead of a simulated a
 
 from __future__ import annotations
 
-import sys
+from collections.abc import Callable
 
-from agents.human import HumanProxy, ScriptedResponder
+from agents.human import HumanProxy, Responder, ScriptedResponder
 from agents.protocol import Adapter
 from agents.sim import Fault, SimArm
-from runtime.bus import Bus
+from runtime.bus.interface import Bus
+from runtime.cell.model import Cell
 from runtime.errors import ShopfloorError
-from runtime.model import Cell
 
 
 def start_team(cell: Cell, bus: Bus, *, time_scale: float, faults: dict[str, list[Fault]],
                human_delay: float | None = None,
                franka: dict[str, tuple[str, str | None]] | None = None,
-               human: str = "scripted", audio_in: str | None = None,
-               audio_out: str | None = None) -> list[Adapter]:
+               responder: Callable[[], Responder] | None = None) -> list[Adapter]:
     """Per robot a SimArm, or a FrankaAdapter where `franka` maps it to (config file, host or
-    None); per human a HumanProxy answered by a script, the text console or speech
-    (`human`). All started."""
+    None); per human a HumanProxy answered by a new `responder()` (the console or speech,
+    which the caller builds from `hmi`), or by a script when there is none. All started."""
     period = cell.execution.heartbeat_period
     team: list[Adapter] = []
     for name, agent in cell.agents.items():
@@ -38,17 +37,12 @@ def start_team(cell: Cell, bus: Bus, *, time_scale: float, faults: dict[str, lis
         if any(f.kind != "fail" for f in mine):
             raise ShopfloorError(f"--inject {name}: a scripted worker can only 'fail' "
                                  "(answer 'problem'); hang/crash/silent are for robots")
-        if human == "scripted":
-            delay = human_delay if human_delay is not None else time_scale * cell.duration("pick")
-            responder = ScriptedResponder(delay, [f.at for f in mine])
+        if responder is not None:
+            answers = responder()
         else:
-            from hmi.node import build_responder  # the speech stack loads only when asked for
-            from hmi.phrasing import Phrasebook
-
-            responder = build_responder(Phrasebook(cell.hmi_templates), console=human == "console",
-                                        audio_in=audio_in, audio_out=audio_out,
-                                        console_out=sys.stderr)
-        team.append(HumanProxy(bus, name, responder, period))
+            delay = human_delay if human_delay is not None else time_scale * cell.duration("pick")
+            answers = ScriptedResponder(delay, [f.at for f in mine])
+        team.append(HumanProxy(bus, name, answers, period))
     for adapter in team:
         adapter.start()
     return team
@@ -57,8 +51,8 @@ def start_team(cell: Cell, bus: Bus, *, time_scale: float, faults: dict[str, lis
 def _franka(bus: Bus, name: str, config: str, host: str | None, period: float) -> Adapter:
     from dataclasses import replace
 
-    from agents.franka import FrankaAdapter  # imports franky: only when a Franka is asked for
-    from agents.franka_motion import ArmConfig
+    from agents.franka.adapter import FrankaAdapter  # imports franky: only when a Franka is asked for
+    from agents.franka.arm import ArmConfig
 
     arm = ArmConfig.load(config)
     if arm.arm != name:

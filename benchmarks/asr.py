@@ -4,7 +4,7 @@
                                        [--held-out] [--json]
 
 Utterances are synthesized offline (flite and espeak-ng voices at three speeds, 16 kHz mono,
-noise padded; see tests/speechgen.py). `--seeds N` repeats the corpus with N room-noise
+noise padded; see tests/support/speechgen.py). `--seeds N` repeats the corpus with N room-noise
 draws (seed 0 is the one the tests hear), to show how far a verdict rests on the noise;
 `--held-out` swaps in voices and distractors the tests never use. For command words "ok" is
 the share recognized as their command; for distractors and silence it is the share
@@ -23,14 +23,9 @@ import tempfile
 import time
 from pathlib import Path
 
-# Replace this script's own directory on the path: benchmarks/runtime.py would otherwise
-# shadow the `runtime` package. The fixture generator lives with the tests.
-sys.path[0] = str(Path(__file__).resolve().parents[1] / "tests")
-
-import speechgen  # noqa: E402  (test fixture generator, shared with the tests)
-
-from hmi.asr import BACKENDS, PHRASES, make_recognizer  # noqa: E402
-from hmi.audio import PcmSource  # noqa: E402
+from hmi.asr.recognizer import BACKENDS, PHRASES, make_recognizer
+from hmi.audio import PcmSource
+from tests.support import speechgen  # the test corpus generator, shared with the tests
 
 LATENCY_TARGET_MS = 300.0
 

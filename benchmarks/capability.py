@@ -21,8 +21,8 @@ import time
 
 import numpy as np
 
-from runtime import capability
-from runtime.kinematics import IkSettings, load_robot
+from runtime.robots import capability
+from runtime.robots.kinematics import IkSettings, load_robot
 
 TARGET_COLD_S = 180.0
 TARGET_CACHED_S = 1.0

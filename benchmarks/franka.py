@@ -26,15 +26,14 @@ from pathlib import Path
 
 import numpy as np
 
+from agents.franka.adapter import FrankaAdapter
+from agents.franka.arm import ArmConfig, FrankaArm, pose_matrix
+from runtime.bus.config import BusConfig
+from runtime.bus.messages import Command, Message, Status
+from runtime.bus.session import ZenohBus
+from tests.support.franka_sim import FrankaSim, SimPart
+
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO / "tests"))
-
-from franka_sim import FrankaSim, SimPart  # noqa: E402
-
-from agents.franka import FrankaAdapter  # noqa: E402
-from agents.franka_motion import ArmConfig, FrankaArm, pose_matrix  # noqa: E402
-from runtime.bus import Bus, BusConfig, Command, Message, Status  # noqa: E402
-
 MOVED_M = 0.001
 
 
@@ -131,7 +130,7 @@ def bus_latency(arm: FrankaArm, samples: int) -> list[float]:
         if msg.final:
             ended.set()
 
-    with Bus.open(listen, "bench") as daemon, Bus.open(connect, "bench") as agent_bus:
+    with ZenohBus.open(listen, "bench") as daemon, ZenohBus.open(connect, "bench") as agent_bus:
         daemon.subscribe(daemon.keys.status(arm.config.arm), on_status)
         with FrankaAdapter(agent_bus, arm.config, 0.5, arm=arm):
             daemon.wait_for_subscriber(daemon.keys.cmd(arm.config.arm), 5.0)

@@ -24,10 +24,10 @@ CELL = str(REPO / "domains" / "paper_cell")
 
 def one(planner: str, cycles: int, limit: float) -> None:
     """Child mode: plan once and print a JSON record."""
+    from runtime.cell.loader import load_cell
     from runtime.errors import PlanningError
-    from runtime.model import load_cell
-    from runtime.planning import solve
-    from runtime.task import goal_units, initial_state
+    from runtime.planning.solve import solve
+    from runtime.planning.task import goal_units, initial_state
 
     cell = load_cell(CELL)
     start = time.monotonic()

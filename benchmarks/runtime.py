@@ -22,7 +22,9 @@ import time
 from pathlib import Path
 
 from benchmarks import runtime_bus
-from runtime.bus import Bus, BusConfig, Knowledge, free_port
+from runtime.bus.config import BusConfig, free_port
+from runtime.bus.messages import Knowledge
+from runtime.bus.session import ZenohBus
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -44,7 +46,7 @@ def replan_latency(tmp: Path) -> dict:
                             cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                             text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
-        with Bus.open(BusConfig(mode="peer", connect=[ep]), "paper_cell") as bus:
+        with ZenohBus.open(BusConfig(mode="peer", connect=[ep]), "paper_cell") as bus:
             plans = bus.queue_subscribe([bus.keys.plan()])
             deadline = time.monotonic() + 60  # plan v1 may go out before we subscribe
             while (bus.query_state(timeout=0.5) or {}).get("plan_version", 0) < 1:

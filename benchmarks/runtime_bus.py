@@ -27,7 +27,10 @@ REPO = Path(__file__).resolve().parent.parent
 import yaml  # noqa: E402
 
 from agents.sim import SimArm  # noqa: E402
-from runtime.bus import Bus, BusConfig, Command, Message, Status, free_port  # noqa: E402
+from runtime.bus.config import BusConfig, free_port  # noqa: E402
+from runtime.bus.interface import Bus  # noqa: E402
+from runtime.bus.messages import Command, Message, Status  # noqa: E402
+from runtime.bus.session import ZenohBus  # noqa: E402
 
 CELL = "bench"
 AGENT = "robot1"
@@ -56,8 +59,8 @@ def child(argv: list[str], ready: str) -> Iterator[subprocess.Popen]:
 @contextmanager
 def peer_in_process() -> Iterator[Bus]:
     port = free_port()
-    with Bus.open(BusConfig(mode="peer", listen=[ep(port)]), CELL) as daemon, \
-            Bus.open(BusConfig(mode="peer", connect=[ep(port)]), CELL) as agent_bus, \
+    with ZenohBus.open(BusConfig(mode="peer", listen=[ep(port)]), CELL) as daemon, \
+            ZenohBus.open(BusConfig(mode="peer", connect=[ep(port)]), CELL) as agent_bus, \
             SimArm(agent_bus, AGENT, time_scale=0.0):
         yield daemon
 
@@ -67,7 +70,7 @@ def through_router() -> Iterator[Bus]:
     router = ep(free_port())
     client = BusConfig(mode="client", connect=[router])
     with child([*CLI, "router", "--listen", router], "listening"), \
-            Bus.open(client, CELL) as daemon, Bus.open(client, CELL) as agent_bus, \
+            ZenohBus.open(client, CELL) as daemon, ZenohBus.open(client, CELL) as agent_bus, \
             SimArm(agent_bus, AGENT, time_scale=0.0):
         yield daemon
 
@@ -79,7 +82,7 @@ def agent_process() -> Iterator[Bus]:
         conf = Path(tmp) / "robot1.yaml"
         conf.write_text(yaml.safe_dump({"cell": CELL, "agent": AGENT, "time_scale": 0.0,
                                         "bus": {"mode": "peer", "connect": [ep(port)]}}))
-        with Bus.open(BusConfig(mode="peer", listen=[ep(port)]), CELL) as daemon, \
+        with ZenohBus.open(BusConfig(mode="peer", listen=[ep(port)]), CELL) as daemon, \
                 child([*CLI, "agent", "sim", "--config", str(conf)], "ready"):
             yield daemon
 

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Set up shopfloor on a fresh Debian machine, then run one job:
 #   deploy/setup.sh demo   install, then run the paper cell end to end with simulated agents
-#   deploy/setup.sh test   install, then run ruff and the whole test suite
+#   deploy/setup.sh test   install, then run ruff, the import-layer contracts and the whole test suite
 #   deploy/setup.sh        install only
 # Safe to run again: it installs only what is missing.
 set -euo pipefail
@@ -48,6 +48,8 @@ case "$job" in
   test)
     say "ruff"
     .venv/bin/ruff check .
+    say "import layers (lint-imports, contracts in .importlinter)"
+    .venv/bin/lint-imports --no-cache
     say "pytest (slow end-to-end tests included)"
     exec .venv/bin/python -m pytest -ra "$@" ;;
   *)

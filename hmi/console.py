@@ -16,9 +16,8 @@ from typing import TextIO
 
 from agents.human import PROBLEM_REASON
 from agents.protocol import Outcome
-from hmi.node import order_request
-from hmi.phrasing import Phrasebook
-from runtime.bus import Command
+from hmi.phrasing import Phrasebook, order_request
+from runtime.bus.messages import Command
 
 HELP = "commands: finish | repeat | problem <reason> | status | help"
 

@@ -10,45 +10,23 @@ for headless runs and tests, from a directory of WAVs where each order consumes 
 from __future__ import annotations
 
 import logging
-import sys
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
 
 from agents.human import PROBLEM_REASON
 from agents.protocol import Outcome
-from hmi.asr import Recognizer, make_recognizer
+from hmi.asr.recognizer import Recognizer
 from hmi.audio import (
     AudioSource,
-    DeviceSink,
-    DirectorySink,
     MicrophoneSource,
     WavDirectory,
-    find_input_device,
 )
-from hmi.phrasing import OrderRequest, Phrasebook
-from hmi.tts import Pyttsx3Speaker, Speaker
-from runtime.bus import Command
+from hmi.phrasing import Phrasebook, order_request
+from hmi.tts import Speaker
+from runtime.bus.messages import Command
 
 log = logging.getLogger(__name__)
-
-
-def order_request(cmd: Command) -> OrderRequest:
-    """What to say for a bus command: the dispatcher's details, renamed to what the
-    templates speak (a part's kind reads better than its instance id; coordinates are
-    never read out)."""
-    d = cmd.details
-    others = [a for a in cmd.agents if a != cmd.agent]
-    details: dict[str, Any] = {
-        "part": d.get("kind") or d.get("part"),
-        "location": d.get("location"),
-        "from": d.get("from"),
-        "to": d.get("to"),
-        "base": d.get("host"),
-        "partner": others or None,
-    }
-    return OrderRequest(cmd.action, cmd.role, {k: v for k, v in details.items() if v})
 
 
 @dataclass
@@ -140,32 +118,3 @@ def microphone_input(device: int | None = None) -> Callable[[], AudioSource]:
 def directory_input(directory: str) -> Callable[[], AudioSource | None]:
     """Each order consumes the next WAV of `directory` (sorted by name)."""
     return WavDirectory(directory).next_source
-
-
-def build_responder(phrasebook: Phrasebook, *, console: bool = False,
-                    audio_in: str | None = None, audio_out: str | None = None,
-                    backend: str = "pocketsphinx", vosk_model: str | None = None,
-                    silence_s: float = 30.0, console_out: Any = None) -> Any:
-    """Speech when there is audio in (a WAV directory or a microphone), else the console.
-
-    A machine without an input device falls back to the console with one notice, so a
-    headless cell still runs; the speech stack is only loaded when it will be used.
-    `console_out` is where a console writes (default stdout; the daemon keeps its stdout
-    for its report and passes stderr).
-    """
-    from hmi.console import ConsoleResponder
-
-    if console:
-        return ConsoleResponder(phrasebook, stdout=console_out)
-    if audio_in is not None:
-        next_audio = directory_input(audio_in)
-    else:
-        device = find_input_device()
-        if device is None:
-            print("shopfloor hmi: no audio input device found; using the text console",
-                  file=sys.stderr, flush=True)
-            return ConsoleResponder(phrasebook, stdout=console_out)
-        next_audio = microphone_input(device)
-    sink = DirectorySink(audio_out) if audio_out else DeviceSink()
-    return SpeechResponder(Pyttsx3Speaker(sink), make_recognizer(backend, vosk_model),
-                           next_audio, phrasebook, silence_s=silence_s)

@@ -17,6 +17,7 @@ from typing import Any
 
 import yaml
 
+from runtime.bus.messages import Command
 from runtime.errors import ShopfloorError
 
 DEFAULT_TEMPLATES = Path(__file__).with_name("templates.yaml")
@@ -159,3 +160,19 @@ class Phrasebook:
             raise ShopfloorError(f"no template {key!r} for the speech HMI")
         return variants[0]
 
+
+def order_request(cmd: Command) -> OrderRequest:
+    """What to say for a bus command: the dispatcher's details, renamed to what the
+    templates speak (a part's kind reads better than its instance id; coordinates are
+    never read out)."""
+    d = cmd.details
+    others = [a for a in cmd.agents if a != cmd.agent]
+    details: dict[str, Any] = {
+        "part": d.get("kind") or d.get("part"),
+        "location": d.get("location"),
+        "from": d.get("from"),
+        "to": d.get("to"),
+        "base": d.get("host"),
+        "partner": others or None,
+    }
+    return OrderRequest(cmd.action, cmd.role, {k: v for k, v in details.items() if v})

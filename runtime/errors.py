@@ -9,14 +9,19 @@ class ShopfloorError(Exception):
     exit_code = 1
 
 
-class CellError(ShopfloorError):
-    """Bad cell input: names the file, the field path and what is wrong."""
+class ConfigError(ShopfloorError):
+    """A bad input file (cell, arm, agent, bus): names the file, the field path and what is
+    wrong."""
 
     exit_code = 2
 
     def __init__(self, file: str, field: str, problem: str) -> None:
         self.file, self.field, self.problem = file, field, problem
         super().__init__(f"{file}: {field}: {problem}")
+
+
+class CellError(ConfigError):
+    """Bad cell input."""
 
 
 class PlanningError(ShopfloorError):

@@ -1,6 +1,7 @@
 """The `shopfloor` command. Each sibling module adds its subcommands through `register`.
 
-Subcommand modules are found by listing this package, so a new command is one new file.
+Subcommand modules are found by listing this package, so a new command is one new file
+(modules named `_…` hold what several commands share).
 Every handler returns an exit code; a `ShopfloorError` becomes a one-line message.
 """
 
@@ -21,6 +22,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):
+        if info.name.startswith("_"):
+            continue
         importlib.import_module(f"{__name__}.{info.name}").register(sub)
     return parser
 

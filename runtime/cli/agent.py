@@ -9,7 +9,7 @@ from runtime.errors import ShopfloorError
 
 KINDS = {
     "sim": "simulated arm (agents.sim): sleeps each action's duration, injects faults",
-    "franka": "Franka arm through libfranka (agents.franka)",
+    "franka": "Franka arm through libfranka (agents.franka.adapter)",
     "human": "human worker proxy (agents.human): orders through a responder",
 }
 

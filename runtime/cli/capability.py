@@ -65,7 +65,7 @@ def _point(text: str) -> tuple[float, float, float]:
 
 def run(args: argparse.Namespace) -> int:
     """Summarize one robot's map, or every computed robot of a cell."""
-    from runtime import capability
+    from runtime.robots import capability
 
     opts = dict(resolution=args.resolution, directions=args.directions)
     target = Path(args.target)
@@ -94,8 +94,8 @@ def run(args: argparse.Namespace) -> int:
 
 def _run_cell(args: argparse.Namespace, directory: Path, opts: dict) -> int:
     """Map each robot of a cell whose reachability is computed; show D at the cell's places."""
-    from runtime import capability
-    from runtime.model import load_cell
+    from runtime.cell.loader import load_cell
+    from runtime.robots import capability
 
     if not (directory / "cell.yaml").is_file():
         raise ShopfloorError(f"{directory}: no cell.yaml")

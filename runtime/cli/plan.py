@@ -8,12 +8,13 @@ import math
 import sys
 from pathlib import Path
 
-from runtime.costs import CostModel, cost_table
-from runtime.model import Cell, load_cell
-from runtime.plan import describe
-from runtime.planning import PLANNERS, solve
-from runtime.schedule import schedule
-from runtime.task import bind_units, build_task, goal_units, initial_state
+from runtime.cell.model import Cell
+from runtime.cli._common import open_cell
+from runtime.planning.costs import CostModel, cost_table
+from runtime.planning.plan import describe
+from runtime.planning.schedule import schedule
+from runtime.planning.solve import PLANNERS, solve
+from runtime.planning.task import bind_units, build_task, goal_units, initial_state
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -67,7 +68,7 @@ def _cycles(args: argparse.Namespace) -> int:
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
-    cell = load_cell(args.cell)
+    cell = open_cell(args.cell)
     summary = {
         "cell": cell.name, "file": cell.source, "valid": True,
         "agents": {a.name: a.kind for a in cell.agents.values()},
@@ -99,7 +100,7 @@ def _fmt(v: float | str) -> str:
 
 
 def cmd_costs(args: argparse.Namespace) -> int:
-    cell = load_cell(args.cell)
+    cell = open_cell(args.cell)
     doc = cost_table(CostModel(cell, computed=args.computed))
     if args.json:
         print(json.dumps(doc, indent=2))
@@ -158,10 +159,10 @@ def cmd_costs(args: argparse.Namespace) -> int:
 
 
 def cmd_pddl(args: argparse.Namespace) -> int:
-    from runtime.pddl import domain, problem
-    from runtime.planners.fast_downward import COST_SCALE
+    from runtime.planning.backends.fast_downward import COST_SCALE
+    from runtime.planning.pddl import domain, problem
 
-    cell = load_cell(args.cell)
+    cell = open_cell(args.cell)
     cycles = _cycles(args)
     state, units = initial_state(cell, cycles), goal_units(cell, cycles)
     model = CostModel(cell, computed=args.computed)
@@ -198,7 +199,7 @@ def plan_document(cell: Cell, plan, sched) -> dict:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    cell = load_cell(args.cell)
+    cell = open_cell(args.cell)
     cycles = _cycles(args)
 
     def progress(msg: str) -> None:
@@ -209,7 +210,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
                  time_limit=args.time_limit, computed=args.computed, progress=progress)
     sched = schedule(cell, plan.steps)
     if args.gantt:
-        from runtime.gantt import draw
+        from runtime.planning.gantt import draw
 
         progress(f"Gantt chart written to {draw(sched, args.gantt, f'{cell.name}, {cycles} cycle(s)')}")
     if args.json:

@@ -8,8 +8,10 @@ import json
 
 import zenoh
 
-from runtime.bus import DEFAULT_ROUTER, BusConfig, Shutdown, open_session
+from runtime.bus.config import DEFAULT_ROUTER, BusConfig
+from runtime.bus.session import open_session
 from runtime.errors import ShopfloorError
+from runtime.signals import Shutdown
 
 
 def register(sub: argparse._SubParsersAction) -> None:

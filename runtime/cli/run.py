@@ -7,13 +7,23 @@ import json
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from runtime import journal as J
-from runtime.bus import Bus, BusConfig, Event, Order, Shutdown
+from runtime.bus.config import BusConfig
+from runtime.bus.interface import Bus
+from runtime.bus.messages import Event, Order
+from runtime.bus.session import ZenohBus
+from runtime.cell.model import Cell
+from runtime.cli._common import open_cell
 from runtime.errors import ShopfloorError
-from runtime.model import Cell, load_cell
-from runtime.task import goal_units, initial_state
+from runtime.exec import journal as J
+from runtime.planning.task import goal_units, initial_state
+from runtime.signals import Shutdown
+
+if TYPE_CHECKING:
+    from agents.human import Responder
 
 DAEMON_ENDPOINT = "tcp/127.0.0.1:7448"
 
@@ -131,17 +141,29 @@ def _faults(specs: list[str]) -> dict:
 def _team_bus(args: argparse.Namespace, daemon_config: BusConfig, cell: Cell) -> Bus:
     """The simulated team's own session: a peer connected to the daemon, or the same router."""
     if daemon_config.mode == "client":
-        return Bus.open(daemon_config, cell.name)
-    return Bus.open(BusConfig(mode="peer", connect=list(daemon_config.listen), source="team"),
+        return ZenohBus.open(daemon_config, cell.name)
+    return ZenohBus.open(BusConfig(mode="peer", connect=list(daemon_config.listen), source="team"),
                     cell.name)
+
+
+def _responder(args: argparse.Namespace, cell: Cell) -> Callable[[], Responder] | None:
+    """How the in-process worker is addressed: None for the script, else console or speech."""
+    if args.human == "scripted":
+        return None
+    from hmi.phrasing import Phrasebook
+    from hmi.responders import build_responder  # the speech stack loads only when asked for
+
+    return lambda: build_responder(Phrasebook(cell.hmi_templates), console=args.human == "console",
+                                   audio_in=args.audio_in, audio_out=args.audio_out,
+                                   console_out=sys.stderr)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     from agents.team import start_team, stop_team
-    from runtime.dispatcher import Dispatcher, restore
-    from runtime.knowledge import Knowledge
+    from runtime.exec.dispatcher import Dispatcher, restore
+    from runtime.exec.knowledge import Knowledge
 
-    cell = load_cell(args.cell)
+    cell = open_cell(args.cell)
     if args.cycles < 1:
         raise ShopfloorError(f"--cycles must be at least 1, got {args.cycles}")
     faults = _faults(args.inject)
@@ -182,15 +204,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     kb = Knowledge(cell, initial_state(cell, cycles), goal_units(cell, cycles), computed=computed)
     config = _bus_config(args, daemon=True)
     team, team_bus = [], None
-    with Shutdown() as stop, Bus.open(config, cell.name) as bus:
+    with Shutdown() as stop, ZenohBus.open(config, cell.name) as bus:
         d = Dispatcher(kb, bus, journal, planner=args.planner, time_limit=args.time_limit,
                        time_scale=args.time_scale, keep_running=args.keep_running, say=say)
         try:
             if args.sim_agents:
                 team_bus = _team_bus(args, config, cell)
                 team = start_team(cell, team_bus, time_scale=args.time_scale, faults=faults,
-                                  franka=franka, human=args.human, audio_in=args.audio_in,
-                                  audio_out=args.audio_out)
+                                  franka=franka, responder=_responder(args, cell))
             say(f"bus: {config.describe()}; waiting for {len(cell.agents)} agents")
             d.wait_for_agents(timeout=max(5.0, 3 * cell.execution.heartbeat_timeout))
             for agent in set(cell.agents) - kb.lost:
@@ -204,7 +225,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 journal.append(J.START, {"cell": cell.name, "source": cell.source,
                                          "cycles": cycles, "computed": computed,
                                          "goal": [[u.kind, u.at] for u in kb.goal]})
-                from runtime.replan import replan
+                from runtime.exec.replan import replan
 
                 first = replan(kb, kb.state, None, planner=args.planner,
                                time_limit=args.time_limit, unavailable=frozenset())
@@ -266,8 +287,8 @@ def _print_report(report: dict) -> None:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    cell = load_cell(args.cell)
-    with Bus.open(_bus_config(args, daemon=False), cell.name) as bus:
+    cell = open_cell(args.cell)
+    with ZenohBus.open(_bus_config(args, daemon=False), cell.name) as bus:
         state = bus.query_state(timeout=args.timeout)
     if state is None:
         raise ShopfloorError(f"no daemon answered for cell {cell.name} within {args.timeout:g} s")
@@ -286,7 +307,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
-    cell = load_cell(args.cell)
+    cell = open_cell(args.cell)
     finished = threading.Event()
     progress = {"done": 0, "total": 0, "version": 0, "cost": 0.0}
 
@@ -307,7 +328,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
             line = f"{msg.kind}: {json.dumps(data)}"
         print(f"[v{msg.plan_version}] {line}", flush=True)
 
-    with Bus.open(_bus_config(args, daemon=False), cell.name) as bus:
+    with ZenohBus.open(_bus_config(args, daemon=False), cell.name) as bus:
         bus.subscribe(bus.keys.events(), on_event)
         end = time.monotonic() + args.seconds
         while not finished.is_set() and time.monotonic() < end:
@@ -323,14 +344,14 @@ def cmd_watch(args: argparse.Namespace) -> int:
 
 
 def cmd_order(args: argparse.Namespace) -> int:
-    cell = load_cell(args.cell)
+    cell = open_cell(args.cell)
     if args.kind not in cell.kinds():
         raise ShopfloorError(f"unknown kind '{args.kind}' (known: {', '.join(cell.kinds())})")
     if args.at not in cell.locations:
         raise ShopfloorError(f"unknown location '{args.at}' (known: {', '.join(cell.locations)})")
     if args.count < 1:
         raise ShopfloorError(f"--count must be at least 1, got {args.count}")
-    with Bus.open(_bus_config(args, daemon=False), cell.name) as bus:
+    with ZenohBus.open(_bus_config(args, daemon=False), cell.name) as bus:
         if not bus.wait_for_subscriber(bus.keys.order(), timeout=5.0):
             raise ShopfloorError(f"no daemon for cell {cell.name} is listening for orders")
         bus.publish(bus.keys.order(), Order(cell=cell.name, goal=[
@@ -343,8 +364,8 @@ def cmd_order(args: argparse.Namespace) -> int:
 def cmd_sim_agents(args: argparse.Namespace) -> int:
     from agents.team import start_team, stop_team
 
-    cell = load_cell(args.cell)
-    with Shutdown() as stop, Bus.open(_bus_config(args, daemon=False), cell.name) as bus:
+    cell = open_cell(args.cell)
+    with Shutdown() as stop, ZenohBus.open(_bus_config(args, daemon=False), cell.name) as bus:
         team = start_team(cell, bus, time_scale=args.time_scale, faults=_faults(args.inject))
         print(f"shopfloor sim-agents {cell.name}: {', '.join(cell.agents)} ready", flush=True)
         try:

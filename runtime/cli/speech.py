@@ -75,7 +75,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _recognizer_options(p: argparse.ArgumentParser) -> None:
-    # The names repeat hmi.asr.BACKENDS: importing it here would load scipy on every call.
+    # The names repeat hmi.asr.recognizer.BACKENDS: importing it here would load scipy on every call.
     p.add_argument("--backend", choices=("pocketsphinx", "vosk"), default="pocketsphinx",
                    help="recognizer: pocketsphinx (built-in model, default) or vosk")
     p.add_argument("--vosk-model", metavar="DIR", default=None,
@@ -101,7 +101,7 @@ def _say(args: argparse.Namespace) -> int:
 
 
 def _hear(args: argparse.Namespace) -> int:
-    from hmi.asr import make_recognizer
+    from hmi.asr.recognizer import make_recognizer
     from hmi.audio import PcmSource
 
     source = PcmSource.from_wav(sys.stdin.buffer if args.wav == "-" else args.wav)
@@ -119,8 +119,8 @@ def _hear(args: argparse.Namespace) -> int:
 def _hmi(args: argparse.Namespace) -> int:
     from agents.human import HumanProxy
     from agents.protocol import AgentConfig, serve
-    from hmi.node import build_responder
     from hmi.phrasing import Phrasebook
+    from hmi.responders import build_responder
 
     config = AgentConfig.load(args.config)
     if config.options:

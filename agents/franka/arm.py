@@ -1,0 +1,610 @@
+"""Franka arm motion layer over libfranka (through franky): the paper's four primitives.
+
+This module knows nothing about the bus. `FrankaArm` turns PICK, PLACE, MOVE and COOPERATE
+into franky motions, checks every result by reading the robot's state (never by trusting the
+command), and turns every failure into a `MotionError` with a reason a person can act on.
+The same code drives a real arm and franky-sim: both speak the libfranka protocol.
+
+Never import pylibfranka in a process that imports this module: the two bindings clash.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+import math
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import franky
+import numpy as np
+import pinocchio as pin
+import yaml
+
+from runtime.errors import CellError
+from runtime.robots.kinematics import Robot as KinematicChain
+
+log = logging.getLogger(__name__)
+FLANGE_FRAME = "link8"
+POLL_S = 0.02
+PLANNER_FAILED = "Motion planner failed"  # franky's message for a trajectory it cannot plan
+PLANNER_ATTEMPTS, PLANNER_SETTLE_S = 2, 0.2
+KNOWN_KEYS = {
+    "cell", "agent", "bus", "heartbeat_period",  # the agent process (agents.protocol)
+    "robot", "base", "locations", "paths", "parts", "motion", "gripper", "cooperate",
+    "reconnect",
+}
+
+
+class MotionError(Exception):
+    """A primitive did not do what it was asked; `reason` says why, in one line."""
+
+    def __init__(self, reason: str) -> None:
+        self.reason = reason
+        super().__init__(reason)
+
+
+class ConnectionLost(MotionError):
+    """The arm cannot be reached: refused, timed out or dropped mid-motion."""
+
+
+# ---- configuration ----------------------------------------------------------------
+
+
+def pose_matrix(xyz: Sequence[float], rpy_deg: Sequence[float] = (180.0, 0.0, 0.0)) -> np.ndarray:
+    """A 4x4 pose; the default orientation points the gripper straight down."""
+    out = np.eye(4)
+    out[:3, :3] = pin.rpy.rpyToMatrix(*(math.radians(a) for a in rpy_deg))
+    out[:3, 3] = xyz
+    return out
+
+
+@dataclass(frozen=True)
+class LocationPoses:
+    """Where the gripper goes at one location, in the cell frame: above it, and at it."""
+
+    approach: np.ndarray
+    grasp: np.ndarray
+
+
+@dataclass(frozen=True)
+class GripperSettings:
+    """Widths in metres, speed in m/s, force in N; a grasp 'holds' within `held_tolerance`."""
+
+    open_width: float = 0.08
+    speed: float = 0.1
+    force: float = 20.0
+    held_tolerance: float = 0.01
+    empty_width: float = 0.005
+    timeout_s: float = 10.0
+
+
+@dataclass(frozen=True)
+class CooperateSettings:
+    """Compliance while a human guides the arm (N/m, Nm/rad) and how long to wait at most."""
+
+    translational_stiffness: float = 60.0
+    rotational_stiffness: float = 10.0
+    timeout_s: float = 120.0
+
+
+@dataclass(frozen=True)
+class ArmConfig:
+    """Everything one arm's adapter needs; loaded from deploy/franka_<arm>.yaml."""
+
+    arm: str
+    cell: str
+    host: str
+    base: np.ndarray  # the arm's base pose in the cell frame
+    locations: Mapping[str, LocationPoses]
+    paths: Mapping[str, tuple[tuple[float, float, float], ...]] = field(default_factory=dict)
+    part_widths: Mapping[str, float] = field(default_factory=dict)
+    dynamics_factor: float = 0.2
+    move_speed: float = 0.15  # m/s while cruising along a MOVE path
+    lift: float = 0.05
+    tolerance: float = 0.01
+    motion_timeout_s: float = 30.0
+    gripper: GripperSettings = GripperSettings()
+    cooperate: CooperateSettings = CooperateSettings()
+    reconnect_initial_s: float = 0.5
+    reconnect_max_s: float = 10.0
+    enforce_realtime: bool = False  # True on a real arm's PREEMPT_RT controller PC
+
+    def to_base(self, cell_pose: np.ndarray) -> np.ndarray:
+        """A cell-frame pose in this arm's base frame (what libfranka speaks)."""
+        return np.linalg.inv(self.base) @ cell_pose
+
+    def to_cell(self, base_pose: np.ndarray) -> np.ndarray:
+        """A base-frame pose in the cell frame (what the planner and knowledge speak)."""
+        return self.base @ base_pose
+
+    @classmethod
+    def load(cls, path: str | Path) -> ArmConfig:
+        """Read and validate an arm file; any problem is a CellError naming the field."""
+        file = str(path)
+        try:
+            raw = yaml.safe_load(Path(path).read_text())
+        except (OSError, yaml.YAMLError) as err:
+            raise CellError(file, "-", f"cannot read: {err}") from err
+        return cls.from_dict(raw, file)
+
+    @classmethod
+    def from_dict(cls, raw: Any, file: str = "<config>") -> ArmConfig:
+        """Validate a parsed arm file (see deploy/franka_robot1.yaml for every field).
+
+        `cell`, `agent`, `bus` and `heartbeat_period` are the agent-process keys that
+        agents.protocol.AgentConfig reads; the rest describe the arm."""
+        if not isinstance(raw, dict):
+            raise CellError(file, "-", "must be a mapping")
+        unknown = sorted(set(raw) - KNOWN_KEYS)
+        if unknown:
+            raise CellError(file, unknown[0], f"unknown key (known: {', '.join(sorted(KNOWN_KEYS))})")
+        reader = _Reader(file)
+        robot = reader.mapping(raw, "robot")
+        host = reader.text(robot, "host", "robot.host")
+        if not host:
+            raise CellError(file, "robot.host", "must name the robot's address")
+        enforce_realtime = robot.get("enforce_realtime", False)
+        if not isinstance(enforce_realtime, bool):
+            raise CellError(file, "robot.enforce_realtime", "must be true or false")
+        base = reader.mapping(raw, "base")
+        base_xyz = reader.vector(base, "xyz", "base.xyz")
+        base_pose = pose_matrix(base_xyz, (0.0, 0.0, float(base.get("yaw_deg", 0.0))))
+        locations = {
+            name: LocationPoses(
+                reader.pose(reader.mapping(poses, "approach", f"locations.{name}"),
+                            f"locations.{name}.approach"),
+                reader.pose(reader.mapping(poses, "grasp", f"locations.{name}"),
+                            f"locations.{name}.grasp"),
+            )
+            for name, poses in reader.mapping(raw, "locations").items()
+        }
+        paths = {
+            name: tuple(
+                tuple(reader.vector({"p": p}, "p", f"paths.{name}[{i}]")) for i, p in enumerate(pts)
+            )
+            for name, pts in (raw.get("paths") or {}).items()
+        }
+        motion = raw.get("motion") or {}
+        gripper = raw.get("gripper") or {}
+        cooperate = raw.get("cooperate") or {}
+        reconnect = raw.get("reconnect") or {}
+        return cls(
+            arm=reader.text(raw, "agent", "agent"),
+            cell=reader.text(raw, "cell", "cell"),
+            host=host,
+            base=base_pose,
+            locations=locations,
+            paths=paths,
+            part_widths={
+                str(k): reader.number({"w": v}, "w", f"parts.{k}", 0.0, 0.08)
+                for k, v in (raw.get("parts") or {}).items()
+            },
+            dynamics_factor=reader.number(motion, "dynamics_factor", "motion.dynamics_factor",
+                                          0.01, 1.0, 0.2),
+            move_speed=reader.number(motion, "move_speed", "motion.move_speed", 0.01, 1.0, 0.15),
+            lift=reader.number(motion, "lift", "motion.lift", 0.0, 0.3, 0.05),
+            tolerance=reader.number(motion, "tolerance", "motion.tolerance", 0.0005, 0.1, 0.01),
+            motion_timeout_s=reader.number(motion, "timeout_s", "motion.timeout_s", 1, 600, 30),
+            gripper=GripperSettings(
+                **{k: reader.number(gripper, k, f"gripper.{k}", 0.0, 200.0, v)
+                   for k, v in vars(GripperSettings()).items()}
+            ),
+            cooperate=CooperateSettings(
+                **{k: reader.number(cooperate, k, f"cooperate.{k}", 0.0, 3600.0, v)
+                   for k, v in vars(CooperateSettings()).items()}
+            ),
+            reconnect_initial_s=reader.number(reconnect, "initial_s", "reconnect.initial_s",
+                                              0.05, 60, 0.5),
+            reconnect_max_s=reader.number(reconnect, "max_s", "reconnect.max_s", 0.1, 600, 10),
+            enforce_realtime=enforce_realtime,
+        )
+
+
+class _Reader:
+    """Field readers that raise CellError(file, field, problem)."""
+
+    def __init__(self, file: str) -> None:
+        self.file = file
+
+    def mapping(self, raw: Mapping, key: str, where: str | None = None) -> dict:
+        value = raw.get(key)
+        if not isinstance(value, dict):
+            raise CellError(self.file, f"{where}.{key}" if where else key, "must be a mapping")
+        return value
+
+    def text(self, raw: Mapping, key: str, where: str) -> str:
+        value = raw.get(key)
+        if not isinstance(value, str):
+            raise CellError(self.file, where, "must be a string")
+        return value
+
+    def number(self, raw: Mapping, key: str, where: str, low: float, high: float,
+               default: float | None = None) -> float:
+        value = raw.get(key, default)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise CellError(self.file, where, "must be a number")
+        if not low <= value <= high:
+            raise CellError(self.file, where, f"must be between {low} and {high}, not {value}")
+        return float(value)
+
+    def vector(self, raw: Mapping, key: str, where: str, size: int = 3) -> list[float]:
+        value = raw.get(key)
+        if (not isinstance(value, list) or len(value) != size
+                or not all(isinstance(v, int | float) for v in value)):
+            raise CellError(self.file, where, f"must be a list of {size} numbers")
+        return [float(v) for v in value]
+
+    def pose(self, raw: Mapping, where: str) -> np.ndarray:
+        rpy = self.vector(raw, "rpy_deg", f"{where}.rpy_deg") if "rpy_deg" in raw else None
+        return pose_matrix(self.vector(raw, "xyz", f"{where}.xyz"), rpy or (180.0, 0.0, 0.0))
+
+
+# ---- the arm ------------------------------------------------------------------------
+
+
+def _translation_error(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
+
+
+def pose_record(cell_pose: np.ndarray) -> dict[str, list[float]]:
+    """A cell-frame pose as JSON-ready xyz (m) and rpy (degrees)."""
+    rpy = pin.rpy.matrixToRpy(cell_pose[:3, :3])
+    return {
+        "xyz": [round(float(v), 5) for v in cell_pose[:3, 3]],
+        "rpy_deg": [round(math.degrees(float(v)), 3) for v in rpy],
+    }
+
+
+class FrankaArm:
+    """One Franka arm through franky. Primitives block, check the reached state, and raise
+    MotionError (ConnectionLost when the arm is unreachable) instead of ever hanging.
+
+    `on_motion_start(label)` is called once libfranka reports the arm in control of each
+    motion: the adapter turns it into a progress status, the benchmark into a latency.
+    """
+
+    def __init__(self, config: ArmConfig,
+                 on_motion_start: Callable[[str], None] | None = None) -> None:
+        self.config = config
+        self.on_motion_start = on_motion_start
+        self.robot: franky.Robot | None = None
+        self.gripper: franky.Gripper | None = None
+        self._ik: KinematicChain | None = None
+        self._flange_to_tcp = np.eye(4)
+        self._lock = threading.RLock()
+        self.learned: dict[str, np.ndarray] = {}
+
+    # -- connection --
+
+    @property
+    def connected(self) -> bool:
+        """True while libfranka has a live session with the arm."""
+        return self.robot is not None
+
+    def connect(self) -> None:
+        """Open the arm and gripper sessions; ConnectionLost if the robot cannot be reached."""
+        with self._lock:
+            self.disconnect()
+            try:
+                realtime = (franky.RealtimeConfig.Enforce if self.config.enforce_realtime
+                            else franky.RealtimeConfig.Ignore)
+                robot = franky.Robot(self.config.host, realtime_config=realtime)
+                robot.relative_dynamics_factor = self.config.dynamics_factor
+                robot.recover_from_errors()
+                gripper = franky.Gripper(self.config.host)
+                self._flange_to_tcp = robot.state.F_T_EE.matrix
+                self._ik = self._ik or self._load_chain(robot.model_urdf)
+            except (franky.NetworkException, franky.IncompatibleVersionException,
+                    franky.ProtocolException, RuntimeError) as err:
+                raise ConnectionLost(f"cannot reach robot at {self.config.host}: {err}") from err
+            self.robot, self.gripper = robot, gripper
+
+    @staticmethod
+    def _load_chain(urdf: str) -> KinematicChain:
+        """IK on the URDF the robot itself reports, so the check matches the real kinematics."""
+        digest = hashlib.sha256(urdf.encode()).hexdigest()[:16]
+        path = Path(tempfile.gettempdir()) / f"shopfloor-franka-{digest}.urdf"
+        path.write_text(urdf)
+        return KinematicChain("franka", path, FLANGE_FRAME)
+
+    def halt(self) -> None:
+        """Preempt the running motion from another thread (it then fails with a reason)."""
+        robot = self.robot
+        if robot is not None:
+            try:
+                robot.stop()
+            except (franky.CommandException, franky.NetworkException, RuntimeError) as err:
+                log.warning("halting %s: %s", self.config.host, err)
+
+    def disconnect(self) -> None:
+        """Drop the sessions (libfranka closes them when the objects go)."""
+        self.robot = self.gripper = None
+
+    def check_alive(self) -> bool:
+        """Read the state once; a failure marks the arm disconnected."""
+        with self._lock:
+            if self.robot is None:
+                return False
+            try:
+                self.robot.state  # noqa: B018 - the read is the probe
+                return True
+            except (franky.NetworkException, RuntimeError):
+                self.disconnect()
+                return False
+
+    def _require(self) -> tuple[franky.Robot, franky.Gripper]:
+        if self.robot is None or self.gripper is None:
+            raise ConnectionLost(f"robot at {self.config.host} is not connected")
+        return self.robot, self.gripper
+
+    # -- state --
+
+    def pose(self) -> np.ndarray:
+        """The TCP pose in the base frame, read from the robot's state."""
+        robot, _ = self._require()
+        try:
+            return np.array(robot.current_pose.end_effector_pose.matrix)
+        except (franky.NetworkException, RuntimeError) as err:
+            self.disconnect()
+            raise ConnectionLost(f"lost robot at {self.config.host}: {err}") from err
+
+    def gripper_width(self) -> float:
+        """The finger opening in metres, read from the gripper's state."""
+        _, gripper = self._require()
+        try:
+            return float(gripper.width)
+        except (franky.NetworkException, RuntimeError) as err:
+            self.disconnect()
+            raise ConnectionLost(f"lost gripper at {self.config.host}: {err}") from err
+
+    def location(self, name: str) -> LocationPoses:
+        """A location's poses (a learned grasp replaces the configured one)."""
+        try:
+            poses = self.config.locations[name]
+        except KeyError:
+            raise MotionError(f"no poses configured for location {name!r}") from None
+        if name in self.learned:
+            grasp = self.learned[name]
+            approach = grasp.copy()
+            approach[2, 3] += poses.approach[2, 3] - poses.grasp[2, 3]
+            return LocationPoses(approach, grasp)
+        return poses
+
+    # -- low-level motion --
+
+    def reachable(self, base_pose: np.ndarray) -> bool:
+        """IK (Pinocchio, the robot's own URDF) finds joints for this TCP pose."""
+        if self._ik is None:
+            return True
+        flange = base_pose @ np.linalg.inv(self._flange_to_tcp)
+        seed = None
+        if self.robot is not None:
+            seed = np.asarray(self.robot.current_joint_positions, dtype=float)
+        result = self._ik.solve_ik(flange[None, :3, 3], flange[None, :3, :3], seed_q=seed)
+        return bool(result.success[0])
+
+    def _run(self, make_motion: Callable[[], Any], label: str,
+             targets: Sequence[np.ndarray] = ()) -> None:
+        """Execute one franky motion, bounded in time, then check the last target was reached.
+        `make_motion` builds it: franky motions run once, so a retry needs a new one."""
+        robot, _ = self._require()
+        for target in targets:
+            if not self.reachable(target):
+                xyz = ", ".join(f"{v:.3f}" for v in self.config.to_cell(target)[:3, 3])
+                raise MotionError(f"{label}: pose ({xyz}) is out of reach (no IK solution)")
+        for attempt in range(PLANNER_ATTEMPTS):
+            try:
+                robot.move(make_motion(), asynchronous=True)
+                self._announce_start(robot, label)
+                deadline = time.monotonic() + self.config.motion_timeout_s
+                while not robot.join_motion(timeout=POLL_S * 5):
+                    if time.monotonic() > deadline:
+                        robot.stop()
+                        raise MotionError(
+                            f"{label}: timed out after {self.config.motion_timeout_s}s")
+                break
+            except (franky.ControlException, franky.CommandException,
+                    franky.InvalidOperationException) as err:
+                self._recover()
+                raise MotionError(f"{label}: control exception: {err}") from err
+            except RuntimeError as err:
+                # franky reports Ruckig's numerical failures (e.g. -111, synchronization)
+                # as a RuntimeError: the link is fine, and the absolute targets can be
+                # retried from wherever the arm stopped once it has settled.
+                if PLANNER_FAILED not in str(err):
+                    self.disconnect()
+                    raise ConnectionLost(
+                        f"{label}: lost robot at {self.config.host}: {err}") from err
+                self._recover()
+                if attempt + 1 == PLANNER_ATTEMPTS:
+                    raise MotionError(f"{label}: {err}") from err
+                log.warning("%s: %s; retrying", label, err)
+                time.sleep(PLANNER_SETTLE_S)
+            except franky.NetworkException as err:
+                self.disconnect()
+                raise ConnectionLost(f"{label}: lost robot at {self.config.host}: {err}") from err
+        if targets:
+            reached = self.pose()
+            error = _translation_error(reached, targets[-1])
+            if error > self.config.tolerance:
+                raise MotionError(f"{label}: stopped {error * 100:.1f} cm from the target")
+
+    def _announce_start(self, robot: franky.Robot, label: str) -> None:
+        """Report motion start once the state shows the arm in control (bounded wait)."""
+        if self.on_motion_start is None:
+            return
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline and not robot.is_in_control:
+            time.sleep(0.001)
+        self.on_motion_start(label)
+
+    def _recover(self) -> None:
+        try:
+            if self.robot is not None:
+                self.robot.recover_from_errors()
+        except (franky.NetworkException, franky.CommandException, RuntimeError):
+            self.disconnect()
+
+    def go(self, base_pose: np.ndarray, label: str, factor: float | None = None) -> None:
+        """Point-to-point Cartesian motion to a base-frame pose."""
+        self._run(lambda: franky.CartesianMotion(
+            franky.Affine(base_pose), relative_dynamics_factor=factor or 1.0
+        ), label, [base_pose])
+
+    def _gripper_call(self, label: str, call: Callable[[], franky.BoolFuture]) -> bool:
+        """Run a gripper command with a deadline; a hung gripper becomes a MotionError."""
+        try:
+            future = call()
+            if not future.wait(self.config.gripper.timeout_s):
+                raise MotionError(f"{label}: gripper did not answer within "
+                                  f"{self.config.gripper.timeout_s}s")
+            return bool(future.get())
+        except franky.GripperException as err:
+            raise MotionError(f"{label}: gripper error: {err}") from err
+        except (franky.NetworkException, RuntimeError) as err:
+            self.disconnect()
+            raise ConnectionLost(f"{label}: lost gripper at {self.config.host}: {err}") from err
+
+    def open_gripper(self, label: str = "open") -> None:
+        """Open to the configured width and check the fingers got there."""
+        _, gripper = self._require()
+        g = self.config.gripper
+        self._gripper_call(label, lambda: gripper.move_async(g.open_width, g.speed))
+        width = self.gripper_width()
+        if width < g.open_width - g.held_tolerance:
+            raise MotionError(f"{label}: gripper opened only to {width * 1000:.1f} mm")
+
+    def close_gripper(self, part: str | None, label: str = "grasp") -> float:
+        """Close with the grasp force and check the width says a part is held."""
+        _, gripper = self._require()
+        g = self.config.gripper
+        # Close fully; the fingers stop on the part, and the width tells whether one is there.
+        self._gripper_call(
+            label, lambda: gripper.grasp_async(0.0, g.speed, g.force, 0.0, g.open_width)
+        )
+        width = self.gripper_width()
+        expected = self.expected_width(part)
+        if width <= g.empty_width:
+            raise MotionError(f"{label}: gripper closed on nothing (width {width * 1000:.1f} mm)")
+        if expected is not None and abs(width - expected) > g.held_tolerance:
+            raise MotionError(f"{label}: holding {width * 1000:.1f} mm, expected {part} of "
+                              f"{expected * 1000:.1f} mm")
+        return width
+
+    def expected_width(self, part: str | None) -> float | None:
+        """A part's width by its name or its kind (`base_1` is a `base`), if configured."""
+        widths = self.config.part_widths
+        if not part:
+            return None
+        return widths.get(part, widths.get(part.rsplit("_", 1)[0]))
+
+    # -- the paper's primitives --
+
+    def pick(self, location: str, part: str | None = None) -> float:
+        """PICK: approach, open, descend, grasp (checked), lift. Returns the held width."""
+        poses = self.location(location)
+        approach, grasp = self.config.to_base(poses.approach), self.config.to_base(poses.grasp)
+        self.go(approach, f"PICK {location}: approach")
+        self.open_gripper(f"PICK {location}: open")
+        self.go(grasp, f"PICK {location}: descend")
+        width = self.close_gripper(part, f"PICK {location}: grasp")
+        self.go(approach, f"PICK {location}: lift")
+        return width
+
+    def place(self, location: str) -> None:
+        """PLACE: approach, descend, open, retract."""
+        poses = self.location(location)
+        approach, grasp = self.config.to_base(poses.approach), self.config.to_base(poses.grasp)
+        self.go(approach, f"PLACE {location}: approach")
+        self.go(grasp, f"PLACE {location}: descend")
+        self.open_gripper(f"PLACE {location}: open")
+        self.go(approach, f"PLACE {location}: retract")
+
+    def move(self, source: str, destination: str,
+             waypoints: Sequence[Sequence[float]] = ()) -> None:
+        """MOVE: lift 5 cm, then cruise at constant speed through the waypoints (cell frame)
+        to the destination's approach pose."""
+        label = f"MOVE {source}->{destination}"
+        end = self.config.to_base(self.location(destination).approach)
+        if source in self.config.locations:
+            # The plan says the arm is at `source`; after start-up (arms boot folded) or a
+            # reassignment it may not be, and a Cartesian path from elsewhere can stall.
+            start = self.config.to_base(self.config.locations[source].approach)
+            if np.linalg.norm(self.pose()[:3, 3] - start[:3, 3]) > self.config.tolerance:
+                self.go(start, f"{label}: to {source}")
+        lifted = self.config.to_cell(self.pose())
+        lifted[2, 3] += self.config.lift  # straight up in the cell, off the storage surface
+        self.go(self.config.to_base(lifted), f"{label}: lift")
+        targets = []
+        for point in waypoints:
+            pose = end.copy()
+            pose[:3, 3] = (np.linalg.inv(self.config.base) @ np.append(point, 1.0))[:3]
+            targets.append(pose)
+        targets.append(end)
+        robot, _ = self._require()
+        factor = self._cruise_factor(robot)
+        self._run(lambda: franky.CartesianWaypointMotion(
+            [franky.CartesianWaypoint(franky.Affine(t)) for t in targets],
+            relative_dynamics_factor=factor,
+        ), f"{label}: path", targets)
+
+    def _cruise_factor(self, robot: franky.Robot) -> franky.RelativeDynamicsFactor:
+        """Scale franky's velocity limit so the path cruises at `move_speed`."""
+        global_factor = self.config.dynamics_factor
+        limit = float(robot.translation_velocity_limit.max) * global_factor
+        velocity = min(1.0, self.config.move_speed / max(limit, 1e-6))
+        return franky.RelativeDynamicsFactor(velocity, 1.0, 1.0)
+
+    def cooperate(self, location: str | None, finish: threading.Event) -> np.ndarray:
+        """COOPERATE: go compliant, follow the human's guidance until `finish` is set, then
+        hold and return the reached TCP pose in the cell frame (the learned coordinate)."""
+        label = f"COOPERATE {location or ''}".strip()
+        if location in self.config.locations:
+            self.go(self.config.to_base(self.config.locations[location].approach),
+                    f"{label}: approach")
+        robot, _ = self._require()
+        c = self.config.cooperate
+        motion = franky.CartesianImpedanceTrackingMotion(
+            translational_stiffness=c.translational_stiffness,
+            rotational_stiffness=c.rotational_stiffness,
+        )
+        motion.set_reference(franky.CartesianReference(franky.Affine(self.pose())))
+        deadline = time.monotonic() + c.timeout_s
+        try:
+            robot.move(motion, asynchronous=True)
+            # The reference trails the arm, so the arm stays wherever the human leaves it.
+            while not finish.wait(POLL_S):
+                if time.monotonic() > deadline:
+                    raise MotionError(f"{label}: no 'finish' within {c.timeout_s:.0f}s")
+                robot.poll_motion()  # raises what the control loop hit
+                if not robot.is_in_control:
+                    raise MotionError(f"{label}: compliant motion ended on its own")
+                motion.set_reference(franky.CartesianReference(franky.Affine(self.pose())))
+            reached = self.pose()
+        except franky.ControlException as err:
+            self._recover()
+            raise MotionError(f"{label}: control exception: {err}") from err
+        except (franky.NetworkException, RuntimeError) as err:
+            self.disconnect()
+            raise ConnectionLost(f"{label}: lost robot at {self.config.host}: {err}") from err
+        finally:
+            self._stop_quietly(robot)
+        learned = self.config.to_cell(reached)
+        if location is not None:
+            self.learned[location] = learned
+        return learned
+
+    def _stop_quietly(self, robot: franky.Robot) -> None:
+        """End a running motion; errors here mean the arm is gone, which callers see next."""
+        try:
+            robot.stop()
+            robot.join_motion(timeout=2.0)
+        except (franky.ControlException, franky.NetworkException, RuntimeError):
+            self._recover()
+

@@ -1,0 +1,82 @@
+"""Key expressions: the one place that names every key of a cell on the bus.
+
+Every key lives under `shopfloor/<cell>/`; ids inside keys are checked so that one id
+names exactly one key chunk and can never address other keys.
+"""
+
+from __future__ import annotations
+
+from runtime.errors import ShopfloorError
+
+ROOT = "shopfloor"
+
+# Characters with a meaning in Zenoh key expressions; an id containing one would address
+# other keys than intended.
+_KEY_SPECIALS = set("/*$?#")
+
+
+def check_id(kind: str, value: str) -> str:
+    """Validate an id used inside a key expression, so it names exactly one key chunk."""
+    if not isinstance(value, str) or not value or _KEY_SPECIALS & set(value) or " " in value:
+        raise ShopfloorError(f"invalid {kind} id {value!r}: non-empty, without '/*$?#' or spaces")
+    return value
+
+
+class Keys:
+    """Key expressions of one cell, all under `shopfloor/<cell>/`."""
+
+    def __init__(self, cell: str) -> None:
+        self.cell = check_id("cell", cell)
+        self.prefix = f"{ROOT}/{cell}"
+
+    def cmd(self, agent: str) -> str:
+        """Commands and queries for one agent."""
+        return f"{self.prefix}/agent/{check_id('agent', agent)}/cmd"
+
+    def status(self, agent: str = "*") -> str:
+        """Status replies of one agent (default: every agent)."""
+        return f"{self.prefix}/agent/{_id_or_star(agent)}/status"
+
+    def heartbeat(self, agent: str = "*") -> str:
+        """Liveness of one agent (default: every agent)."""
+        return f"{self.prefix}/agent/{_id_or_star(agent)}/heartbeat"
+
+    def knowledge(self, agent: str = "*") -> str:
+        """Information-level updates of one agent (default: every agent)."""
+        return f"{self.prefix}/knowledge/{_id_or_star(agent)}"
+
+    def plan(self) -> str:
+        """The current plan and schedule."""
+        return f"{self.prefix}/plan"
+
+    def events(self) -> str:
+        """The daemon's monitor stream."""
+        return f"{self.prefix}/events"
+
+    def state(self) -> str:
+        """The queryable that answers the daemon's current state."""
+        return f"{self.prefix}/state"
+
+    def order(self) -> str:
+        """New goals submitted at run time."""
+        return f"{self.prefix}/order"
+
+    def all_status(self) -> str:
+        """Every agent's statuses: what the dispatcher follows."""
+        return self.status("*")
+
+    def all_heartbeats(self) -> str:
+        """Every agent's heartbeats: how the dispatcher tells who is alive."""
+        return self.heartbeat("*")
+
+    def all_knowledge(self) -> str:
+        """Every agent's knowledge updates: what triggers replanning."""
+        return self.knowledge("*")
+
+    def everything(self) -> str:
+        """Every key of the cell, for monitors and recorders."""
+        return f"{self.prefix}/**"
+
+
+def _id_or_star(agent: str) -> str:
+    return agent if agent == "*" else check_id("agent", agent)

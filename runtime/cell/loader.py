@@ -1,0 +1,294 @@
+"""Loading a cell: `domains/<cell>/cell.yaml` checked field by field into `runtime.cell.model`.
+
+Every check on user input lives here, and every error names the file, the field path and the
+problem, so a bad cell never gets as far as the planner.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Any
+
+from runtime.cell.actions import ACTION_NAMES, SOLO_ACTION_TYPES
+from runtime.cell.model import (
+    AGENT_KINDS,
+    DEFAULT_DURATIONS,
+    TERMS,
+    Agent,
+    AgentKind,
+    Cell,
+    CellPath,
+    Execution,
+    Goal,
+    Location,
+    PartType,
+    Pin,
+    Product,
+)
+from runtime.config import FieldReader, load_yaml
+from runtime.errors import CellError
+
+
+def cell_file(path: str | Path) -> Path:
+    """Accept a cell directory (holding cell.yaml) or the YAML file itself."""
+    p = Path(path)
+    return p / "cell.yaml" if p.is_dir() else p
+
+
+def load_cell(path: str | Path) -> Cell:
+    """Load and validate a cell. Raises `CellError` naming file, field and problem."""
+    file = cell_file(path)
+    return parse_cell(load_yaml(file, CellError), str(file))
+
+
+def parse_cell(data: Any, file: str) -> Cell:
+    r = FieldReader(file, CellError)
+    top = r.mapping(data, "(top level)")
+    r.only(top, {"cell", "description", "gains", "locations", "paths", "parts", "products",
+                 "goal", "agents", "execution", "pinned", "templates"}, "")
+    name = r.text(r.get(top, "cell", ""), "cell")
+
+    gains = r.mapping(r.get(top, "gains", "", {}), "gains")
+    r.only(gains, {"K_C", "C_H", "C_R", "C_K"}, "gains")
+    K_C = r.number(gains.get("K_C", 3.0), "gains.K_C", minimum=0)
+    C_H = r.number(gains.get("C_H", 0.2), "gains.C_H", minimum=0)
+    C_R = r.number(gains.get("C_R", 1.0), "gains.C_R", minimum=0)
+    risk = _risk_table(r, gains.get("C_K", {}), "gains.C_K")
+
+    locations: dict[str, Location] = {}
+    for loc, spec in r.mapping(r.get(top, "locations", ""), "locations").items():
+        where = f"locations.{loc}"
+        spec = r.mapping(spec, where)
+        r.only(spec, {"position"}, where)
+        locations[loc] = Location(loc, r.vector(r.get(spec, "position", where), f"{where}.position"))
+    if not locations:
+        raise r.fail("locations", "no locations defined")
+
+    paths: dict[str, CellPath] = {}
+    for pname, spec in r.mapping(r.get(top, "paths", "", {}), "paths").items():
+        where = f"paths.{pname}"
+        if pname in locations:
+            raise r.fail(where, f"duplicate id: '{pname}' is already a location")
+        spec = r.mapping(spec, where)
+        r.only(spec, {"between", "waypoints"}, where)
+        ends = r.seq(r.get(spec, "between", where), f"{where}.between")
+        if len(ends) != 2:
+            raise r.fail(f"{where}.between", f"expected two locations, got {len(ends)}")
+        a = r.ref(ends[0], f"{where}.between[0]", locations, "location")
+        b = r.ref(ends[1], f"{where}.between[1]", locations, "location")
+        if a == b:
+            raise r.fail(f"{where}.between", f"a path must join two different locations, got {a} twice")
+        mids = [r.vector(w, f"{where}.waypoints[{i}]")
+                for i, w in enumerate(r.seq(spec.get("waypoints", []), f"{where}.waypoints"))]
+        points = (locations[a].position, *mids, locations[b].position)
+        paths[pname] = CellPath(pname, (a, b), points)
+
+    parts: dict[str, PartType] = {}
+    for kind, spec in r.mapping(r.get(top, "parts", ""), "parts").items():
+        where = f"parts.{kind}"
+        spec = r.mapping(spec, where)
+        r.only(spec, {"weight", "at", "count"}, where)
+        parts[kind] = PartType(
+            kind,
+            r.number(r.get(spec, "weight", where), f"{where}.weight", minimum=0),
+            r.ref(r.get(spec, "at", where), f"{where}.at", locations, "location"),
+            r.integer(spec.get("count", 1), f"{where}.count", minimum=1),
+        )
+
+    products: dict[str, Product] = {}
+    for pname, spec in r.mapping(r.get(top, "products", "", {}), "products").items():
+        where = f"products.{pname}"
+        if pname in parts:
+            raise r.fail(where, f"duplicate id: '{pname}' is already a part")
+        spec = r.mapping(spec, where)
+        r.only(spec, {"host", "add", "at"}, where)
+        host = r.ref(r.get(spec, "host", where), f"{where}.host", parts, "part")
+        adds = tuple(r.ref(k, f"{where}.add[{i}]", parts, "part")
+                     for i, k in enumerate(r.seq(r.get(spec, "add", where), f"{where}.add")))
+        if not adds:
+            raise r.fail(f"{where}.add", "a product needs at least one part to add to its host")
+        if host in adds:
+            raise r.fail(f"{where}.add", f"'{host}' is the host; it cannot also be added")
+        at = r.ref(r.get(spec, "at", where), f"{where}.at", locations, "location")
+        products[pname] = Product(pname, host, adds, at)
+
+    agents: dict[str, Agent] = {}
+    for aname, spec in r.mapping(r.get(top, "agents", ""), "agents").items():
+        where = f"agents.{aname}"
+        if aname in locations or aname in parts or aname in paths:
+            raise r.fail(where, f"duplicate id: '{aname}' is already used")
+        agents[aname] = _agent(r, aname, r.mapping(spec, where), where, locations, paths)
+    if not agents:
+        raise r.fail("agents", "no agents defined")
+
+    kinds = set(parts) | {s[2] for p in products.values() for s in p.stages()}
+    goal: list[Goal] = []
+    for i, g in enumerate(r.seq(r.get(top, "goal", ""), "goal")):
+        where = f"goal[{i}]"
+        g = r.mapping(g, where)
+        r.only(g, {"kind", "at", "count"}, where)
+        kind = r.ref(r.get(g, "kind", where), f"{where}.kind", kinds, "part or product")
+        goal.append(Goal(kind, r.ref(r.get(g, "at", where), f"{where}.at", locations, "location"),
+                         r.integer(g.get("count", 1), f"{where}.count", minimum=1)))
+    if not goal:
+        raise r.fail("goal", "the goal is empty")
+    _check_goal_supply(r, goal, parts, products)
+
+    execution = _execution(r, top.get("execution", {}))
+    pins = tuple(_pin(r, p, f"pinned[{i}]", agents, locations, paths)
+                 for i, p in enumerate(r.seq(top.get("pinned", []), "pinned")))
+    templates = r.mapping(top.get("templates", {}), "templates")
+    for key, value in templates.items():
+        r.text(value, f"templates.{key}")
+
+    return Cell(name, file, str(top.get("description", "")), K_C, C_H, C_R, risk, locations,
+                paths, parts, products, tuple(goal), agents, execution, pins, dict(templates))
+
+
+def _risk_table(r: FieldReader, data: Any, where: str) -> dict[str, dict[str, float]]:
+    table = {kind: dict.fromkeys(SOLO_ACTION_TYPES, 0.0) for kind in AGENT_KINDS}
+    for kind, actions in r.mapping(data, where).items():
+        if kind not in AGENT_KINDS:
+            raise r.fail(f"{where}.{kind}", f"unknown agent kind (allowed: {', '.join(AGENT_KINDS)})")
+        for action, gain in r.mapping(actions, f"{where}.{kind}").items():
+            if action not in SOLO_ACTION_TYPES:
+                raise r.fail(f"{where}.{kind}.{action}",
+                             f"unknown action type (allowed: {', '.join(SOLO_ACTION_TYPES)})")
+            table[kind][action] = r.number(gain, f"{where}.{kind}.{action}", minimum=0)
+    return table
+
+
+def _agent(r: FieldReader, name: str, spec: dict, where: str, locations: dict,
+           paths: dict) -> Agent:
+    r.only(spec, {"kind", "payload", "strength", "reach", "base", "at", "knows", "requires",
+                  "risk", "reachability", "model", "urdf"}, where)
+    kind = r.text(r.get(spec, "kind", where), f"{where}.kind")
+    if kind not in AGENT_KINDS:
+        raise r.fail(f"{where}.kind", f"unknown agent kind '{kind}' (allowed: robot, human)")
+    kind = AgentKind(kind)
+    limit_key = "payload" if kind == "robot" else "strength"
+    limit = r.number(r.get(spec, limit_key, where), f"{where}.{limit_key}", positive=True)
+    at = r.ref(r.get(spec, "at", where), f"{where}.at", locations, "location")
+    risk = {}
+    for action, gain in r.mapping(spec.get("risk", {}), f"{where}.risk").items():
+        if action not in SOLO_ACTION_TYPES:
+            raise r.fail(f"{where}.risk.{action}",
+                         f"unknown action type (allowed: {', '.join(SOLO_ACTION_TYPES)})")
+        risk[action] = r.number(gain, f"{where}.risk.{action}", minimum=0)
+    if kind == "human":
+        for key in ("reach", "base", "reachability", "requires", "knows", "model", "urdf"):
+            if key in spec:
+                raise r.fail(f"{where}.{key}", "applies to robots only")
+        return Agent(name, kind, limit, at, risk=risk)
+
+    reach = r.number(r.get(spec, "reach", where), f"{where}.reach", positive=True)
+    base = r.mapping(spec.get("base", {}), f"{where}.base")
+    r.only(base, {"position", "rpy"}, f"{where}.base")
+    position = r.vector(base.get("position", [0, 0, 0]), f"{where}.base.position")
+    rpy = r.vector(base.get("rpy", [0, 0, 0]), f"{where}.base.rpy")
+    knows = frozenset(r.text(k, f"{where}.knows[{i}]")
+                      for i, k in enumerate(r.seq(spec.get("knows", []), f"{where}.knows")))
+    requires: dict[tuple[str, str], str] = {}
+    for action, places in r.mapping(spec.get("requires", {}), f"{where}.requires").items():
+        if action not in ("pick", "place"):
+            raise r.fail(f"{where}.requires.{action}", "information can be required for pick or place")
+        for place, item in r.mapping(places, f"{where}.requires.{action}").items():
+            r.ref(place, f"{where}.requires.{action}.{place}", locations, "location")
+            requires[(action, place)] = r.text(item, f"{where}.requires.{action}.{place}")
+    reach_spec = spec.get("reachability", {})
+    computed = reach_spec == "computed"
+    given: dict[str, float] = {}
+    if not computed:
+        for place, d in r.mapping(reach_spec, f"{where}.reachability").items():
+            field_ = f"{where}.reachability.{place}"
+            if place not in locations and place not in paths:
+                raise r.fail(field_, f"unknown location or path '{place}'")
+            d = r.number(d, field_, minimum=0)
+            if d > 100:
+                raise r.fail(field_, f"a reachability index is a percentage (0..100), got {d}")
+            given[place] = d
+        for loc in locations.values():
+            dist = math.dist(loc.position, position)
+            if dist <= reach and loc.name not in given:
+                raise r.fail(f"{where}.reachability",
+                             f"no D for {loc.name}, which is within reach "
+                             f"({dist:.3f} m <= {reach} m); give it or say 'computed'")
+    model = r.text(spec.get("model", "panda"), f"{where}.model")
+    if "urdf" in spec:  # a robot described by its own URDF, relative to the cell file
+        if "model" in spec:
+            raise r.fail(f"{where}.urdf", "give either model or urdf, not both")
+        urdf, _, frame = r.text(spec["urdf"], f"{where}.urdf").partition("#")
+        path = (Path(r.file).parent / urdf).resolve()
+        if not path.exists():
+            raise r.fail(f"{where}.urdf", f"no such file: {path}")
+        model = f"{path}#{frame}" if frame else str(path)
+    return Agent(name, kind, limit, at, reach, position, rpy, model, knows, requires, risk,
+                 computed, given)
+
+
+def _check_goal_supply(r: FieldReader, goal: list[Goal], parts: dict, products: dict) -> None:
+    """A goal kind must be a part or something a recipe produces from supplied parts."""
+    need: dict[str, int] = {}
+    for i, g in enumerate(goal):
+        if g.kind in parts:
+            need[g.kind] = need.get(g.kind, 0) + g.count
+            continue
+        product = next((p for p in products.values() if g.kind in {s[2] for s in p.stages()}), None)
+        if product is None:
+            raise r.fail(f"goal[{i}].kind", f"no recipe produces '{g.kind}'")
+        stage = [s[2] for s in product.stages()].index(g.kind)
+        for kind in (product.host, *product.add[: stage + 1]):
+            need[kind] = need.get(kind, 0) + g.count
+    for kind, count in need.items():
+        if parts[kind].count < count:
+            raise r.fail(f"parts.{kind}.count",
+                         f"the goal needs {count} {kind} per cycle, only {parts[kind].count} supplied")
+
+
+def _execution(r: FieldReader, data: Any) -> Execution:
+    data = r.mapping(data, "execution")
+    r.only(data, {"durations", "timeout_factor", "heartbeat_period", "heartbeat_timeout"}, "execution")
+    durations = dict(DEFAULT_DURATIONS)
+    for action, d in r.mapping(data.get("durations", {}), "execution.durations").items():
+        if action not in ACTION_NAMES:
+            raise r.fail(f"execution.durations.{action}",
+                         f"unknown action (allowed: {', '.join(ACTION_NAMES)})")
+        durations[action] = r.number(d, f"execution.durations.{action}", minimum=0)
+    period = r.number(data.get("heartbeat_period", 0.5), "execution.heartbeat_period", positive=True)
+    timeout = r.number(data.get("heartbeat_timeout", 3.0), "execution.heartbeat_timeout",
+                       positive=True)
+    if timeout <= period:
+        raise r.fail("execution.heartbeat_timeout",
+                     f"must exceed heartbeat_period ({period} s), got {timeout} s")
+    return Execution(durations,
+                     r.number(data.get("timeout_factor", 4.0), "execution.timeout_factor",
+                              positive=True), period, timeout)
+
+
+def _pin(r: FieldReader, data: Any, where: str, agents: dict, locations: dict, paths: dict) -> Pin:
+    data = r.mapping(data, where)
+    r.only(data, {"agents", "actions", "places", "terms", "note"}, where)
+    names = [r.ref(a, f"{where}.agents[{i}]", agents, "agent")
+             for i, a in enumerate(r.seq(r.get(data, "agents", where), f"{where}.agents"))]
+    actions = []
+    for i, a in enumerate(r.seq(r.get(data, "actions", where), f"{where}.actions")):
+        if a not in SOLO_ACTION_TYPES:
+            raise r.fail(f"{where}.actions[{i}]",
+                         f"unknown action type '{a}' (allowed: {', '.join(SOLO_ACTION_TYPES)})")
+        actions.append(a)
+    places = []
+    for i, p in enumerate(r.seq(r.get(data, "places", where), f"{where}.places")):
+        p = r.text(p, f"{where}.places[{i}]")
+        wanted = paths if actions and all(a == "move" for a in actions) else locations
+        if p not in wanted:
+            what = "path" if wanted is paths else "location"
+            raise r.fail(f"{where}.places[{i}]", f"unknown {what} '{p}' for {'/'.join(actions)}")
+        places.append(p)
+    terms = {}
+    for term, value in r.mapping(r.get(data, "terms", where), f"{where}.terms").items():
+        if term not in TERMS:
+            raise r.fail(f"{where}.terms.{term}", f"unknown term (allowed: {', '.join(TERMS)})")
+        terms[term] = math.inf if value in ("inf", "infinity") else r.number(
+            value, f"{where}.terms.{term}", minimum=0)
+    return Pin(frozenset(names), frozenset(actions), frozenset(places), terms)

@@ -1,0 +1,164 @@
+"""The cell model: typed, immutable objects for agents, parts, locations, paths and gains.
+
+Everything downstream (costs, PDDL, planning, dispatch) reads these objects and never the YAML;
+`runtime.cell.loader` builds them and holds every check on user input.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+
+class AgentKind(StrEnum):
+    ROBOT = "robot"
+    HUMAN = "human"
+
+
+AGENT_KINDS = tuple(str(k) for k in AgentKind)
+TERMS = ("F_S", "F_I", "F_R", "R_R", "C_I", "C_S")
+DEFAULT_DURATIONS = {"pick": 3.0, "place": 3.0, "assemble": 4.0, "move": 6.0, "cooperate": 10.0}
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class Location:
+    name: str
+    position: Vec3
+
+
+@dataclass(frozen=True)
+class CellPath:
+    """A path between two locations; `points` are all waypoints, endpoints included."""
+
+    name: str
+    ends: tuple[str, str]
+    points: tuple[Vec3, ...]
+
+
+@dataclass(frozen=True)
+class PartType:
+    name: str
+    weight: float
+    at: str
+    count: int  # per cycle
+
+
+@dataclass(frozen=True)
+class Product:
+    """A recipe: `add` kinds are mounted onto a `host` part at location `at`, in order."""
+
+    name: str
+    host: str
+    add: tuple[str, ...]
+    at: str
+
+    def stages(self) -> list[tuple[str, str, str]]:
+        """(host kind before, added kind, kind after) for each mounting step."""
+        kinds = [self.host] + [f"{self.name}_stage{i}" for i in range(1, len(self.add))]
+        kinds.append(self.name)
+        return [(kinds[i], self.add[i], kinds[i + 1]) for i in range(len(self.add))]
+
+
+@dataclass(frozen=True)
+class Agent:
+    name: str
+    kind: AgentKind
+    limit: float  # payload (robot) or strength limit (human), kg
+    at: str
+    reach: float = math.inf  # robots: radius of the range sphere around the base, m
+    base_position: Vec3 = (0.0, 0.0, 0.0)
+    base_rpy: Vec3 = (0.0, 0.0, 0.0)
+    robot_model: str = "panda"
+    knows: frozenset[str] = frozenset()
+    requires: dict[tuple[str, str], str] = field(default_factory=dict)  # (action, place) -> item
+    risk: dict[str, float] = field(default_factory=dict)  # C_K per action type
+    computed_reachability: bool = False
+    reachability: dict[str, float] = field(default_factory=dict)  # place -> D (given)
+    # place -> D at each of its points, from a capability map (runtime.robots.capability
+    # fills it in, so that the planning layer never loads kinematics itself)
+    mapped_reachability: dict[str, tuple[float, ...]] = field(default_factory=dict)
+
+    @property
+    def is_robot(self) -> bool:
+        return self.kind is AgentKind.ROBOT
+
+    def in_reach(self, point: Vec3) -> bool:
+        """Inside the range sphere around the base (always, for a human)."""
+        return math.dist(point, self.base_position) <= self.reach
+
+
+@dataclass(frozen=True)
+class Goal:
+    kind: str
+    at: str
+    count: int  # per cycle
+
+
+@dataclass(frozen=True)
+class Pin:
+    agents: frozenset[str]
+    actions: frozenset[str]
+    places: frozenset[str]
+    terms: dict[str, float]
+
+
+@dataclass(frozen=True)
+class Execution:
+    durations: dict[str, float]
+    timeout_factor: float
+    heartbeat_period: float
+    heartbeat_timeout: float
+
+
+@dataclass(frozen=True)
+class Cell:
+    name: str
+    source: str
+    description: str
+    K_C: float
+    C_H: float
+    C_R: float
+    risk: dict[str, dict[str, float]]  # agent kind -> action -> C_K
+    locations: dict[str, Location]
+    paths: dict[str, CellPath]
+    parts: dict[str, PartType]
+    products: dict[str, Product]
+    goal: tuple[Goal, ...]
+    agents: dict[str, Agent]
+    execution: Execution
+    pins: tuple[Pin, ...]
+    hmi_templates: dict[str, str]
+
+    def weight(self, kind: str) -> float:
+        """Weight of a part kind, including every stage of a product (host plus mounted parts)."""
+        if kind in self.parts:
+            return self.parts[kind].weight
+        for product in self.products.values():
+            for i, (_, _, after) in enumerate(product.stages()):
+                if after == kind:
+                    mounted = product.add[: i + 1]
+                    return self.parts[product.host].weight + sum(
+                        self.parts[k].weight for k in mounted
+                    )
+        raise KeyError(kind)
+
+    def kinds(self) -> list[str]:
+        """Every kind a part can have: raw parts, intermediate stages and products."""
+        out = list(self.parts)
+        for product in self.products.values():
+            out += [after for _, _, after in product.stages()]
+        return out
+
+    def place_points(self, place: str) -> tuple[Vec3, ...]:
+        """The points an action at `place` touches: one for a location, all waypoints of a path."""
+        if place in self.locations:
+            return (self.locations[place].position,)
+        return self.paths[place].points
+
+    def duration(self, action: str) -> float:
+        return self.execution.durations[action]
+
+    def timeout(self, action: str) -> float:
+        return self.execution.durations[action] * self.execution.timeout_factor

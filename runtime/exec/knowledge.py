@@ -1,0 +1,61 @@
+"""The knowledge base: what the runtime believes about the world while a plan runs.
+
+It holds the state (where parts and agents are, what each robot knows: I_k), the goal units,
+the agents that are lost, and the actions that failed for an agent. Effects of finished actions
+and knowledge messages change it; the cost model and the planner read it, so every change here
+is reflected in the next plan.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from typing import Any
+
+from runtime.cell.actions import ground
+from runtime.cell.model import Cell
+from runtime.planning.costs import CostModel
+from runtime.planning.plan import PlanStep
+from runtime.planning.task import State, Unit, achieved, bind_units, knowledge_of
+
+
+@dataclass
+class Knowledge:
+    cell: Cell
+    state: State
+    goal: list[Unit]
+    computed: bool = False
+    lost: set[str] = field(default_factory=set)
+    values: dict[tuple[str, str], Any] = field(default_factory=dict)  # (agent, item) -> value
+    banned: set[tuple[str, str, str]] = field(default_factory=set)  # failed (agent, action, place)
+
+    def apply(self, step: PlanStep) -> None:
+        """The effects of a step that succeeded."""
+        self.state = ground(step.action, step.args).apply(self.state)
+
+    def learn(self, agent: str, item: str, known: bool, value: Any = None) -> bool:
+        """An information-level update; True when I_k actually changed."""
+        atom = ("knows", agent, item)
+        if value is not None:
+            self.values[(agent, item)] = value
+        if known == (atom in self.state):
+            return False
+        self.state = self.state | {atom} if known else self.state - {atom}
+        return True
+
+    def add_goal(self, units: Iterable[Unit]) -> None:
+        self.goal.extend(units)
+
+    def goal_reached(self) -> bool:
+        binding = bind_units(self.cell, self.state, self.goal)
+        return len(binding) == len(self.goal) and all(
+            achieved(self.state, u, binding[i]) for i, u in enumerate(self.goal))
+
+    def costs(self, unavailable: Iterable[str] = ()) -> CostModel:
+        return CostModel(self.cell, knowledge=knowledge_of(self.state), computed=self.computed,
+                         unavailable=frozenset(self.lost) | frozenset(unavailable),
+                         banned=frozenset(self.banned))
+
+    def atoms(self) -> list[list[str]]:
+        """The state as JSON data, sorted."""
+        return [list(a) for a in sorted(self.state)]

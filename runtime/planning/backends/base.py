@@ -1,0 +1,73 @@
+"""The backend interface and the plan-file format every PDDL planner shares."""
+
+from __future__ import annotations
+
+import re
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import ClassVar
+
+from runtime.planning.plan import Step
+from runtime.planning.task import Task
+
+
+class BackendStatus(StrEnum):
+    SOLVED = "solved"
+    UNSOLVABLE = "unsolvable"  # proven: no plan exists for the task
+    TIMEOUT = "timeout"
+    ERROR = "error"
+
+
+@dataclass
+class BackendResult:
+    """What a backend found."""
+
+    status: BackendStatus
+    steps: list[Step] = field(default_factory=list)
+    optimal: bool = False  # the backend proved this plan optimal for the task it was given
+    detail: str = ""
+    seconds: float = 0.0
+    lower_bound: float | None = None  # a proven bound on the optimal cost, if the search had one
+
+
+class Backend(ABC):
+    """A planner behind one interface: `solve()` checks, `_solve()` (the backend's own) works."""
+
+    name: ClassVar[str]
+
+    @classmethod
+    @abstractmethod
+    def available(cls) -> str | None:
+        """None when usable here, else the reason it is not."""
+
+    def solve(self, task: Task, time_limit: float, *, optimal: bool = True) -> BackendResult:
+        """Plan for `task` within `time_limit` seconds. A backend that cannot run here, or a
+        limit that leaves no time, is an `error` result, never an exception."""
+        reason = self.available()
+        if reason:
+            return BackendResult(BackendStatus.ERROR, detail=reason)
+        if not time_limit > 0:
+            return BackendResult(BackendStatus.ERROR, detail=f"time limit must be > 0 s, got {time_limit}")
+        return self._solve(task, time_limit, optimal=optimal)
+
+    @abstractmethod
+    def _solve(self, task: Task, time_limit: float, *, optimal: bool) -> BackendResult:
+        """The backend's search, on a task and limit `solve()` has checked."""
+
+
+_STEP = re.compile(r"^\s*(?:[\d.]+\s*:\s*)?\(([^)]*)\)")
+
+
+def parse_plan(text: str) -> list[Step]:
+    """Steps of a plan file: `(name a b)` lines, optionally `t: (name a b) [d]` (temporal);
+    `;` comments are skipped. Names come back lower-case, as planners print them."""
+    steps = []
+    for line in text.splitlines():
+        if line.lstrip().startswith(";"):
+            continue
+        m = _STEP.match(line)
+        if m:
+            words = m.group(1).lower().split()
+            steps.append(Step(words[0], tuple(words[1:])))
+    return steps

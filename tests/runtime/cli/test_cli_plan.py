@@ -1,0 +1,62 @@
+"""The CLI's JSON contracts and exit codes."""
+
+import json
+
+import pytest
+
+from runtime.cli import main
+
+
+def run_json(capsys, *argv):
+    code = main(list(argv))
+    out = capsys.readouterr().out
+    return code, json.loads(out)
+
+
+def test_costs_json_contract(capsys):
+    code, doc = run_json(capsys, "costs", "domains/paper_cell", "--json")
+    assert code == 0 and doc["cell"] == "paper_cell"
+    e = next(e for e in doc["entries"]
+             if (e["agent"], e["action"], e["place"]) == ("worker", "pick", "storage_1"))
+    assert e["total"] == pytest.approx(3.976) and e["origin"]["C_S"] == "pinned"
+    assert set(e["terms"]) == {"F_S", "F_I", "F_R", "R_R", "C_I", "C_S"}
+    inf = next(e for e in doc["entries"]
+               if (e["agent"], e["action"], e["place"]) == ("robot1", "pick", "storage_2"))
+    assert inf["total"] == "inf"
+    moves = {e["place"] for e in doc["entries"] if e["action"] == "move"}
+    assert moves == {"path_1", "path_2", "path_3"}
+    coop = next(c for c in doc["cooperative"] if c["agents"] == ["worker", "robot2"])
+    assert coop["C_P"] == pytest.approx(1.6) and round(coop["total"], 2) == 2.98
+
+
+def test_plan_json_contract(capsys, tmp_path):
+    gantt = tmp_path / "plan.png"
+    code, doc = run_json(capsys, "plan", "domains/paper_cell", "--cycles", "1", "--json",
+                         "--gantt", str(gantt), "--quiet")
+    assert code == 0 and doc["optimal"] is True and doc["planner"] == "fd-opt"
+    assert doc["total_cost"] == pytest.approx(sum(s["cost"] for s in doc["steps"]))
+    assert doc["makespan"] == max(s["end"] for s in doc["steps"])
+    first = doc["steps"][0]
+    assert {"index", "action", "agents", "args", "cost", "start", "end"} <= set(first)
+    assert gantt.stat().st_size > 1000
+
+
+def test_plan_human_output(capsys):
+    assert main(["plan", "domains/paper_cell", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "worker guides robot2 to mount ring_1 on base_1" in out
+    assert "optimal (proven)" in out
+
+
+def test_bad_cycles_and_bad_cell_exit_codes(capsys):
+    assert main(["plan", "domains/paper_cell", "--cycles", "0"]) == 1
+    assert main(["plan", "tests/runtime/cell/bad_cells/negative_weight.yaml"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "--cycles must be at least 1" in err
+
+
+def test_unreachable_goal_exit_code(tmp_path, capsys):
+    text = open("domains/paper_cell/cell.yaml").read().replace("weight: 0.135", "weight: 25")
+    (tmp_path / "cell.yaml").write_text(text)
+    assert main(["plan", str(tmp_path), "--quiet"]) == 3
+    assert "no agent can lift part base" in capsys.readouterr().err
