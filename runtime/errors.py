@@ -17,7 +17,7 @@ class ConfigError(ShopfloorError):
 
     def __init__(self, file: str, field: str, problem: str) -> None:
         self.file, self.field, self.problem = file, field, problem
-        super().__init__(f"{file}: {field}: {problem}")
+        super().__init__(f"{file}: {field}: {problem}" if field else f"{file}: {problem}")
 
 
 class CellError(ConfigError):

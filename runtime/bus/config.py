@@ -14,10 +14,10 @@ from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
-import yaml
 import zenoh
 
-from runtime.errors import ShopfloorError
+from runtime.config import load_yaml
+from runtime.errors import ConfigError
 
 DEFAULT_ROUTER = "tcp/127.0.0.1:7447"
 
@@ -32,8 +32,11 @@ class SessionMode(StrEnum):
 
 MODES = tuple(str(m) for m in SessionMode)
 
-class BusConfigError(ShopfloorError):
+
+class BusConfigError(ConfigError):
     """A bus configuration that is malformed or would leave loopback without permission."""
+
+    exit_code = 1  # as before the shared ConfigError: exit 2 stays "bad cell file"
 
 
 @dataclass
@@ -55,23 +58,23 @@ class BusConfig:
     def __post_init__(self) -> None:
         where = self.source
         if self.mode not in MODES:
-            raise BusConfigError(f"{where}: mode must be one of {MODES}, got {self.mode!r}")
+            raise BusConfigError(where, "", f"mode must be one of {MODES}, got {self.mode!r}")
         if self.connect is None:
             self.connect = [DEFAULT_ROUTER] if self.mode == "client" else []
         for name in ("listen", "connect"):
             eps = getattr(self, name)
             if not isinstance(eps, list) or not all(isinstance(e, str) for e in eps):
-                raise BusConfigError(f"{where}: {name} must be a list of endpoint strings")
+                raise BusConfigError(where, "", f"{name} must be a list of endpoint strings")
             for ep in eps:
                 check_endpoint(ep, self.allow_remote, f"{where}: {name}")
         if self.mode == "client" and not self.connect:
-            raise BusConfigError(f"{where}: a client needs at least one connect endpoint")
+            raise BusConfigError(where, "", "a client needs at least one connect endpoint")
         if self.mode == "client" and self.listen:
-            raise BusConfigError(f"{where}: a client does not listen; use mode peer or router")
+            raise BusConfigError(where, "", "a client does not listen; use mode peer or router")
         if self.mode == "router" and not self.listen:
-            raise BusConfigError(f"{where}: a router needs at least one listen endpoint")
+            raise BusConfigError(where, "", "a router needs at least one listen endpoint")
         if not self.connect_timeout > 0:
-            raise BusConfigError(f"{where}: connect_timeout must be > 0 seconds")
+            raise BusConfigError(where, "", "connect_timeout must be > 0 seconds")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "<dict>") -> BusConfig:
@@ -79,11 +82,11 @@ class BusConfig:
         `mode`, `listen`/`connect` (a list or {endpoints: [...]}), `scouting` (must stay
         off), `allow_remote`, `connect_timeout`. Unknown keys are errors, not ignored."""
         if not isinstance(data, dict):
-            raise BusConfigError(f"{source}: a bus config must be a mapping")
+            raise BusConfigError(source, "", "a bus config must be a mapping")
         known = {"mode", "listen", "connect", "scouting", "allow_remote", "connect_timeout"}
         unknown = sorted(set(data) - known)
         if unknown:
-            raise BusConfigError(f"{source}: unknown key(s) {', '.join(unknown)}")
+            raise BusConfigError(source, "", f"unknown key(s) {', '.join(unknown)}")
         _check_scouting_off(data.get("scouting", {}), source)
         kwargs: dict[str, Any] = {"source": source, "mode": data.get("mode", "client")}
         for name in ("listen", "connect"):
@@ -91,17 +94,17 @@ class BusConfig:
             if isinstance(value, dict):
                 extra = sorted(set(value) - {"endpoints"})
                 if extra:
-                    raise BusConfigError(f"{source}: {name}: unsupported key(s) {extra}")
+                    raise BusConfigError(source, "", f"{name}: unsupported key(s) {extra}")
                 value = value.get("endpoints", [])
             if value is not None:
                 kwargs[name] = value
         if "allow_remote" in data:
             if not isinstance(data["allow_remote"], bool):
-                raise BusConfigError(f"{source}: allow_remote must be true or false")
+                raise BusConfigError(source, "", "allow_remote must be true or false")
             kwargs["allow_remote"] = data["allow_remote"]
         if "connect_timeout" in data:
             if type(data["connect_timeout"]) not in (int, float):
-                raise BusConfigError(f"{source}: connect_timeout must be a number of seconds")
+                raise BusConfigError(source, "", "connect_timeout must be a number of seconds")
             kwargs["connect_timeout"] = float(data["connect_timeout"])
         return cls(**kwargs)
 
@@ -109,22 +112,19 @@ class BusConfig:
     def load(cls, path: str | Path) -> BusConfig:
         """Load a .json5, .json or .yaml/.yml bus config file."""
         path = Path(path)
+        suffix = path.suffix.lower()
+        if suffix in (".yaml", ".yml"):
+            return cls.from_dict(load_yaml(path, BusConfigError), str(path))
+        if suffix not in (".json5", ".json"):
+            raise BusConfigError(str(path), "(file)", "use a .json5, .json or .yaml file")
         try:
             text = path.read_text()
         except OSError as err:
-            raise BusConfigError(f"{path}: cannot read: {err.strerror}") from err
-        suffix = path.suffix.lower()
+            raise BusConfigError(str(path), "(file)", f"cannot read: {err.strerror}") from err
         try:
-            if suffix == ".json5":
-                data = _parse_json5(text)
-            elif suffix == ".json":
-                data = json.loads(text)
-            elif suffix in (".yaml", ".yml"):
-                data = yaml.safe_load(text)
-            else:
-                raise BusConfigError(f"{path}: use a .json5, .json or .yaml file")
-        except (json.JSONDecodeError, yaml.YAMLError, zenoh.ZError) as err:
-            raise BusConfigError(f"{path}: cannot parse: {err}") from err
+            data = _parse_json5(text) if suffix == ".json5" else json.loads(text)
+        except (json.JSONDecodeError, zenoh.ZError) as err:
+            raise BusConfigError(str(path), "(file)", f"cannot parse: {err}") from err
         return cls.from_dict(data, str(path))
 
     def to_zenoh(self) -> zenoh.Config:
@@ -158,25 +158,25 @@ def _parse_json5(text: str) -> Any:
 
 def _check_scouting_off(scouting: Any, source: str) -> None:
     if not isinstance(scouting, dict):
-        raise BusConfigError(f"{source}: scouting must be a mapping")
+        raise BusConfigError(source, "", "scouting must be a mapping")
     for kind, conf in scouting.items():
         if kind not in ("multicast", "gossip") or not isinstance(conf, dict):
-            raise BusConfigError(f"{source}: scouting: only multicast/gossip may be given")
+            raise BusConfigError(source, "", "scouting: only multicast/gossip may be given")
         if conf.get("enabled", False) is not False or set(conf) - {"enabled"}:
-            raise BusConfigError(f"{source}: scouting/{kind} must be {{enabled: false}}")
+            raise BusConfigError(source, "", f"scouting/{kind} must be {{enabled: false}}")
 
 
 def check_endpoint(endpoint: str, allow_remote: bool, where: str = "endpoint") -> None:
     """Refuse endpoints that could leave this machine unless remote use is allowed."""
     proto, sep, rest = endpoint.partition("/")
     if not sep or not proto or not rest:
-        raise BusConfigError(f"{where}: {endpoint!r} is not PROTO/ADDRESS")
+        raise BusConfigError(where, "", f"{endpoint!r} is not PROTO/ADDRESS")
     if proto.startswith("unixsock"):
         return
     address = rest.split("?", 1)[0].split("#", 1)[0]
     host, colon, port = address.rpartition(":")
     if not colon or not port.isdigit() or not host:
-        raise BusConfigError(f"{where}: {endpoint!r} needs HOST:PORT")
+        raise BusConfigError(where, "", f"{endpoint!r} needs HOST:PORT")
     if allow_remote:
         return
     name = host[1:-1] if host.startswith("[") and host.endswith("]") else host
@@ -186,7 +186,7 @@ def check_endpoint(endpoint: str, allow_remote: bool, where: str = "endpoint") -
         loopback = name == "localhost"
     if not loopback:
         raise BusConfigError(
-            f"{where}: {endpoint!r} is not on loopback (127.0.0.0/8 or [::1]); "
+            where, "", f"{endpoint!r} is not on loopback (127.0.0.0/8 or [::1]); "
             "set allow_remote: true for a multi-host deployment"
         )
 

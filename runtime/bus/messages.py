@@ -232,7 +232,7 @@ class Order(Message):
 
 
 @dataclass(kw_only=True)
-class Plan(Message):
+class PlanUpdate(Message):
     """The plan being executed: its steps as JSON data, its cost and makespan."""
 
     type: ClassVar[str] = "plan"
@@ -251,7 +251,7 @@ class Event(Message):
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.type: cls for cls in (Command, Query, Status, Heartbeat, Knowledge, Order, Plan, Event)
+    cls.type: cls for cls in (Command, Query, Status, Heartbeat, Knowledge, Order, PlanUpdate, Event)
 }
 
 

@@ -21,8 +21,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from runtime.bus.interface import Bus
-from runtime.bus.messages import Command, Event, Heartbeat, Knowledge, Order, Query, Status
-from runtime.bus.messages import Plan as PlanMessage
+from runtime.bus.messages import Command, Event, Heartbeat, Knowledge, Order, PlanUpdate, Query, Status
 from runtime.cell.actions import BY_NAME, NO_INFO, bindings, ground
 from runtime.exec import journal as J
 from runtime.exec.knowledge import Knowledge as KnowledgeBase
@@ -177,7 +176,7 @@ class Dispatcher:
                for s in steps]
         self.journal.append(J.PLAN, {"plan_version": self.version, "trigger": trigger,
                                      "detail": detail, "cost": cost, "steps": doc})
-        self.bus.publish(self.bus.keys.plan(), PlanMessage(
+        self.bus.publish(self.bus.keys.plan(), PlanUpdate(
             cell=self.bus.cell, plan_version=self.version, steps=doc, cost=cost))
         self.say(f"plan v{self.version} ({trigger}{': ' + detail if detail else ''}): "
                  f"{len(steps)} steps, cost {cost:.3f}")

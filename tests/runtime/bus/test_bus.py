@@ -21,7 +21,7 @@ from runtime.bus.messages import (
     Knowledge,
     Message,
     Order,
-    Plan,
+    PlanUpdate,
     Query,
     Status,
     decode,
@@ -44,7 +44,7 @@ SAMPLES: list[Message] = [
     Knowledge(cell=CELL, agent="robot2", item="assembly_pose", known=True, value=[1.0],
               source="robot2 guided by human1"),
     Order(cell=CELL, goal=[{"kind": "finished_part", "at": "storage_3", "count": 2}]),
-    Plan(cell=CELL, plan_version=2, steps=[{"action": "pick", "args": ["robot1"]}], cost=12.5),
+    PlanUpdate(cell=CELL, plan_version=2, steps=[{"action": "pick", "args": ["robot1"]}], cost=12.5),
     Event(cell=CELL, kind="dispatch", data={"action_id": "a1"}),
 ]
 
