@@ -26,6 +26,7 @@ from scipy.optimize import Bounds, LinearConstraint, milp
 from scipy.sparse import lil_matrix, vstack
 
 from runtime.cell.actions import NO_INFO, NOTHING
+from runtime.errors import PlanningError
 from runtime.planning.task import State, Task, Unit, parts_in
 
 
@@ -94,7 +95,8 @@ def lower_bound(task: Task, state: State, units: list[Unit],
     cases = [set(c) for r in range(len(problem.learn) + 1)
              for c in combinations(problem.learn, r)]
     if len(cases) > _MAX_CASES:
-        raise ValueError(f"too many learnable items for the case split: {len(problem.learn)}")
+        raise PlanningError("no lower bound", f"{len(problem.learn)} learnable items are too many "
+                            f"for the case split (at most {_MAX_CASES} cases)")
     best: float | None = None
     for case in cases:
         value = problem.solve(case, integral=False)

@@ -1,4 +1,4 @@
-"""Agent-aware action costs: paper Section IV, as resolved in DESIGN.md.
+"""Agent-aware action costs: paper Section IV, as resolved in docs/cost-model.md.
 
 Each term is a number or `math.inf` and carries its origin ("computed" or "pinned") so that
 `shopfloor costs` can explain every figure. The per-equation functions are public so that tests
@@ -8,7 +8,7 @@ can check each equation on its own, edge cases included.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -280,22 +280,22 @@ def cost_table(model: CostModel) -> dict:
             "cooperative": cooperative}
 
 
-def cooperative_options(model: CostModel) -> list[TeamCost]:
-    """Feasible guided placements: a human guides another agent placing an added part at a
-    product's assembly location (the paper's COOPERATE)."""
-    cell, out = model.cell, []
+def guided_placements(model: CostModel) -> Iterator[tuple[tuple[str, str, str], TeamCost]]:
+    """Every way a human can guide another agent through a product stage (the paper's
+    COOPERATE): (stage as (before, added, after), team cost at the product's assembly
+    location), feasible or not."""
+    cell = model.cell
     for product in cell.products.values():
-        for _, added, _ in product.stages():
-            for guide, g in cell.agents.items():
-                if g.is_robot:
-                    continue
+        for stage in product.stages():
+            for guide in (a.name for a in cell.agents.values() if not a.is_robot):
                 for lead in cell.agents:
-                    if lead == guide:
-                        continue
-                    team = model.team(guide, lead, added, product.at)
-                    if not math.isinf(team.total):
-                        out.append(team)
-    return out
+                    if lead != guide:
+                        yield stage, model.team(guide, lead, stage[1], product.at)
+
+
+def cooperative_options(model: CostModel) -> list[TeamCost]:
+    """The feasible guided placements."""
+    return [team for _, team in guided_placements(model) if not math.isinf(team.total)]
 
 
 def _num(value: float) -> float | str:

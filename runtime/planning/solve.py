@@ -106,7 +106,7 @@ def solve(cell: Cell, state: State, units: list[Unit], *, planner: str = "fd-opt
 
 
 def _lower_bound(full, state: State, units: list[Unit], upper: float) -> float | None:
-    from runtime.planning.bound import lower_bound
+    from runtime.planning.bound import lower_bound  # scipy's MILP loads only when a bound is asked for
 
     return lower_bound(full, state, units, upper)
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from runtime.cell.actions import NO_INFO, NOTHING, Atom
 from runtime.cell.model import Cell
-from runtime.planning.costs import CostModel
+from runtime.planning.costs import CostModel, guided_placements
 
 State = frozenset[Atom]
 
@@ -206,14 +206,10 @@ def build_task(cell: Cell, model: CostModel, state: State, goal: Iterable[tuple[
     for product in cell.products.values():
         for before, added, after in product.stages():
             static.add(("stage", before, added, after, product.at))
-            for guide, g in cell.agents.items():
-                if g.is_robot:
-                    continue
-                for lead in cell.agents:
-                    if lead != guide:
-                        team = model.team(guide, lead, added, product.at)
-                        offer(("can-guide", guide, lead, added, product.at),
-                              ("guide-cost", guide, lead, added, product.at), team.total)
+    for (_, added, _), team in guided_placements(model):
+        guide, lead = team.agents
+        offer(("can-guide", guide, lead, added, team.place),
+              ("guide-cost", guide, lead, added, team.place), team.total)
     goal_atoms = frozenset(atom for unit, part in goal
                            for atom in (("at", part, unit.at), ("kind", part, unit.kind)))
     objects = {
