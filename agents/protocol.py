@@ -19,14 +19,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import yaml
-
 from runtime.bus.config import BusConfig
 from runtime.bus.interface import Bus
 from runtime.bus.keys import check_id
 from runtime.bus.messages import Command, Heartbeat, Message, Query, Status
 from runtime.bus.session import ZenohBus
-from runtime.errors import ShopfloorError
+from runtime.config import FieldReader, load_yaml
+from runtime.errors import ConfigError, ShopfloorError
 from runtime.signals import Shutdown
 
 log = logging.getLogger(__name__)
@@ -290,6 +289,12 @@ class Adapter:
 # --------------------------------------------------------------------------- processes
 
 
+class AgentConfigError(ConfigError):
+    """A bad agent process config: names the file, the field and the problem."""
+
+    exit_code = 1  # what a bad agent file exited with before the shared ConfigError
+
+
 @dataclass
 class AgentConfig:
     """One agent process's YAML config: `cell`, `agent`, `bus` (a mapping or a path to a
@@ -306,28 +311,20 @@ class AgentConfig:
     def load(cls, path: str | Path) -> AgentConfig:
         """Read and check an agent YAML; errors name the file and the field."""
         path = Path(path)
-        try:
-            data = yaml.safe_load(path.read_text())
-        except OSError as err:
-            raise ShopfloorError(f"{path}: cannot read: {err.strerror}") from err
-        except yaml.YAMLError as err:
-            raise ShopfloorError(f"{path}: not YAML: {err}") from err
-        if not isinstance(data, dict):
-            raise ShopfloorError(f"{path}: an agent config must be a mapping")
+        r = FieldReader(str(path), AgentConfigError)
+        data = r.mapping(load_yaml(path, AgentConfigError), "(top level)")
         for key in ("cell", "agent"):
             if not isinstance(data.get(key), str):
-                raise ShopfloorError(f"{path}: {key}: required, a string")
+                raise r.fail(key, "required, a string")
         bus_conf = data.get("bus", {})
         if isinstance(bus_conf, str):
             bus = BusConfig.load(path.parent / bus_conf)
         else:
             bus = BusConfig.from_dict(bus_conf, f"{path}: bus")
-        period = data.get("heartbeat_period", 0.5)
-        if type(period) not in (int, float) or period <= 0:
-            raise ShopfloorError(f"{path}: heartbeat_period: must be a number > 0")
+        period = r.number(data.get("heartbeat_period", 0.5), "heartbeat_period", positive=True)
         options = {k: v for k, v in data.items()
                    if k not in ("cell", "agent", "bus", "heartbeat_period")}
-        return cls(data["cell"], check_id("agent", data["agent"]), bus, float(period), options,
+        return cls(data["cell"], check_id("agent", data["agent"]), bus, period, options,
                    str(path))
 
 

@@ -8,6 +8,7 @@ A robot with a Franka config gets the libfranka adapter instead of a simulated a
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import replace
 
 from agents.human import HumanProxy, Responder, ScriptedResponder
 from agents.protocol import Adapter
@@ -49,14 +50,15 @@ def start_team(cell: Cell, bus: Bus, *, time_scale: float, faults: dict[str, lis
 
 
 def _franka(bus: Bus, name: str, config: str, host: str | None, period: float) -> Adapter:
-    from dataclasses import replace
-
-    from agents.franka.adapter import FrankaAdapter  # imports franky: only when a Franka is asked for
-    from agents.franka.arm import ArmConfig
+    # Both load only when a Franka is asked for: the config pinocchio, the adapter franky.
+    # The file is checked before franky loads, so a bad one fails without the bindings.
+    from agents.franka.config import ArmConfig
 
     arm = ArmConfig.load(config)
     if arm.arm != name:
         raise ShopfloorError(f"{config}: agent is {arm.arm!r}, but it was given for {name!r}")
+    from agents.franka.adapter import FrankaAdapter
+
     return FrankaAdapter(bus, replace(arm, host=host) if host else arm, period)
 
 

@@ -23,7 +23,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from hmi.asr.recognizer import BACKENDS, PHRASES, make_recognizer
+from hmi.asr import BACKENDS, PHRASES
+from hmi.asr.recognizer import make_recognizer
 from hmi.audio import PcmSource
 from tests.support import speechgen  # the test corpus generator, shared with the tests
 

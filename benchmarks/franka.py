@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import socket
 import statistics
 import sys
 import threading
@@ -27,20 +26,15 @@ from pathlib import Path
 import numpy as np
 
 from agents.franka.adapter import FrankaAdapter
-from agents.franka.arm import ArmConfig, FrankaArm, pose_matrix
-from runtime.bus.config import BusConfig
+from agents.franka.arm import FrankaArm
+from agents.franka.config import ArmConfig, pose_matrix
+from runtime.bus.config import BusConfig, free_port
 from runtime.bus.messages import Command, Message, Status
 from runtime.bus.session import ZenohBus
 from tests.support.franka_sim import FrankaSim, SimPart
 
 REPO = Path(__file__).resolve().parent.parent
 MOVED_M = 0.001
-
-
-def free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
 
 
 class Latency:

@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 import pinocchio as pin
 
-from agents.franka.arm import ArmConfig, ConnectionLost, FrankaArm, MotionError, pose_record
+from agents.franka.arm import ConnectionLost, FrankaArm, MotionError
+from agents.franka.config import ArmConfig, pose_record
 from agents.protocol import Adapter, AgentConfig, Outcome, Report, serve
 from runtime.bus.interface import Bus
 from runtime.bus.messages import Command, Knowledge, Message, Query, Status

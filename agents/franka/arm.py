@@ -3,7 +3,8 @@
 This module knows nothing about the bus. `FrankaArm` turns PICK, PLACE, MOVE and COOPERATE
 into franky motions, checks every result by reading the robot's state (never by trusting the
 command), and turns every failure into a `MotionError` with a reason a person can act on.
-The same code drives a real arm and franky-sim: both speak the libfranka protocol.
+The same code drives a real arm and franky-sim: both speak the libfranka protocol. Its
+configuration is `agents.franka.config.ArmConfig`.
 
 Never import pylibfranka in a process that imports this module: the two bindings clash.
 """
@@ -12,33 +13,24 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import math
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 import franky
 import numpy as np
-import pinocchio as pin
-import yaml
 
-from runtime.errors import CellError
-from runtime.robots.kinematics import Robot as KinematicChain
+from agents.franka.config import ArmConfig, LocationPoses
+from runtime.robots.kinematics import KinematicChain
 
 log = logging.getLogger(__name__)
 FLANGE_FRAME = "link8"
 POLL_S = 0.02
 PLANNER_FAILED = "Motion planner failed"  # franky's message for a trajectory it cannot plan
 PLANNER_ATTEMPTS, PLANNER_SETTLE_S = 2, 0.2
-KNOWN_KEYS = {
-    "cell", "agent", "bus", "heartbeat_period",  # the agent process (agents.protocol)
-    "robot", "base", "locations", "paths", "parts", "motion", "gripper", "cooperate",
-    "reconnect",
-}
 
 
 class MotionError(Exception):
@@ -53,212 +45,8 @@ class ConnectionLost(MotionError):
     """The arm cannot be reached: refused, timed out or dropped mid-motion."""
 
 
-# ---- configuration ----------------------------------------------------------------
-
-
-def pose_matrix(xyz: Sequence[float], rpy_deg: Sequence[float] = (180.0, 0.0, 0.0)) -> np.ndarray:
-    """A 4x4 pose; the default orientation points the gripper straight down."""
-    out = np.eye(4)
-    out[:3, :3] = pin.rpy.rpyToMatrix(*(math.radians(a) for a in rpy_deg))
-    out[:3, 3] = xyz
-    return out
-
-
-@dataclass(frozen=True)
-class LocationPoses:
-    """Where the gripper goes at one location, in the cell frame: above it, and at it."""
-
-    approach: np.ndarray
-    grasp: np.ndarray
-
-
-@dataclass(frozen=True)
-class GripperSettings:
-    """Widths in metres, speed in m/s, force in N; a grasp 'holds' within `held_tolerance`."""
-
-    open_width: float = 0.08
-    speed: float = 0.1
-    force: float = 20.0
-    held_tolerance: float = 0.01
-    empty_width: float = 0.005
-    timeout_s: float = 10.0
-
-
-@dataclass(frozen=True)
-class CooperateSettings:
-    """Compliance while a human guides the arm (N/m, Nm/rad) and how long to wait at most."""
-
-    translational_stiffness: float = 60.0
-    rotational_stiffness: float = 10.0
-    timeout_s: float = 120.0
-
-
-@dataclass(frozen=True)
-class ArmConfig:
-    """Everything one arm's adapter needs; loaded from deploy/franka_<arm>.yaml."""
-
-    arm: str
-    cell: str
-    host: str
-    base: np.ndarray  # the arm's base pose in the cell frame
-    locations: Mapping[str, LocationPoses]
-    paths: Mapping[str, tuple[tuple[float, float, float], ...]] = field(default_factory=dict)
-    part_widths: Mapping[str, float] = field(default_factory=dict)
-    dynamics_factor: float = 0.2
-    move_speed: float = 0.15  # m/s while cruising along a MOVE path
-    lift: float = 0.05
-    tolerance: float = 0.01
-    motion_timeout_s: float = 30.0
-    gripper: GripperSettings = GripperSettings()
-    cooperate: CooperateSettings = CooperateSettings()
-    reconnect_initial_s: float = 0.5
-    reconnect_max_s: float = 10.0
-    enforce_realtime: bool = False  # True on a real arm's PREEMPT_RT controller PC
-
-    def to_base(self, cell_pose: np.ndarray) -> np.ndarray:
-        """A cell-frame pose in this arm's base frame (what libfranka speaks)."""
-        return np.linalg.inv(self.base) @ cell_pose
-
-    def to_cell(self, base_pose: np.ndarray) -> np.ndarray:
-        """A base-frame pose in the cell frame (what the planner and knowledge speak)."""
-        return self.base @ base_pose
-
-    @classmethod
-    def load(cls, path: str | Path) -> ArmConfig:
-        """Read and validate an arm file; any problem is a CellError naming the field."""
-        file = str(path)
-        try:
-            raw = yaml.safe_load(Path(path).read_text())
-        except (OSError, yaml.YAMLError) as err:
-            raise CellError(file, "-", f"cannot read: {err}") from err
-        return cls.from_dict(raw, file)
-
-    @classmethod
-    def from_dict(cls, raw: Any, file: str = "<config>") -> ArmConfig:
-        """Validate a parsed arm file (see deploy/franka_robot1.yaml for every field).
-
-        `cell`, `agent`, `bus` and `heartbeat_period` are the agent-process keys that
-        agents.protocol.AgentConfig reads; the rest describe the arm."""
-        if not isinstance(raw, dict):
-            raise CellError(file, "-", "must be a mapping")
-        unknown = sorted(set(raw) - KNOWN_KEYS)
-        if unknown:
-            raise CellError(file, unknown[0], f"unknown key (known: {', '.join(sorted(KNOWN_KEYS))})")
-        reader = _Reader(file)
-        robot = reader.mapping(raw, "robot")
-        host = reader.text(robot, "host", "robot.host")
-        if not host:
-            raise CellError(file, "robot.host", "must name the robot's address")
-        enforce_realtime = robot.get("enforce_realtime", False)
-        if not isinstance(enforce_realtime, bool):
-            raise CellError(file, "robot.enforce_realtime", "must be true or false")
-        base = reader.mapping(raw, "base")
-        base_xyz = reader.vector(base, "xyz", "base.xyz")
-        base_pose = pose_matrix(base_xyz, (0.0, 0.0, float(base.get("yaw_deg", 0.0))))
-        locations = {
-            name: LocationPoses(
-                reader.pose(reader.mapping(poses, "approach", f"locations.{name}"),
-                            f"locations.{name}.approach"),
-                reader.pose(reader.mapping(poses, "grasp", f"locations.{name}"),
-                            f"locations.{name}.grasp"),
-            )
-            for name, poses in reader.mapping(raw, "locations").items()
-        }
-        paths = {
-            name: tuple(
-                tuple(reader.vector({"p": p}, "p", f"paths.{name}[{i}]")) for i, p in enumerate(pts)
-            )
-            for name, pts in (raw.get("paths") or {}).items()
-        }
-        motion = raw.get("motion") or {}
-        gripper = raw.get("gripper") or {}
-        cooperate = raw.get("cooperate") or {}
-        reconnect = raw.get("reconnect") or {}
-        return cls(
-            arm=reader.text(raw, "agent", "agent"),
-            cell=reader.text(raw, "cell", "cell"),
-            host=host,
-            base=base_pose,
-            locations=locations,
-            paths=paths,
-            part_widths={
-                str(k): reader.number({"w": v}, "w", f"parts.{k}", 0.0, 0.08)
-                for k, v in (raw.get("parts") or {}).items()
-            },
-            dynamics_factor=reader.number(motion, "dynamics_factor", "motion.dynamics_factor",
-                                          0.01, 1.0, 0.2),
-            move_speed=reader.number(motion, "move_speed", "motion.move_speed", 0.01, 1.0, 0.15),
-            lift=reader.number(motion, "lift", "motion.lift", 0.0, 0.3, 0.05),
-            tolerance=reader.number(motion, "tolerance", "motion.tolerance", 0.0005, 0.1, 0.01),
-            motion_timeout_s=reader.number(motion, "timeout_s", "motion.timeout_s", 1, 600, 30),
-            gripper=GripperSettings(
-                **{k: reader.number(gripper, k, f"gripper.{k}", 0.0, 200.0, v)
-                   for k, v in vars(GripperSettings()).items()}
-            ),
-            cooperate=CooperateSettings(
-                **{k: reader.number(cooperate, k, f"cooperate.{k}", 0.0, 3600.0, v)
-                   for k, v in vars(CooperateSettings()).items()}
-            ),
-            reconnect_initial_s=reader.number(reconnect, "initial_s", "reconnect.initial_s",
-                                              0.05, 60, 0.5),
-            reconnect_max_s=reader.number(reconnect, "max_s", "reconnect.max_s", 0.1, 600, 10),
-            enforce_realtime=enforce_realtime,
-        )
-
-
-class _Reader:
-    """Field readers that raise CellError(file, field, problem)."""
-
-    def __init__(self, file: str) -> None:
-        self.file = file
-
-    def mapping(self, raw: Mapping, key: str, where: str | None = None) -> dict:
-        value = raw.get(key)
-        if not isinstance(value, dict):
-            raise CellError(self.file, f"{where}.{key}" if where else key, "must be a mapping")
-        return value
-
-    def text(self, raw: Mapping, key: str, where: str) -> str:
-        value = raw.get(key)
-        if not isinstance(value, str):
-            raise CellError(self.file, where, "must be a string")
-        return value
-
-    def number(self, raw: Mapping, key: str, where: str, low: float, high: float,
-               default: float | None = None) -> float:
-        value = raw.get(key, default)
-        if isinstance(value, bool) or not isinstance(value, int | float):
-            raise CellError(self.file, where, "must be a number")
-        if not low <= value <= high:
-            raise CellError(self.file, where, f"must be between {low} and {high}, not {value}")
-        return float(value)
-
-    def vector(self, raw: Mapping, key: str, where: str, size: int = 3) -> list[float]:
-        value = raw.get(key)
-        if (not isinstance(value, list) or len(value) != size
-                or not all(isinstance(v, int | float) for v in value)):
-            raise CellError(self.file, where, f"must be a list of {size} numbers")
-        return [float(v) for v in value]
-
-    def pose(self, raw: Mapping, where: str) -> np.ndarray:
-        rpy = self.vector(raw, "rpy_deg", f"{where}.rpy_deg") if "rpy_deg" in raw else None
-        return pose_matrix(self.vector(raw, "xyz", f"{where}.xyz"), rpy or (180.0, 0.0, 0.0))
-
-
-# ---- the arm ------------------------------------------------------------------------
-
-
 def _translation_error(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(a[:3, 3] - b[:3, 3]))
-
-
-def pose_record(cell_pose: np.ndarray) -> dict[str, list[float]]:
-    """A cell-frame pose as JSON-ready xyz (m) and rpy (degrees)."""
-    rpy = pin.rpy.matrixToRpy(cell_pose[:3, :3])
-    return {
-        "xyz": [round(float(v), 5) for v in cell_pose[:3, 3]],
-        "rpy_deg": [round(math.degrees(float(v)), 3) for v in rpy],
-    }
 
 
 class FrankaArm:

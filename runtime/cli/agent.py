@@ -12,6 +12,8 @@ KINDS = {
     "franka": "Franka arm through libfranka (agents.franka.adapter)",
     "human": "human worker proxy (agents.human): orders through a responder",
 }
+# The module whose `main(config, argv)` runs each kind.
+MODULES = {"sim": "agents.sim", "franka": "agents.franka.adapter", "human": "agents.human"}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -41,7 +43,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
         raise ShopfloorError("agent: --config FILE is required")
     # Import only the requested kind: franka pulls in hardware bindings the others avoid.
     try:
-        module = importlib.import_module(f"agents.{args.kind}")
+        module = importlib.import_module(MODULES[args.kind])
     except ImportError as err:
         raise ShopfloorError(f"agent kind {args.kind!r} is not available: {err}") from err
     return int(module.main(config, rest))

@@ -18,8 +18,7 @@ from runtime.bus.session import ZenohBus
 from runtime.cell.model import Cell
 from runtime.cli._common import open_cell
 from runtime.errors import ShopfloorError
-from runtime.exec import journal as J
-from runtime.planning.task import goal_units, initial_state
+from runtime.planning.solve import PLANNERS
 from runtime.signals import Shutdown
 
 if TYPE_CHECKING:
@@ -60,7 +59,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true",
                    help="continue the run recorded in the journal")
     _bus_options(p, listen=True)
-    p.add_argument("--planner", default="fd-opt", choices=("fd-opt", "fd-mono", "lama", "popf"))
+    p.add_argument("--planner", default="fd-opt", choices=PLANNERS)
     p.add_argument("--time-limit", type=float, default=60.0, help="planning budget per plan, s")
     p.add_argument("--computed", action="store_true", help="costs without pinned terms")
     p.add_argument("--keep-running", action="store_true",
@@ -160,8 +159,7 @@ def _responder(args: argparse.Namespace, cell: Cell) -> Callable[[], Responder] 
 
 def cmd_run(args: argparse.Namespace) -> int:
     from agents.team import start_team, stop_team
-    from runtime.exec.dispatcher import Dispatcher, restore
-    from runtime.exec.knowledge import Knowledge
+    from runtime.exec.daemon import Daemon, RunOptions
 
     cell = open_cell(args.cell)
     if args.cycles < 1:
@@ -182,93 +180,40 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise ShopfloorError(f"--franka {spec!r}: expected ROBOT=CONFIG[@HOST] for a robot "
                                  "of the cell")
         franka[robot] = (config, host or None)
-    path = Path(args.journal or f".shopfloor/{cell.name}.journal")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    records = J.replay(path) if args.resume else []
-    if args.resume:
-        start = next((r["data"] for r in records if r["kind"] == J.START), None)
-        if start is None:
-            raise ShopfloorError(f"{path}: nothing to resume (no run recorded)")
-        cycles, computed = start["cycles"], start["computed"]
-    else:
-        if path.exists() and path.stat().st_size:
-            kept = path.with_suffix(f".{time.strftime('%Y%m%d-%H%M%S')}.journal")
-            path.rename(kept)  # never lose an earlier run's record
-        cycles, computed = args.cycles, args.computed
-    journal = J.Journal(path)
 
     def say(msg: str) -> None:
         if not args.quiet:
             print(f"[run] {msg}", file=sys.stderr, flush=True)
 
-    kb = Knowledge(cell, initial_state(cell, cycles), goal_units(cell, cycles), computed=computed)
+    options = RunOptions(cycles=args.cycles, computed=args.computed, planner=args.planner,
+                         time_limit=args.time_limit, time_scale=args.time_scale,
+                         keep_running=args.keep_running, max_seconds=args.max_seconds,
+                         journal=Path(args.journal) if args.journal else None,
+                         resume=args.resume)
+    daemon = Daemon(cell, options, say=say)
     config = _bus_config(args, daemon=True)
     team, team_bus = [], None
     with Shutdown() as stop, ZenohBus.open(config, cell.name) as bus:
-        d = Dispatcher(kb, bus, journal, planner=args.planner, time_limit=args.time_limit,
-                       time_scale=args.time_scale, keep_running=args.keep_running, say=say)
+        daemon.attach(bus)
         try:
             if args.sim_agents:
                 team_bus = _team_bus(args, config, cell)
                 team = start_team(cell, team_bus, time_scale=args.time_scale, faults=faults,
                                   franka=franka, responder=_responder(args, cell))
             say(f"bus: {config.describe()}; waiting for {len(cell.agents)} agents")
-            d.wait_for_agents(timeout=max(5.0, 3 * cell.execution.heartbeat_timeout))
-            for agent in set(cell.agents) - kb.lost:
-                bus.wait_for_subscriber(bus.keys.cmd(agent), timeout=2.0)
-            if args.resume:
-                n = restore(d, records)
-                say(f"resumed from {path}: {len(d.executed)} actions recorded, {n} in flight")
-                d.query_in_flight(timeout=cell.execution.heartbeat_timeout)
-                d.replan("resume", f"restart with {len(d.flights)} actions still running")
-            else:
-                journal.append(J.START, {"cell": cell.name, "source": cell.source,
-                                         "cycles": cycles, "computed": computed,
-                                         "goal": [[u.kind, u.at] for u in kb.goal]})
-                from runtime.exec.replan import replan
-
-                first = replan(kb, kb.state, None, planner=args.planner,
-                               time_limit=args.time_limit, unavailable=frozenset())
-                d.planning_seconds += first.seconds
-                if first.plan is None:
-                    d.no_plan = first.reason
-                    say(f"NO PLAN: {first.reason}")
-                else:
-                    d.adopt(first.plan.steps, "start", "", first.plan.total_cost)
-            budget = args.max_seconds or 120.0 + 10 * args.time_scale * sum(
-                cell.duration(s.action) for s in d.steps.values())
-            began, planned_before = time.monotonic(), d.planning_seconds
-            reason = _run_until(d, began + budget, stop)
-            loop_s = time.monotonic() - began - (d.planning_seconds - planned_before)
-            d.emit("finished", reason=reason, goal_reached=kb.goal_reached())
+            daemon.wait_for_agents()
+            daemon.start()
+            report = daemon.run_until(stop).to_json()
         finally:
             stop_team(team)
             if team_bus is not None:
                 team_bus.close()
-            d.close()
-    report = {
-        "goal_reached": kb.goal_reached(), "reason": reason, "plan_versions": d.version,
-        "replans": d.replans, "executed": [e.to_json() for e in d.executed],
-        "cost": round(sum(e.step.cost for e in d.executed if e.status == "succeeded"), 6),
-        "final_state": kb.atoms(), "journal": str(path),
-        "timing": {"planning_s": round(d.planning_seconds, 4),
-                   "execution_s": round(loop_s, 4)},
-    }
+            daemon.close()
     if args.json:
         print(json.dumps(report, indent=2))
     else:
         _print_report(report)
     return 0 if report["goal_reached"] else 4
-
-
-def _run_until(d, deadline: float, stop: Shutdown) -> str:
-    """Run the dispatcher; a SIGTERM ends the run between events (the journal is complete)."""
-    result: list[str] = []
-    worker = threading.Thread(target=lambda: result.append(d.run(deadline)), daemon=True)
-    worker.start()
-    if stop.wait(until=lambda: not worker.is_alive()):
-        return "stopped by signal"
-    return result[0] if result else "dispatcher stopped"
 
 
 def _print_report(report: dict) -> None:

@@ -10,7 +10,12 @@ import argparse
 import json
 import sys
 
+from hmi.asr import BACKENDS
 from runtime.errors import ShopfloorError
+
+# Every `shopfloor` call imports this module to build its parser, so the handlers import
+# the speech stack (pyttsx3, numpy, scipy, pocketsphinx) and the bus themselves;
+# hmi.asr itself is only names.
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -75,8 +80,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _recognizer_options(p: argparse.ArgumentParser) -> None:
-    # The names repeat hmi.asr.recognizer.BACKENDS: importing it here would load scipy on every call.
-    p.add_argument("--backend", choices=("pocketsphinx", "vosk"), default="pocketsphinx",
+    p.add_argument("--backend", choices=BACKENDS, default="pocketsphinx",
                    help="recognizer: pocketsphinx (built-in model, default) or vosk")
     p.add_argument("--vosk-model", metavar="DIR", default=None,
                    help="vosk model directory (default: $SHOPFLOOR_VOSK_MODEL)")

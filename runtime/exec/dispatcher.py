@@ -21,14 +21,25 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from runtime.bus.interface import Bus
-from runtime.bus.messages import Command, Event, Heartbeat, Knowledge, Order, PlanUpdate, Query, Status
+from runtime.bus.messages import (
+    ActionState,
+    Command,
+    Event,
+    Heartbeat,
+    Knowledge,
+    Order,
+    PlanUpdate,
+    Query,
+    Role,
+    Status,
+)
 from runtime.cell.actions import BY_NAME, NO_INFO, bindings, ground
 from runtime.exec import journal as J
-from runtime.exec.knowledge import Knowledge as KnowledgeBase
-from runtime.exec.replan import replan
+from runtime.exec.knowledge import KnowledgeBase
+from runtime.exec.replan import ReplanOutcome, replan
 from runtime.planning.plan import PlanStep, describe
 from runtime.planning.schedule import precedence
-from runtime.planning.task import Unit, with_supply
+from runtime.planning.task import State, Unit, with_supply
 
 
 @dataclass
@@ -39,16 +50,24 @@ class Flight:
     step: PlanStep
     plan_version: int
     deadline: float
-    states: dict[str, str]  # agent -> last state
+    states: dict[str, ActionState | None]  # agent -> last state, None until it reports
     learned: list[dict[str, Any]] = field(default_factory=list)
+
+    @classmethod
+    def sent(cls, action_id: str, step: PlanStep, plan_version: int, timeout: float) -> Flight:
+        """A step whose commands are leaving now (or, after a restart, left earlier)."""
+        return cls(action_id, step, plan_version, time.monotonic() + timeout,
+                   dict.fromkeys(step.agents))
 
 
 @dataclass
 class Executed:
+    """A step that ended, as the run report lists it."""
+
     action_id: str
     step: PlanStep
     plan_version: int
-    status: str
+    status: ActionState  # succeeded or failed
     reason: str | None = None
 
     def to_json(self) -> dict[str, Any]:
@@ -56,6 +75,18 @@ class Executed:
                 "agents": list(self.step.agents), "args": list(self.step.args),
                 "status": self.status, "plan_version": self.plan_version, "cost": self.step.cost,
                 "reason": self.reason}
+
+
+@dataclass
+class History:
+    """What a dispatcher did before a restart, rebuilt from its journal
+    (`runtime.exec.recovery`): the last plan version, the replans, the steps that ended and
+    those still in flight."""
+
+    version: int = 0
+    replans: list[dict[str, Any]] = field(default_factory=list)
+    executed: list[Executed] = field(default_factory=list)
+    in_flight: list[Flight] = field(default_factory=list)
 
 
 def cost_place(step: PlanStep) -> tuple[str, str, str]:
@@ -92,109 +123,168 @@ def command_details(kb: KnowledgeBase, step: PlanStep) -> dict[str, Any]:
 
 class Dispatcher:
     """Executes plans for one cell. `run()` returns when the goal is reached or no plan is
-    left (unless `keep_running`), or at `deadline`."""
+    left (unless `keep_running`), or at `deadline`.
+
+    One thread drives it; only `snapshot` is also called from the bus's threads (it answers
+    state queries)."""
 
     def __init__(self, kb: KnowledgeBase, bus: Bus, journal: J.Journal, *,
                  planner: str = "fd-opt", time_limit: float = 60.0, time_scale: float = 1.0,
                  keep_running: bool = False, say: Callable[[str], None] | None = None) -> None:
-        self.kb, self.bus, self.journal = kb, bus, journal
-        self.planner, self.time_limit, self.time_scale = planner, time_limit, time_scale
-        self.keep_running = keep_running
-        self.say = say or (lambda _m: None)
-        ex = kb.cell.execution
-        self.hb_timeout = ex.heartbeat_timeout
-        self.version = 0
-        self.steps: dict[int, PlanStep] = {}
-        self.after: dict[int, set[int]] = {}
-        self.waits: dict[int, set[str]] = {}  # new step -> in-flight action ids it waits for
-        self.pending: list[int] = []
-        self.done_steps: set[int] = set()
-        self.flights: dict[str, Flight] = {}
-        self.executed: list[Executed] = []
-        self.replans: list[dict[str, Any]] = []
-        self.last_beat: dict[str, float] = {}
-        self.stuck: dict[str, str] = {}  # agent -> action id it timed out on
-        self.no_plan: str | None = None
-        self.planning_seconds = 0.0  # time spent replanning inside the loop
-        self.events: queue.Queue = bus.queue_subscribe(
+        self._kb, self._bus, self._journal = kb, bus, journal
+        self._planner, self._time_limit, self._time_scale = planner, time_limit, time_scale
+        self._keep_running = keep_running
+        self._say = say or (lambda _m: None)
+        self._hb_timeout = kb.cell.execution.heartbeat_timeout
+        self._version = 0
+        self._steps: dict[int, PlanStep] = {}
+        self._after: dict[int, set[int]] = {}
+        self._waits: dict[int, set[str]] = {}  # new step -> in-flight action ids it waits for
+        self._pending: list[int] = []
+        self._done_steps: set[int] = set()
+        self._flights: dict[str, Flight] = {}
+        self._executed: list[Executed] = []
+        self._replans: list[dict[str, Any]] = []
+        self._last_beat: dict[str, float] = {}
+        self._stuck: dict[str, str] = {}  # agent -> action id it timed out on
+        self._no_plan: str | None = None
+        self._planning_seconds = 0.0  # time spent planning, for the report's timing
+        self._events: queue.Queue = bus.queue_subscribe(
             [bus.keys.all_status(), bus.keys.all_heartbeats(), bus.keys.all_knowledge(),
              bus.keys.order()])
         self._state_queryable = bus.declare_state_queryable(self.snapshot)
 
+    # -- what the daemon reads -----------------------------------------------------
+
+    @property
+    def kb(self) -> KnowledgeBase:
+        """What the dispatcher believes; its effects and knowledge are applied here."""
+        return self._kb
+
+    @property
+    def version(self) -> int:
+        """The current plan version (0 before the first plan)."""
+        return self._version
+
+    @property
+    def plan(self) -> list[PlanStep]:
+        """The steps of the current plan, dispatched or not."""
+        return list(self._steps.values())
+
+    @property
+    def replans(self) -> list[dict[str, Any]]:
+        """Every plan adopted after the first: {plan_version, trigger, detail}."""
+        return list(self._replans)
+
+    @property
+    def executed(self) -> list[Executed]:
+        """The steps that ended, in the order they ended."""
+        return list(self._executed)
+
+    @property
+    def in_flight(self) -> list[str]:
+        """The action ids dispatched and not yet ended."""
+        return list(self._flights)
+
+    @property
+    def planning_seconds(self) -> float:
+        """Time spent planning so far."""
+        return self._planning_seconds
+
+    @property
+    def no_plan(self) -> str | None:
+        """Why there is no plan, while there is none."""
+        return self._no_plan
+
     # -- planning ------------------------------------------------------------------
 
-    def projected(self):
+    def first_plan(self) -> None:
+        """Plan a new run. Unlike `replan`, nothing is journaled as a replan: there is no
+        plan to replace."""
+        first = replan(self._kb, self._kb.state, None, planner=self._planner,
+                       time_limit=self._time_limit, unavailable=frozenset())
+        self._planning_seconds += first.seconds
+        if first.plan is None:
+            self._no_plan = first.reason
+            self._say(f"NO PLAN: {first.reason}")
+        else:
+            self._adopt(first.plan.steps, "start", "", first.plan.total_cost)
+
+    def replan(self, trigger: str, detail: str, *, keep_if_no_worse: bool = False) -> None:
+        """Plan the rest from the state the actions in flight will leave, and adopt the new
+        plan, or keep the current one when `keep_if_no_worse` and it is no dearer."""
+        remaining = [self._steps[i] for i in self._pending]
+        decision = replan(self._kb, self._projected(), remaining, planner=self._planner,
+                          time_limit=self._time_limit, unavailable=frozenset(self._stuck),
+                          keep_if_no_worse=keep_if_no_worse)
+        self._planning_seconds += decision.seconds
+        self._journal.append(J.REPLAN, {"trigger": trigger, "detail": detail,
+                                        "outcome": decision.outcome, "reason": decision.reason,
+                                        "seconds": round(decision.seconds, 4)})
+        self._emit("replan", trigger=trigger, detail=detail, outcome=decision.outcome,
+                   reason=decision.reason, seconds=round(decision.seconds, 4))
+        if decision.outcome == ReplanOutcome.KEPT:
+            self._say(f"replan ({trigger}: {detail}): kept plan v{self._version}, "
+                      f"{decision.reason}")
+            return
+        if decision.outcome == ReplanOutcome.NO_PLAN:
+            self._no_plan = decision.reason
+            self._pending, self._steps, self._after = [], {}, {}
+            self._say(f"replan ({trigger}: {detail}): NO PLAN: {decision.reason}; holding")
+            return
+        self._no_plan = None
+        self._adopt(decision.plan.steps, trigger, detail, decision.plan.total_cost)
+
+    def _projected(self) -> State:
         """The state once every action in flight has succeeded."""
-        state = self.kb.state
-        for f in self.flights.values():
+        state = self._kb.state
+        for f in self._flights.values():
             state = ground(f.step.action, f.step.args).apply(state)
         return state
 
-    def replan(self, trigger: str, detail: str, *, keep_if_no_worse: bool = False) -> None:
-        remaining = [self.steps[i] for i in self.pending]
-        decision = replan(self.kb, self.projected(), remaining, planner=self.planner,
-                          time_limit=self.time_limit, unavailable=frozenset(self.stuck),
-                          keep_if_no_worse=keep_if_no_worse)
-        self.planning_seconds += decision.seconds
-        self.journal.append(J.REPLAN, {"trigger": trigger, "detail": detail,
-                                       "outcome": decision.outcome, "reason": decision.reason,
-                                       "seconds": round(decision.seconds, 4)})
-        self.emit("replan", trigger=trigger, detail=detail, outcome=decision.outcome,
-                  reason=decision.reason, seconds=round(decision.seconds, 4))
-        if decision.outcome == "kept":
-            self.say(f"replan ({trigger}: {detail}): kept plan v{self.version}, {decision.reason}")
-            return
-        if decision.outcome == "no_plan":
-            self.no_plan = decision.reason
-            self.pending, self.steps, self.after = [], {}, {}
-            self.say(f"replan ({trigger}: {detail}): NO PLAN: {decision.reason}; holding")
-            return
-        self.no_plan = None
-        self.adopt(decision.plan.steps, trigger, detail, decision.plan.total_cost)
-
-    def adopt(self, steps: list[PlanStep], trigger: str, detail: str, cost: float) -> None:
-        self.version += 1
-        self.steps = {s.index: s for s in steps}
-        self.after = {i: set(p) for i, p in precedence(steps).items()}
+    def _adopt(self, steps: list[PlanStep], trigger: str, detail: str, cost: float) -> None:
+        self._version += 1
+        self._steps = {s.index: s for s in steps}
+        self._after = {i: set(p) for i, p in precedence(steps).items()}
         # New steps wait for the in-flight steps they interfere with (same agent or atoms).
-        flying = list(self.flights.values())
-        self.waits = {}
+        flying = list(self._flights.values())
+        self._waits = {}
         if flying:
             carried = [PlanStep(-k - 1, f.step.action, f.step.args, f.step.agents, f.step.cost)
                        for k, f in enumerate(flying)]
             order = precedence(carried + steps)
             for s in steps:
-                self.waits[s.index] = {flying[-i - 1].action_id for i in order[s.index] if i < 0}
-                self.after[s.index] = {i for i in order[s.index] if i > 0}
-        self.pending = [s.index for s in steps]
-        self.done_steps = set()
+                self._waits[s.index] = {flying[-i - 1].action_id for i in order[s.index] if i < 0}
+                self._after[s.index] = {i for i in order[s.index] if i > 0}
+        self._pending = [s.index for s in steps]
+        self._done_steps = set()
         if trigger != "start":
-            self.replans.append({"plan_version": self.version, "trigger": trigger,
-                                 "detail": detail})
+            self._replans.append({"plan_version": self._version, "trigger": trigger,
+                                  "detail": detail})
         doc = [{"index": s.index, "action": s.action, "agents": list(s.agents),
-                "args": list(s.args), "cost": s.cost, "after": sorted(self.after[s.index])}
+                "args": list(s.args), "cost": s.cost, "after": sorted(self._after[s.index])}
                for s in steps]
-        self.journal.append(J.PLAN, {"plan_version": self.version, "trigger": trigger,
-                                     "detail": detail, "cost": cost, "steps": doc})
-        self.bus.publish(self.bus.keys.plan(), PlanUpdate(
-            cell=self.bus.cell, plan_version=self.version, steps=doc, cost=cost))
-        self.say(f"plan v{self.version} ({trigger}{': ' + detail if detail else ''}): "
-                 f"{len(steps)} steps, cost {cost:.3f}")
+        self._journal.append(J.PLAN, {"plan_version": self._version, "trigger": trigger,
+                                      "detail": detail, "cost": cost, "steps": doc})
+        self._bus.publish(self._bus.keys.plan(), PlanUpdate(
+            cell=self._bus.cell, plan_version=self._version, steps=doc, cost=cost))
+        self._say(f"plan v{self._version} ({trigger}{': ' + detail if detail else ''}): "
+                  f"{len(steps)} steps, cost {cost:.3f}")
 
     # -- dispatch ------------------------------------------------------------------
 
-    def busy(self) -> set[str]:
-        return {a for f in self.flights.values() for a in f.step.agents}
+    def _busy(self) -> set[str]:
+        return {a for f in self._flights.values() for a in f.step.agents}
 
-    def dispatch_ready(self) -> None:
+    def _dispatch_ready(self) -> None:
         """Send every step that may start now. Their dispatch records are made durable
         together, before any command leaves (write-ahead)."""
-        busy = self.busy() | set(self.kb.lost) | set(self.stuck)
+        busy = self._busy() | set(self._kb.lost) | set(self._stuck)
         ready = []
-        for index in self.pending:
-            step = self.steps[index]
-            if not self.after[index] <= self.done_steps or self.waits.get(index, set()) & set(
-                    self.flights):
+        for index in self._pending:
+            step = self._steps[index]
+            if not self._after[index] <= self._done_steps or self._waits.get(index, set()) & set(
+                    self._flights):
                 continue
             if set(step.agents) & busy:
                 continue
@@ -202,249 +292,232 @@ class Dispatcher:
             busy |= set(step.agents)
         if not ready:
             return
-        commands = [self.prepare(step) for step in ready]
-        self.journal.sync()
+        commands = [self._prepare(step) for step in ready]
+        self._journal.sync()
         for step, batch in zip(ready, commands):
-            self.pending.remove(step.index)
+            self._pending.remove(step.index)
             for key, cmd in batch:
-                self.bus.publish(key, cmd)
-            self.emit("dispatch", action_id=batch[0][1].action_id, step=step.index,
-                      what=describe(step))
-            self.say(f"-> {batch[0][1].action_id} {describe(step)}")
+                self._bus.publish(key, cmd)
+            self._emit("dispatch", action_id=batch[0][1].action_id, step=step.index,
+                       what=describe(step))
+            self._say(f"-> {batch[0][1].action_id} {describe(step)}")
 
-    def prepare(self, step: PlanStep) -> list[tuple[str, Command]]:
+    def _prepare(self, step: PlanStep) -> list[tuple[str, Command]]:
         """Record a step as in flight and build its commands (one per participant)."""
-        action_id = f"v{self.version}s{step.index}"
-        cell = self.kb.cell
-        duration = cell.duration(step.action) * self.time_scale
-        timeout = duration * cell.execution.timeout_factor + self.hb_timeout
-        details = command_details(self.kb, step)
-        roles = {step.agents[0]: "partner", step.agents[1]: "lead"} if \
-            step.action == "cooperate" else {step.agents[0]: "lead"}
-        self.flights[action_id] = Flight(action_id, step, self.version,
-                                         time.monotonic() + timeout,
-                                         dict.fromkeys(step.agents, "sent"))
-        self.journal.append(J.DISPATCH, {"action_id": action_id, "plan_version": self.version,
-                                         "index": step.index, "action": step.action,
-                                         "args": list(step.args), "agents": list(step.agents),
-                                         "cost": step.cost, "timeout": timeout}, sync=False)
-        return [(self.bus.keys.cmd(agent), Command(
-            cell=self.bus.cell, action_id=action_id, plan_version=self.version, agent=agent,
+        action_id = f"v{self._version}s{step.index}"
+        cell = self._kb.cell
+        duration = cell.duration(step.action) * self._time_scale
+        timeout = duration * cell.execution.timeout_factor + self._hb_timeout
+        details = command_details(self._kb, step)
+        roles = {step.agents[0]: Role.PARTNER, step.agents[1]: Role.LEAD} if \
+            step.action == "cooperate" else {step.agents[0]: Role.LEAD}
+        self._flights[action_id] = Flight.sent(action_id, step, self._version, timeout)
+        self._journal.append(J.DISPATCH, {"action_id": action_id, "plan_version": self._version,
+                                          "index": step.index, "action": step.action,
+                                          "args": list(step.args), "agents": list(step.agents),
+                                          "cost": step.cost, "timeout": timeout}, sync=False)
+        return [(self._bus.keys.cmd(agent), Command(
+            cell=self._bus.cell, action_id=action_id, plan_version=self._version, agent=agent,
             action=step.action, args=list(step.args), agents=list(step.agents), role=role,
             duration=duration, timeout=timeout, details=details)) for agent, role in roles.items()]
 
     # -- events --------------------------------------------------------------------
 
-    def on_status(self, st: Status) -> None:
-        flight = self.flights.get(st.action_id or "")
+    def _on_status(self, st: Status) -> None:
+        flight = self._flights.get(st.action_id or "")
         ignored = flight is None or st.plan_version != flight.plan_version or \
             st.agent not in flight.states
-        self.journal.append(J.STATUS, {"action_id": st.action_id, "agent": st.agent,
-                                       "state": st.state, "reason": st.reason,
-                                       "plan_version": st.plan_version, "ignored": ignored},
-                            sync=False)
-        if st.agent in self.stuck and self.stuck[st.agent] == st.action_id and st.final:
-            del self.stuck[st.agent]  # the hung agent has come back
-            self.say(f"{st.agent} answered again after its timeout")
+        self._journal.append(J.STATUS, {"action_id": st.action_id, "agent": st.agent,
+                                        "state": st.state, "reason": st.reason,
+                                        "plan_version": st.plan_version, "ignored": ignored},
+                             sync=False)
+        if st.agent in self._stuck and self._stuck[st.agent] == st.action_id and st.final:
+            del self._stuck[st.agent]  # the hung agent has come back
+            self._say(f"{st.agent} answered again after its timeout")
         if ignored:
             return
         flight.states[st.agent] = st.state
         flight.learned += st.learned
-        if st.state == "failed":
-            self.finish(flight, "failed", st.reason or "failed")
-            self.kb.banned.add(cost_place(flight.step))
+        if st.state == ActionState.FAILED:
+            self._finish(flight, ActionState.FAILED, st.reason or "failed")
+            self._kb.banned.add(cost_place(flight.step))
             self.replan("failure", f"{describe(flight.step)} failed: {st.reason}")
-        elif all(s == "succeeded" for s in flight.states.values()):
-            self.finish(flight, "succeeded")
+        elif all(s == ActionState.SUCCEEDED for s in flight.states.values()):
+            self._finish(flight, ActionState.SUCCEEDED)
 
-    def finish(self, flight: Flight, result: str, reason: str | None = None) -> None:
-        del self.flights[flight.action_id]
-        if result == "succeeded":
-            self.kb.apply(flight.step)
+    def _finish(self, flight: Flight, result: ActionState, reason: str | None = None) -> None:
+        del self._flights[flight.action_id]
+        if result == ActionState.SUCCEEDED:
+            self._kb.apply(flight.step)
             for entry in flight.learned:
-                self.kb.values[(flight.step.agents[-1], entry["item"])] = entry.get("value")
-            if flight.plan_version == self.version:
-                self.done_steps.add(flight.step.index)
-        self.executed.append(Executed(flight.action_id, flight.step, flight.plan_version, result,
-                                      reason))
-        self.journal.append(J.DONE, {"action_id": flight.action_id, "result": result,
-                                     "reason": reason, "plan_version": flight.plan_version,
-                                     "action": flight.step.action, "args": list(flight.step.args),
-                                     "agents": list(flight.step.agents), "cost": flight.step.cost,
-                                     "learned": flight.learned}, sync=False)
-        self.emit("done", action_id=flight.action_id, result=result, reason=reason,
-                  what=describe(flight.step), agents=list(flight.step.agents),
-                  action_version=flight.plan_version)
-        self.say(f"<- {flight.action_id} {result}{': ' + reason if reason else ''}")
+                self._kb.values[(flight.step.agents[-1], entry["item"])] = entry.get("value")
+            if flight.plan_version == self._version:
+                self._done_steps.add(flight.step.index)
+        self._executed.append(Executed(flight.action_id, flight.step, flight.plan_version,
+                                       result, reason))
+        self._journal.append(J.DONE, {"action_id": flight.action_id, "result": result,
+                                      "reason": reason, "plan_version": flight.plan_version,
+                                      "action": flight.step.action,
+                                      "args": list(flight.step.args),
+                                      "agents": list(flight.step.agents),
+                                      "cost": flight.step.cost, "learned": flight.learned},
+                             sync=False)
+        self._emit("done", action_id=flight.action_id, result=result, reason=reason,
+                   what=describe(flight.step), agents=list(flight.step.agents),
+                   action_version=flight.plan_version)
+        self._say(f"<- {flight.action_id} {result}{': ' + reason if reason else ''}")
 
-    def on_heartbeat(self, hb: Heartbeat) -> None:
-        self.last_beat[hb.agent] = time.monotonic()
-        if hb.agent in self.kb.lost:
-            self.kb.lost.discard(hb.agent)
-            self.say(f"{hb.agent} is back")
+    def _on_heartbeat(self, hb: Heartbeat) -> None:
+        self._last_beat[hb.agent] = time.monotonic()
+        if hb.agent in self._kb.lost:
+            self._kb.lost.discard(hb.agent)
+            self._say(f"{hb.agent} is back")
             self.replan("agent_back", f"{hb.agent} sends heartbeats again",
-                        keep_if_no_worse=self.no_plan is None)
+                        keep_if_no_worse=self._no_plan is None)
 
-    def on_knowledge(self, k: Knowledge) -> None:
-        changed = self.kb.learn(k.agent, k.item, k.known, k.value)
-        self.journal.append(J.KNOWLEDGE, {"agent": k.agent, "item": k.item, "known": k.known,
-                                          "value": k.value, "source": k.source})
-        self.emit("knowledge", agent=k.agent, item=k.item, known=k.known, changed=changed)
+    def _on_knowledge(self, k: Knowledge) -> None:
+        changed = self._kb.learn(k.agent, k.item, k.known, k.value)
+        self._journal.append(J.KNOWLEDGE, {"agent": k.agent, "item": k.item, "known": k.known,
+                                           "value": k.value, "source": k.source})
+        self._emit("knowledge", agent=k.agent, item=k.item, known=k.known, changed=changed)
         if changed:
             verb = "learned" if k.known else "lost"
             self.replan("knowledge", f"{k.agent} {verb} {k.item} ({k.source})",
                         keep_if_no_worse=True)
 
-    def on_order(self, o: Order) -> None:
+    def _on_order(self, o: Order) -> None:
         units = [Unit(g["kind"], g["at"]) for g in o.goal for _ in range(g["count"])]
-        bad = [u for u in units if u.at not in self.kb.cell.locations
-               or u.kind not in self.kb.cell.kinds()]
+        bad = [u for u in units if u.at not in self._kb.cell.locations
+               or u.kind not in self._kb.cell.kinds()]
         if bad:
-            self.say(f"order rejected: unknown kind or location in {o.goal}")
-            self.emit("order_rejected", goal=o.goal)
+            self._say(f"order rejected: unknown kind or location in {o.goal}")
+            self._emit("order_rejected", goal=o.goal)
             return
-        self.kb.add_goal(units)
-        self.kb.state = with_supply(self.kb.cell, self.kb.state, units)
-        self.journal.append(J.GOAL, {"units": [[u.kind, u.at] for u in units]})
+        self._kb.add_goal(units)
+        self._kb.state = with_supply(self._kb.cell, self._kb.state, units)
+        self._journal.append(J.GOAL, {"units": [[u.kind, u.at] for u in units]})
         self.replan("order", f"{len(units)} more: " + ", ".join(
             f"{g['count']} {g['kind']} at {g['at']}" for g in o.goal))
 
-    def check_time(self) -> None:
+    def _check_time(self) -> None:
         now = time.monotonic()
-        for flight in list(self.flights.values()):
-            if now > flight.deadline and flight.action_id in self.flights:
+        for flight in list(self._flights.values()):
+            if now > flight.deadline and flight.action_id in self._flights:
                 for agent in flight.step.agents:
-                    if flight.states.get(agent) != "succeeded":
-                        self.stuck[agent] = flight.action_id
-                self.finish(flight, "failed", "timeout")
-                self.kb.banned.add(cost_place(flight.step))
+                    if flight.states.get(agent) != ActionState.SUCCEEDED:
+                        self._stuck[agent] = flight.action_id
+                self._finish(flight, ActionState.FAILED, "timeout")
+                self._kb.banned.add(cost_place(flight.step))
                 self.replan("timeout", f"{describe(flight.step)} timed out")
-        for agent in self.kb.cell.agents:
-            seen = self.last_beat.get(agent)
-            if agent in self.kb.lost or seen is None or now - seen <= self.hb_timeout:
+        for agent in self._kb.cell.agents:
+            seen = self._last_beat.get(agent)
+            if agent in self._kb.lost or seen is None or now - seen <= self._hb_timeout:
                 continue
-            self.kb.lost.add(agent)
-            self.say(f"{agent} lost: no heartbeat for {now - seen:.1f} s")
-            for flight in [f for f in self.flights.values() if agent in f.step.agents]:
-                self.finish(flight, "failed", f"{agent} lost")
+            self._kb.lost.add(agent)
+            self._say(f"{agent} lost: no heartbeat for {now - seen:.1f} s")
+            for flight in [f for f in self._flights.values() if agent in f.step.agents]:
+                self._finish(flight, ActionState.FAILED, f"{agent} lost")
             self.replan("agent_lost", f"no heartbeat from {agent} for {now - seen:.1f} s")
 
     # -- the loop ------------------------------------------------------------------
 
     def wait_for_agents(self, timeout: float) -> None:
-        """Wait for the first heartbeat of every agent; those silent are lost from the start."""
+        """Wait for the first heartbeat of every agent; those silent are lost from the start.
+        Then wait (up to 2 s each) for the others to listen for commands, since
+        subscriptions travel apart from heartbeats."""
         deadline = time.monotonic() + timeout
-        while time.monotonic() < deadline and set(self.last_beat) < set(self.kb.cell.agents):
-            self.handle(timeout=0.05)
-        for agent in set(self.kb.cell.agents) - set(self.last_beat):
-            self.kb.lost.add(agent)
-            self.say(f"{agent} sent no heartbeat: treated as lost")
+        while time.monotonic() < deadline and set(self._last_beat) < set(self._kb.cell.agents):
+            self._handle(timeout=0.05)
+        for agent in set(self._kb.cell.agents) - set(self._last_beat):
+            self._kb.lost.add(agent)
+            self._say(f"{agent} sent no heartbeat: treated as lost")
+        for agent in set(self._kb.cell.agents) - self._kb.lost:
+            self._bus.wait_for_subscriber(self._bus.keys.cmd(agent), timeout=2.0)
 
-    def handle(self, timeout: float) -> None:
+    def _handle(self, timeout: float) -> None:
         try:
-            msg = self.events.get(timeout=timeout)
+            msg = self._events.get(timeout=timeout)
         except queue.Empty:
             return
         match msg:
             case Status():
-                self.on_status(msg)
+                self._on_status(msg)
             case Heartbeat():
-                self.on_heartbeat(msg)
+                self._on_heartbeat(msg)
             case Knowledge():
-                self.on_knowledge(msg)
+                self._on_knowledge(msg)
             case Order():
-                self.on_order(msg)
+                self._on_order(msg)
 
-    def finished(self) -> bool:
-        return not self.flights and not self.pending
+    def _idle(self) -> bool:
+        return not self._flights and not self._pending
 
     def run(self, deadline: float) -> str:
         """Dispatch and react until done; returns the reason it stopped."""
         while True:
-            self.dispatch_ready()
-            if self.finished() and not self.keep_running:
-                if self.no_plan is not None:
-                    return f"no plan: {self.no_plan}"
-                if self.kb.goal_reached():
+            self._dispatch_ready()
+            if self._idle() and not self._keep_running:
+                if self._no_plan is not None:
+                    return f"no plan: {self._no_plan}"
+                if self._kb.goal_reached():
                     return "goal reached"
                 self.replan("failure", "plan finished but the goal is not reached")
                 continue
             if time.monotonic() > deadline:
                 return "deadline reached"
-            self.handle(timeout=0.02)
-            while not self.events.empty():
-                self.handle(timeout=0)
-            self.check_time()
+            self._handle(timeout=0.02)
+            while not self._events.empty():
+                self._handle(timeout=0)
+            self._check_time()
+
+    # -- after a restart -----------------------------------------------------------
+
+    def resume(self, history: History) -> None:
+        """Take over what the journal says happened before a restart; the actions it shows
+        in flight are in flight again, to be asked about (`query_in_flight`)."""
+        self._version = max(self._version, history.version)
+        self._replans += history.replans
+        self._executed += history.executed
+        self._flights.update((f.action_id, f) for f in history.in_flight)
 
     def query_in_flight(self, timeout: float) -> None:
         """After a restart: ask each agent about the actions the journal shows in flight."""
-        for flight in self.flights.values():
+        for flight in self._flights.values():
             for agent in flight.step.agents:
-                self.bus.publish(self.bus.keys.cmd(agent), Query(
-                    cell=self.bus.cell, action_id=flight.action_id,
+                self._bus.publish(self._bus.keys.cmd(agent), Query(
+                    cell=self._bus.cell, action_id=flight.action_id,
                     plan_version=flight.plan_version, agent=agent))
         deadline = time.monotonic() + timeout
-        while self.flights and time.monotonic() < deadline and any(
-                s == "sent" for f in self.flights.values() for s in f.states.values()):
-            self.handle(timeout=0.05)
-        for flight in list(self.flights.values()):
+        while self._flights and time.monotonic() < deadline and any(
+                s is None for f in self._flights.values() for s in f.states.values()):
+            self._handle(timeout=0.05)
+        for flight in list(self._flights.values()):
             states = set(flight.states.values())
-            if states & {"sent", "unknown"}:
-                self.finish(flight, "failed", "not known to its agent after restart")
+            if states & {None, ActionState.UNKNOWN}:
+                self._finish(flight, ActionState.FAILED, "not known to its agent after restart")
 
     # -- reporting -----------------------------------------------------------------
 
-    def emit(self, kind: str, **data: Any) -> None:
-        self.bus.publish(self.bus.keys.events(), Event(cell=self.bus.cell, kind=kind,
-                                                       plan_version=self.version, data=data))
+    def announce_end(self, reason: str) -> None:
+        """Tell monitors the run is over (`shopfloor watch` ends on this event)."""
+        self._emit("finished", reason=reason, goal_reached=self._kb.goal_reached())
+
+    def _emit(self, kind: str, **data: Any) -> None:
+        self._bus.publish(self._bus.keys.events(), Event(cell=self._bus.cell, kind=kind,
+                                                         plan_version=self._version, data=data))
 
     def snapshot(self) -> dict[str, Any]:
-        done = [e for e in self.executed if e.status == "succeeded"]
-        return {"cell": self.kb.cell.name, "plan_version": self.version,
-                "done": len(done), "total": len(done) + len(self.flights) + len(self.pending),
+        """The daemon's state as `shopfloor status` shows it."""
+        done = [e for e in self._executed if e.status == ActionState.SUCCEEDED]
+        return {"cell": self._kb.cell.name, "plan_version": self._version,
+                "done": len(done), "total": len(done) + len(self._flights) + len(self._pending),
                 "cost_so_far": round(sum(e.step.cost for e in done), 6),
                 "running": [{"action_id": f.action_id, "what": describe(f.step)}
-                            for f in self.flights.values()],
-                "lost": sorted(self.kb.lost), "no_plan": self.no_plan,
-                "goal": [[u.kind, u.at] for u in self.kb.goal], "state": self.kb.atoms()}
+                            for f in self._flights.values()],
+                "lost": sorted(self._kb.lost), "no_plan": self._no_plan,
+                "goal": [[u.kind, u.at] for u in self._kb.goal], "state": self._kb.atoms()}
 
     def close(self) -> None:
-        self.bus.undeclare(self._state_queryable)
-        self.journal.close()
-
-
-def restore(d: Dispatcher, records: list[dict[str, Any]]) -> int:
-    """Rebuild a dispatcher from a journal: state, goal, knowledge, what was executed, and the
-    actions that were in flight when the daemon stopped (they go back into flight, to be asked
-    about). Returns how many actions were in flight."""
-    in_flight: dict[str, dict[str, Any]] = {}
-    for rec in records:
-        data, kind = rec["data"], rec["kind"]
-        if kind == J.PLAN:
-            d.version = max(d.version, data["plan_version"])
-            if data["trigger"] != "start":
-                d.replans.append({"plan_version": data["plan_version"],
-                                  "trigger": data["trigger"], "detail": data["detail"]})
-        elif kind == J.DISPATCH:
-            in_flight[data["action_id"]] = data
-        elif kind == J.DONE:
-            in_flight.pop(data["action_id"], None)
-            step = PlanStep(0, data["action"], tuple(data["args"]), tuple(data["agents"]),
-                            data["cost"])
-            if data["result"] == "succeeded":
-                d.kb.apply(step)
-            d.executed.append(Executed(data["action_id"], step, data["plan_version"],
-                                       data["result"], data["reason"]))
-        elif kind == J.KNOWLEDGE:
-            d.kb.learn(data["agent"], data["item"], data["known"], data["value"])
-        elif kind == J.GOAL:
-            units = [Unit(k, at) for k, at in data["units"]]
-            d.kb.add_goal(units)
-            d.kb.state = with_supply(d.kb.cell, d.kb.state, units)
-    for action_id, data in in_flight.items():
-        step = PlanStep(data["index"], data["action"], tuple(data["args"]),
-                        tuple(data["agents"]), data["cost"])
-        d.flights[action_id] = Flight(action_id, step, data["plan_version"],
-                                      time.monotonic() + data["timeout"],
-                                      dict.fromkeys(step.agents, "sent"))
-    return len(in_flight)
+        """Stop answering state queries and close the journal."""
+        self._bus.undeclare(self._state_queryable)
+        self._journal.close()

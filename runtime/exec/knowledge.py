@@ -20,7 +20,10 @@ from runtime.planning.task import State, Unit, achieved, bind_units, knowledge_o
 
 
 @dataclass
-class Knowledge:
+class KnowledgeBase:
+    """The runtime's beliefs about one cell: state, goal, lost agents, values learned, and
+    the (agent, action, place) entries that failed and are avoided when replanning."""
+
     cell: Cell
     state: State
     goal: list[Unit]

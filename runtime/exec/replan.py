@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from enum import StrEnum
 
 from runtime.errors import PlanningError
-from runtime.exec.knowledge import Knowledge
+from runtime.exec.knowledge import KnowledgeBase
 from runtime.planning.plan import Plan, PlanStep, Step, validate
 from runtime.planning.solve import solve
 from runtime.planning.task import State, build_task
@@ -20,15 +21,26 @@ from runtime.planning.task import State, build_task
 _EPS = 1e-6
 
 
+class ReplanOutcome(StrEnum):
+    """What replanning decided; journaled and sent in `replan` events as its value."""
+
+    ADOPTED = "adopted"
+    KEPT = "kept"
+    NO_PLAN = "no_plan"
+
+
 @dataclass
 class Decision:
-    outcome: str  # adopted | kept | no_plan
+    """The outcome of one replanning: the plan to adopt (None when kept or when there is
+    none), why, and how long planning took."""
+
+    outcome: ReplanOutcome
     plan: Plan | None
     reason: str
     seconds: float
 
 
-def replan(kb: Knowledge, projected: State, remaining: list[PlanStep] | None, *,
+def replan(kb: KnowledgeBase, projected: State, remaining: list[PlanStep] | None, *,
            planner: str, time_limit: float, unavailable: frozenset[str] = frozenset(),
            keep_if_no_worse: bool = False) -> Decision:
     """Plan from `projected`; `remaining` are the old plan's steps not yet started."""
@@ -45,19 +57,20 @@ def replan(kb: Knowledge, projected: State, remaining: list[PlanStep] | None, *,
         except PlanningError as err:
             reason = str(err)
     if fresh is None:
-        return Decision("no_plan", None, reason, time.monotonic() - start)
+        return Decision(ReplanOutcome.NO_PLAN, None, reason, time.monotonic() - start)
     if keep_if_no_worse and remaining:
         task = build_task(kb.cell, kb.costs(unavailable), projected,
                           [(u, fresh.bindings[i]) for i, u in enumerate(goal)])
         try:
             steps, _ = validate(task, [Step(s.action, s.args) for s in remaining])
         except PlanningError as err:
-            return Decision("adopted", fresh, f"the remaining plan is invalid: {err}",
+            return Decision(ReplanOutcome.ADOPTED, fresh, f"the remaining plan is invalid: {err}",
                             time.monotonic() - start)
         old = sum(s.cost for s in steps)
         if old <= fresh.total_cost + _EPS:
-            return Decision("kept", None, f"remaining plan still optimal ({old:.3f})",
+            return Decision(ReplanOutcome.KEPT, None, f"remaining plan still optimal ({old:.3f})",
                             time.monotonic() - start)
-        return Decision("adopted", fresh, f"new plan cheaper: {fresh.total_cost:.3f} < {old:.3f}",
+        return Decision(ReplanOutcome.ADOPTED, fresh,
+                        f"new plan cheaper: {fresh.total_cost:.3f} < {old:.3f}",
                         time.monotonic() - start)
-    return Decision("adopted", fresh, "", time.monotonic() - start)
+    return Decision(ReplanOutcome.ADOPTED, fresh, "", time.monotonic() - start)

@@ -30,7 +30,7 @@ import pinocchio as pin
 
 from runtime.cell.model import Cell
 from runtime.errors import ShopfloorError
-from runtime.robots.kinematics import IkSettings, Robot, load_robot
+from runtime.robots.kinematics import IkSettings, KinematicChain, load_robot
 
 # Bump when the algorithm (including the IK constants in IkSettings) changes: old caches are
 # then recomputed.
@@ -274,7 +274,7 @@ def _cpu_seconds() -> float:
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
-def _metadata(robot: Robot, params: MapParams) -> dict:
+def _metadata(robot: KinematicChain, params: MapParams) -> dict:
     """What identifies a map: robot, URDF content, tool frame, parameters, algorithm."""
     return {
         "robot": robot.name,
@@ -287,7 +287,7 @@ def _metadata(robot: Robot, params: MapParams) -> dict:
     }
 
 
-def cache_path(robot: Robot, params: MapParams) -> Path:
+def cache_path(robot: KinematicChain, params: MapParams) -> Path:
     """Cache file of a map; the name hashes everything that changes its content."""
     identity = _metadata(robot, params)
     identity.pop("urdf")  # the same file content elsewhere is the same map

@@ -153,7 +153,7 @@ def _segment_distance(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.nda
     return np.linalg.norm(gap, axis=1)
 
 
-class Robot:
+class KinematicChain:
     """A serial arm: its Pinocchio model reduced to the chain that carries the tool frame."""
 
     def __init__(
@@ -437,7 +437,7 @@ class Robot:
         return success, q, pos_err, rot_err
 
 
-def load_robot(spec: str) -> Robot:
+def load_robot(spec: str) -> KinematicChain:
     """Load "panda" (Franka Panda from example-robot-data, fingers locked) or a URDF path.
 
     `path/arm.urdf#tool0` names the tool frame; without it the last frame Pinocchio lists is
@@ -446,8 +446,8 @@ def load_robot(spec: str) -> Robot:
     """
     name, _, tip = spec.partition("#")
     if name == "panda":
-        return Robot("panda", find_panda_urdf(), tip or PANDA_TIP, PANDA_LINK_RADIUS)
+        return KinematicChain("panda", find_panda_urdf(), tip or PANDA_TIP, PANDA_LINK_RADIUS)
     path = Path(name)
     if not path.is_file():
         raise ShopfloorError(f"robot {spec!r}: not 'panda' and not a URDF file")
-    return Robot(path.stem, path, tip or None)
+    return KinematicChain(path.stem, path, tip or None)

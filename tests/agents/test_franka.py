@@ -19,13 +19,8 @@ pytest.importorskip("franky")
 pytest.importorskip("franky_sim")
 
 from agents.franka.adapter import FrankaAdapter  # noqa: E402
-from agents.franka.arm import (  # noqa: E402
-    ArmConfig,
-    ConnectionLost,
-    FrankaArm,
-    MotionError,
-    pose_matrix,
-)
+from agents.franka.arm import ConnectionLost, FrankaArm, MotionError  # noqa: E402
+from agents.franka.config import ArmConfig, pose_matrix  # noqa: E402
 from agents.human import HumanProxy, ScriptedResponder  # noqa: E402
 from runtime.bus.messages import Command, Knowledge  # noqa: E402
 from tests.support.franka_sim import FrankaSim, Mount, SimPart, free_loopback_address  # noqa: E402
@@ -78,26 +73,6 @@ def cell_xyz(arm: FrankaArm) -> np.ndarray:
 def assert_at(arm: FrankaArm, cell_pose: np.ndarray) -> None:
     error = np.linalg.norm(cell_xyz(arm) - cell_pose[:3, 3])
     assert error < CM, f"{arm.config.arm} is {error * 100:.2f} cm from its target"
-
-
-def test_config_maps_cell_poses_to_the_base_frame():
-    # robot2 stands at x = 1 m facing -x, so the workspace at x = 0.5 is 0.5 m ahead of it.
-    config = ArmConfig.load(DEPLOY / "franka_robot2.yaml")
-    cell = config.locations["workspace"].grasp
-    base = config.to_base(cell)
-    assert np.allclose(base[:3, 3], [0.5, 0.0, cell[2, 3]])
-    assert np.allclose(base[:3, 2], [0.0, 0.0, -1.0])  # still pointing down
-    assert np.allclose(config.to_cell(base), cell)
-
-
-def test_config_errors_name_the_field(tmp_path):
-    from runtime.errors import CellError
-
-    bad = tmp_path / "arm.yaml"
-    text = (DEPLOY / "franka_robot1.yaml").read_text().replace("force: 20.0", "force: -3")
-    bad.write_text(text)
-    with pytest.raises(CellError, match="gripper.force"):
-        ArmConfig.load(bad)
 
 
 @pytest.mark.slow

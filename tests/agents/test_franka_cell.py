@@ -13,7 +13,7 @@ import pytest
 pytest.importorskip("franky")
 pytest.importorskip("franky_sim")
 
-from agents.franka.arm import ArmConfig  # noqa: E402
+from agents.franka.config import ArmConfig  # noqa: E402
 from runtime.exec.journal import DONE, replay  # noqa: E402
 from tests.support.franka_sim import FrankaSim, Mount, SimPart, free_loopback_address  # noqa: E402
 from tests.support.processes import REPO, SHOPFLOOR, endpoint  # noqa: E402

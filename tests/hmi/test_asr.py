@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from hmi.asr.recognizer import VOSK_MODEL_ENV, Recognizer, command_for, make_recognizer
+from hmi.asr import VOSK_MODEL_ENV, command_for
+from hmi.asr.recognizer import Recognizer, make_recognizer
 from hmi.audio import PcmSource
 from runtime.errors import ShopfloorError
 from tests.support import speechgen

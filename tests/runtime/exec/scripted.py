@@ -1,0 +1,182 @@
+"""A scripted team for in-process tests of the execution layer: test doubles of the agent
+processes on a `MemoryNetwork`, plus a dispatcher and a recorder of its events.
+
+A `ScriptedAgent` answers each command at once with accepted, running and succeeded, or as
+its script says for its k-th command (1-based): `fail` (accepted, running, failed), `hang`
+(accepted, running, then nothing) or `crash` (nothing, and no heartbeat any more). Queries
+are answered from its record, "unknown" for an action it never saw, as the real adapters
+do (those are tested in tests/agents). The memory bus delivers synchronously, so answers
+are queued for the dispatcher before its `publish` returns; only heartbeats come from a
+thread, and they decide nothing but liveness.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+from runtime.bus.messages import ActionState, Command, Event, Heartbeat, Message, Query, Status
+from runtime.cell.loader import load_cell
+from runtime.cell.model import Cell
+from runtime.exec.dispatcher import Dispatcher
+from runtime.exec.journal import Journal
+from runtime.exec.knowledge import KnowledgeBase
+from runtime.planning.task import goal_units, initial_state
+from tests.support.memory_bus import MemoryBus, MemoryNetwork
+from tests.support.processes import REPO
+
+PAPER_CELL = REPO / "domains" / "paper_cell"
+BEAT_PERIOD = 0.05
+
+
+def paper_cell(heartbeat_timeout: float | None = None) -> Cell:
+    """The paper's cell; a short `heartbeat_timeout` makes losses and timeouts quick."""
+    cell = load_cell(PAPER_CELL)
+    if heartbeat_timeout is None:
+        return cell
+    return dataclasses.replace(cell, execution=dataclasses.replace(
+        cell.execution, heartbeat_timeout=heartbeat_timeout))
+
+
+class ScriptedAgent:
+    """One agent process, as scripted (see the module docstring)."""
+
+    def __init__(self, bus: MemoryBus, name: str, script: dict[int, str] | None = None) -> None:
+        self.bus, self.name = bus, name
+        self.script = dict(script or {})
+        self.commands: list[Command] = []
+        self.queries: list[Query] = []
+        self.records: dict[str, Status] = {}  # action id -> last status sent
+        self.alive = True
+        self._seq = 0
+        self._lock = threading.Lock()
+        bus.subscribe(bus.keys.cmd(name), self._on_message)
+
+    def beat(self) -> None:
+        with self._lock:
+            if not self.alive:
+                return
+            self._seq += 1
+            seq = self._seq
+        self.bus.publish(self.bus.keys.heartbeat(self.name),
+                         Heartbeat(cell=self.bus.cell, agent=self.name, seq=seq))
+
+    def remember(self, action_id: str, plan_version: int, state: ActionState) -> None:
+        """Hold a status for `action_id` as if it had been sent before a restart."""
+        self.records[action_id] = Status(cell=self.bus.cell, action_id=action_id,
+                                         plan_version=plan_version, agent=self.name, state=state)
+
+    def _on_message(self, msg: Message) -> None:
+        if not self.alive:
+            return
+        if isinstance(msg, Query):
+            self.queries.append(msg)
+            known = self.records.get(msg.action_id or "")
+            self._publish(known or Status(cell=self.bus.cell, action_id=msg.action_id,
+                                          plan_version=msg.plan_version, agent=self.name,
+                                          state=ActionState.UNKNOWN))
+            return
+        assert isinstance(msg, Command)
+        self.commands.append(msg)
+        fault = self.script.get(len(self.commands))
+        if fault == "crash":
+            with self._lock:
+                self.alive = False
+            return
+        for state in (ActionState.ACCEPTED, ActionState.RUNNING):
+            self._answer(msg, state)
+        if fault == "hang":
+            return
+        if fault == "fail":
+            self._answer(msg, ActionState.FAILED, reason="scripted failure")
+            return
+        info = msg.details.get("info")
+        learned = [{"item": info, "value": msg.details["location"]}] if (
+            msg.action == "cooperate" and msg.role == "lead" and info) else []
+        self._answer(msg, ActionState.SUCCEEDED, learned=learned)
+
+    def _answer(self, cmd: Command, state: ActionState, reason: str | None = None,
+                learned: list[dict[str, Any]] | None = None) -> None:
+        status = Status(cell=self.bus.cell, action_id=cmd.action_id,
+                        plan_version=cmd.plan_version, agent=self.name, state=state,
+                        reason=reason, learned=learned or [])
+        self.records[cmd.action_id] = status
+        self._publish(status)
+
+    def _publish(self, status: Status) -> None:
+        self.bus.publish(self.bus.keys.status(self.name), status)
+
+
+class ScriptedTeam:
+    """A `ScriptedAgent` for every agent of a cell, each on its own bus, all beating."""
+
+    def __init__(self, network: MemoryNetwork, cell: Cell,
+                 scripts: dict[str, dict[int, str]] | None = None) -> None:
+        scripts = scripts or {}
+        self.agents = {name: ScriptedAgent(network.bus(cell.name), name, scripts.get(name))
+                       for name in cell.agents}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._beat, daemon=True)
+
+    def __getitem__(self, name: str) -> ScriptedAgent:
+        return self.agents[name]
+
+    def __enter__(self) -> ScriptedTeam:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+        for agent in self.agents.values():
+            agent.bus.close()
+
+    def _beat(self) -> None:
+        while True:
+            for agent in self.agents.values():
+                agent.beat()
+            if self._stop.wait(BEAT_PERIOD):
+                return
+
+
+class EventLog:
+    """Every event the dispatcher emits, as a monitor receives them."""
+
+    def __init__(self, bus: MemoryBus) -> None:
+        self.events: list[Event] = []
+        bus.subscribe(bus.keys.events(), self._on)
+
+    def _on(self, msg: Message) -> None:
+        if isinstance(msg, Event):
+            self.events.append(msg)
+
+    def of(self, kind: str) -> list[dict]:
+        return [e.data for e in self.events if e.kind == kind]
+
+
+def dispatcher(network: MemoryNetwork, cell: Cell, journal: Path, *, cycles: int = 1,
+               time_scale: float = 0.0) -> Dispatcher:
+    """A dispatcher for a new run of `cell` on its own bus; `time_scale` 0 gives timeouts of
+    one heartbeat timeout."""
+    kb = KnowledgeBase(cell, initial_state(cell, cycles), goal_units(cell, cycles))
+    return Dispatcher(kb, network.bus(cell.name), Journal(journal), time_scale=time_scale)
+
+
+def start(d: Dispatcher) -> None:
+    """Wait for the agents and make the first plan, as the daemon does."""
+    d.wait_for_agents(timeout=2.0)
+    d.first_plan()
+
+
+def finish(d: Dispatcher, seconds: float = 20.0) -> str:
+    """Run until the end, or for at most `seconds`; returns why it stopped."""
+    return d.run(time.monotonic() + seconds)
+
+
+def run(d: Dispatcher, seconds: float = 20.0) -> str:
+    """`start` and `finish`."""
+    start(d)
+    return finish(d, seconds)

@@ -1,0 +1,192 @@
+"""An in-memory `Bus` (runtime.bus.interface) for in-process tests of the execution layer.
+
+Buses made on one `MemoryNetwork` reach each other like peers of one Zenoh network: a
+publication goes to every matching subscription of every bus on it, the state query to the
+queryable of any of them. Key expressions take Zenoh's wildcards `*` (exactly one chunk)
+and `**` (any number of chunks). Every message is encoded with `to_json` and decoded for
+each subscriber, as on the real bus, so what cannot cross the wire fails here too.
+
+Delivery is synchronous: `publish` returns once every subscriber's callback has run, on
+the publisher's thread, in subscription order. A test therefore sees a fixed order of
+events with no sleeps; the dispatcher's queue still decouples its loop from publishers.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import queue
+import threading
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass
+from typing import Any
+
+from runtime.bus.keys import Keys
+from runtime.bus.messages import BusMessageError, Message, decode
+
+log = logging.getLogger(__name__)
+
+
+def intersects(a: str, b: str) -> bool:
+    """True when key expressions `a` and `b` match at least one key in common."""
+    return _meet(tuple(a.split("/")), tuple(b.split("/")))
+
+
+def _meet(a: tuple[str, ...], b: tuple[str, ...]) -> bool:
+    if a and a[0] == "**":
+        return _meet(a[1:], b) or (bool(b) and _meet(a, b[1:]))
+    if b and b[0] == "**":
+        return _meet(b, a)
+    if not a or not b:
+        return not a and not b
+    return (a[0] == b[0] or "*" in (a[0], b[0])) and _meet(a[1:], b[1:])
+
+
+@dataclass(eq=False)
+class _Subscription:
+    bus: MemoryBus
+    key: str
+    callback: Callable[[Message], None]
+
+
+@dataclass(eq=False)
+class _Queryable:
+    bus: MemoryBus
+    key: str
+    fn: Callable[[], dict[str, Any]]
+
+
+class MemoryNetwork:
+    """What the buses of one test share: their subscriptions and queryables."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._subscriptions: list[_Subscription] = []
+        self._queryables: list[_Queryable] = []
+
+    def bus(self, cell: str) -> MemoryBus:
+        """A new bus of `cell` on this network."""
+        return MemoryBus(self, cell)
+
+    def _add(self, entity: _Subscription | _Queryable) -> None:
+        with self._lock:
+            (self._subscriptions if isinstance(entity, _Subscription)
+             else self._queryables).append(entity)
+
+    def _remove(self, entity: _Subscription | _Queryable) -> None:
+        with self._lock:
+            for entities in (self._subscriptions, self._queryables):
+                if entity in entities:
+                    entities.remove(entity)
+
+    def _matching(self, key: str) -> list[_Subscription]:
+        with self._lock:
+            return [s for s in self._subscriptions if intersects(s.key, key)]
+
+    def _queryable(self, key: str) -> _Queryable | None:
+        with self._lock:
+            return next((q for q in self._queryables if intersects(q.key, key)), None)
+
+
+class MemoryBus:
+    """A bus of one cell on a `MemoryNetwork`; see the module docstring for its semantics."""
+
+    def __init__(self, network: MemoryNetwork, cell: str) -> None:
+        self.network = network
+        self.keys = Keys(cell)
+        self.cell = cell
+        self._lock = threading.Lock()
+        self._declared: list[_Subscription | _Queryable] = []
+        self._closed = False
+
+    def __enter__(self) -> MemoryBus:
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def publish(self, key: str, msg: Message) -> None:
+        if self._closed:
+            raise RuntimeError(f"publish on {key} after the bus was closed")
+        if msg.cell != self.cell:
+            raise BusMessageError(f"message for cell {msg.cell!r} on the bus of {self.cell!r}")
+        if "*" in key:
+            raise ValueError(f"publish needs a key without wildcards, got {key!r}")
+        payload = msg.to_json()
+        for sub in self.network._matching(key):
+            sub.bus._deliver(sub, key, payload)
+
+    def subscribe(self, key: str, callback: Callable[[Message], None]) -> Any:
+        sub = _Subscription(self, key, callback)
+        self._declare(sub)
+        return sub
+
+    def queue_subscribe(self, keys: Iterable[str]) -> queue.Queue[Message]:
+        events: queue.Queue[Message] = queue.Queue()
+        for key in keys:
+            self.subscribe(key, events.put)
+        return events
+
+    def declare_state_queryable(self, fn: Callable[[], dict[str, Any]]) -> Any:
+        qbl = _Queryable(self, self.keys.state(), fn)
+        self._declare(qbl)
+        return qbl
+
+    def query_state(self, timeout: float = 1.0) -> dict[str, Any] | None:
+        """The answer of the first state queryable on the network, through JSON; None when
+        there is none or it fails (as ZenohBus, which logs the error reply)."""
+        qbl = self.network._queryable(self.keys.state())
+        if qbl is None:
+            return None
+        try:
+            data = json.loads(json.dumps(qbl.fn(), allow_nan=False))
+        except Exception:
+            log.exception("state queryable failed")
+            return None
+        return data if isinstance(data, dict) else None
+
+    def wait_for_subscriber(self, key: str, timeout: float) -> bool:
+        """Subscriptions are in place when declared: no waiting, just whether one matches."""
+        return bool(self.network._matching(key))
+
+    def undeclare(self, entity: Any) -> None:
+        with self._lock:
+            if entity in self._declared:
+                self._declared.remove(entity)
+        self.network._remove(entity)
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+            declared, self._declared = self._declared, []
+        for entity in declared:
+            self.network._remove(entity)
+
+    def _declare(self, entity: _Subscription | _Queryable) -> None:
+        if self._closed:
+            raise RuntimeError("declare on a closed bus")
+        with self._lock:
+            self._declared.append(entity)
+        self.network._add(entity)
+
+    def _deliver(self, sub: _Subscription, key: str, payload: bytes) -> None:
+        """Decode for one subscriber and call it; like ZenohBus, undecodable messages and
+        those of another cell are dropped, and a failing callback is only logged."""
+        try:
+            msg = decode(payload)
+        except BusMessageError as err:
+            log.warning("dropped message on %s: %s", key, err)
+            return
+        if msg.cell != self.cell:
+            log.warning("dropped %s for cell %r on %s", msg.type, msg.cell, key)
+            return
+        try:
+            sub.callback(msg)
+        except Exception:
+            log.exception("subscriber callback for %s failed", sub.key)
