@@ -16,6 +16,7 @@ from typing import Any
 
 import zenoh
 
+from runtime.bus.messages import MAX_MESSAGE_BYTES
 from runtime.config import load_yaml
 from runtime.errors import ConfigError
 
@@ -53,6 +54,7 @@ class BusConfig:
     connect: list[str] | None = None
     allow_remote: bool = False
     connect_timeout: float = 10.0
+    max_message_bytes: int = MAX_MESSAGE_BYTES  # larger messages are dropped unread
     source: str = "<defaults>"
 
     def __post_init__(self) -> None:
@@ -75,15 +77,19 @@ class BusConfig:
             raise BusConfigError(where, "", "a router needs at least one listen endpoint")
         if not self.connect_timeout > 0:
             raise BusConfigError(where, "", "connect_timeout must be > 0 seconds")
+        if type(self.max_message_bytes) is not int or self.max_message_bytes < 1024:
+            raise BusConfigError(where, "", "max_message_bytes must be a whole number >= 1024")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "<dict>") -> BusConfig:
         """Build from a mapping shaped like a Zenoh config subset (see docs/bus.md):
         `mode`, `listen`/`connect` (a list or {endpoints: [...]}), `scouting` (must stay
-        off), `allow_remote`, `connect_timeout`. Unknown keys are errors, not ignored."""
+        off), `allow_remote`, `connect_timeout`, `max_message_bytes`. Unknown keys are
+        errors, not ignored."""
         if not isinstance(data, dict):
             raise BusConfigError(source, "", "a bus config must be a mapping")
-        known = {"mode", "listen", "connect", "scouting", "allow_remote", "connect_timeout"}
+        known = {"mode", "listen", "connect", "scouting", "allow_remote", "connect_timeout",
+                 "max_message_bytes"}
         unknown = sorted(set(data) - known)
         if unknown:
             raise BusConfigError(source, "", f"unknown key(s) {', '.join(unknown)}")
@@ -106,6 +112,8 @@ class BusConfig:
             if type(data["connect_timeout"]) not in (int, float):
                 raise BusConfigError(source, "", "connect_timeout must be a number of seconds")
             kwargs["connect_timeout"] = float(data["connect_timeout"])
+        if "max_message_bytes" in data:
+            kwargs["max_message_bytes"] = data["max_message_bytes"]
         return cls(**kwargs)
 
     @classmethod

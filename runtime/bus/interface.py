@@ -12,7 +12,7 @@ from collections.abc import Callable, Iterable
 from typing import Any, Protocol
 
 from runtime.bus.keys import Keys
-from runtime.bus.messages import Message
+from runtime.bus.messages import Message, Rejected
 
 
 class Bus(Protocol):
@@ -29,12 +29,21 @@ class Bus(Protocol):
     def publish(self, key: str, msg: Message) -> None:
         """Publish a message; its `cell` must be this bus's cell."""
 
-    def subscribe(self, key: str, callback: Callable[[Message], None]) -> Any:
-        """Deliver every decodable message on `key` (wildcards allowed) to `callback`;
+    def subscribe(self, key: str, callback: Callable[[Message], None],
+                  on_reject: Callable[[Rejected], None] | None = None) -> Any:
+        """Deliver every message on `key` (wildcards allowed) that passes
+        `runtime.bus.screen.screen` to `callback`, the refused ones to `on_reject`; returns a
+        handle for `undeclare`."""
+
+    def queue_subscribe(self, keys: Iterable[str]) -> queue.Queue[Message | Rejected]:
+        """One thread-safe queue fed by subscriptions on all `keys`, refusals included."""
+
+    def declare_token(self, key: str) -> Any:
+        """Declare a liveliness token (gone when this bus closes or its process dies);
         returns a handle for `undeclare`."""
 
-    def queue_subscribe(self, keys: Iterable[str]) -> queue.Queue[Message]:
-        """One thread-safe queue fed by subscriptions on all `keys`."""
+    def live_tokens(self, key: str, timeout: float = 1.0) -> list[str]:
+        """The keys of the live tokens matching `key`."""
 
     def declare_state_queryable(self, fn: Callable[[], dict[str, Any]]) -> Any:
         """Answer state queries with `fn()`; returns a handle for `undeclare`."""

@@ -12,12 +12,12 @@ ROOT = "shopfloor"
 
 # Characters with a meaning in Zenoh key expressions; an id containing one would address
 # other keys than intended.
-_KEY_SPECIALS = set("/*$?#")
+KEY_SPECIALS = set("/*$?#")
 
 
 def check_id(kind: str, value: str) -> str:
     """Validate an id used inside a key expression, so it names exactly one key chunk."""
-    if not isinstance(value, str) or not value or _KEY_SPECIALS & set(value) or " " in value:
+    if not isinstance(value, str) or not value or KEY_SPECIALS & set(value) or " " in value:
         raise ShopfloorError(f"invalid {kind} id {value!r}: non-empty, without '/*$?#' or spaces")
     return value
 
@@ -72,6 +72,21 @@ class Keys:
     def all_knowledge(self) -> str:
         """Every agent's knowledge updates: what triggers replanning."""
         return self.knowledge("*")
+
+    def daemon(self, holder: str) -> str:
+        """The liveliness token of the cell's one running daemon; `holder` says who it is."""
+        return f"{self.prefix}/daemon/{check_id('daemon', holder)}"
+
+    def daemons(self) -> str:
+        """Every daemon token of the cell: more than one means two daemons."""
+        return f"{self.prefix}/daemon/*"
+
+    def agent_in(self, key: str) -> str | None:
+        """The agent a key belongs to (`agent/<id>/...` or `knowledge/<id>`), or None."""
+        chunks = key.removeprefix(self.prefix + "/").split("/")
+        if len(chunks) >= 2 and chunks[0] in ("agent", "knowledge"):
+            return chunks[1]
+        return None
 
     def everything(self) -> str:
         """Every key of the cell, for monitors and recorders."""

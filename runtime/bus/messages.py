@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import json
+import math
 import time
 import types
 import typing
@@ -16,6 +17,7 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any, ClassVar
 
+from runtime.bus.keys import KEY_SPECIALS
 from runtime.cell.actions import ACTION_NAMES
 from runtime.errors import ShopfloorError
 
@@ -43,8 +45,19 @@ class Role(StrEnum):
 FINAL_STATES = (ActionState.SUCCEEDED, ActionState.FAILED)
 
 
+# Limits on what a receiver decodes at all: a message bigger or deeper than this is dropped
+# before any parsing (deep JSON would overflow the parser's recursion). The size is
+# configurable per bus (`max_message_bytes`); the depth is generous for every real message.
+MAX_MESSAGE_BYTES = 1 << 20
+MAX_DEPTH = 16
+# Ids (cell, agent, action, information item) are short names; anything longer is garbage.
+MAX_ID_LENGTH = 128
+_ID_FIELDS = ("cell", "agent", "action_id", "item")
+
+
 def _names(enum: type[StrEnum]) -> tuple[str, ...]:
     return tuple(str(member) for member in enum)
+
 
 class BusMessageError(ShopfloorError):
     """A message that cannot be decoded or encoded: callers log it and drop the message."""
@@ -66,8 +79,10 @@ class Message:
             value = getattr(self, f)
             if not _conforms(value, hint):
                 raise BusMessageError(
-                    f"{self.type}: field {f!r} must be {_hint_name(hint)}, got {value!r}"
+                    f"{self.type}: field {f!r} must be {_hint_name(hint)}, got {_short(value)}"
                 )
+            if f in _ID_FIELDS and value is not None:
+                _check_name(self.type, f, value)
             if type(value) is int and (hint is float or float in typing.get_args(hint)):
                 setattr(self, f, float(value))  # JSON writes 2.0 as 2
         if self.schema != SCHEMA_VERSION:
@@ -97,10 +112,12 @@ class Message:
     def from_json(cls, data: bytes | str) -> Message:
         """Decode bytes into a message. On `Message` any type is accepted, on a subclass
         only that type; anything malformed raises `BusMessageError`."""
+        _check_depth(data)
         try:
-            obj = json.loads(data)
+            obj = json.loads(data, parse_constant=_no_constant, parse_float=_finite_float)
         except (UnicodeDecodeError, json.JSONDecodeError) as err:
-            raise BusMessageError(f"not JSON: {err}") from err
+            raise BusMessageError(f"not JSON: {_short(err)}") from err
+        _check_text(obj)
         if not isinstance(obj, dict):
             raise BusMessageError(f"message must be a JSON object, got {type(obj).__name__}")
         kind = obj.pop("type", None)
@@ -250,14 +267,92 @@ class Event(Message):
     data: dict[str, Any] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class Rejected:
+    """A message a bus refused (undecodable, oversized, another cell's, or sent on another
+    agent's key), for receivers that record what they refused. Never the payload itself."""
+
+    key: str
+    reason: str
+    size: int
+
+
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.type: cls for cls in (Command, Query, Status, Heartbeat, Knowledge, Order, PlanUpdate, Event)
 }
 
 
-def decode(data: bytes | str) -> Message:
-    """Decode any message; raises `BusMessageError`."""
+def decode(data: bytes | str, max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
+    """Decode any message; raises `BusMessageError`. Oversized input is refused unread."""
+    if len(data) > max_bytes:
+        raise BusMessageError(f"message of {len(data)} bytes is over the limit of {max_bytes}")
     return Message.from_json(data)
+
+
+def _short(value: Any, limit: int = 120) -> str:
+    """A value for an error message: never a whole oversized payload in a log or journal."""
+    text = repr(value) if not isinstance(value, BaseException) else str(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} chars)"
+
+
+def _check_depth(data: bytes | str) -> None:
+    """Refuse nesting deeper than MAX_DEPTH in one linear pass, before the recursive parser
+    sees it. Brackets inside strings do not count."""
+    raw = data.encode("utf-8", "surrogatepass") if isinstance(data, str) else data
+    depth, in_string, escaped = 0, False, False
+    for byte in raw:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif byte == 0x5C:  # backslash
+                escaped = True
+            elif byte == 0x22:  # quote
+                in_string = False
+        elif byte == 0x22:
+            in_string = True
+        elif byte in (0x5B, 0x7B):  # [ {
+            depth += 1
+            if depth > MAX_DEPTH:
+                raise BusMessageError(f"message nested deeper than {MAX_DEPTH} levels")
+        elif byte in (0x5D, 0x7D):
+            depth -= 1
+
+
+def _no_constant(name: str) -> Any:
+    raise BusMessageError(f"not JSON data: {name} (NaN and infinities are refused)")
+
+
+def _finite_float(text: str) -> float:
+    value = float(text)
+    if math.isinf(value):
+        raise BusMessageError(f"number {_short(text)} is out of range")
+    return value
+
+
+def _check_text(value: Any) -> None:
+    """Every string must be valid Unicode text: a lone surrogate (valid in JSON escapes, not
+    in UTF-8) would fail later, in the journal or on a terminal."""
+    stack = [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, str):
+            try:
+                item.encode("utf-8")
+            except UnicodeEncodeError:
+                raise BusMessageError(f"text with a lone surrogate: {_short(item)}") from None
+        elif isinstance(item, dict):
+            stack.extend(item.keys())
+            stack.extend(item.values())
+        elif isinstance(item, list):
+            stack.extend(item)
+
+
+def _check_name(kind: str, field_name: str, value: str) -> None:
+    """Ids name one key chunk or one cell item: non-empty, short, printable, no key specials."""
+    if not value or len(value) > MAX_ID_LENGTH or not value.isprintable() or " " in value \
+            or set(value) & KEY_SPECIALS:
+        raise BusMessageError(f"{kind}: {field_name} {_short(value)} is not a valid name "
+                              f"(1-{MAX_ID_LENGTH} printable characters, no spaces or '/*$?#')")
 
 
 @functools.cache

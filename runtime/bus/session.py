@@ -18,7 +18,8 @@ import zenoh
 
 from runtime.bus.config import BusConfig
 from runtime.bus.keys import Keys
-from runtime.bus.messages import BusMessageError, Message, decode
+from runtime.bus.messages import MAX_MESSAGE_BYTES, BusMessageError, Message, Rejected
+from runtime.bus.screen import screen
 from runtime.errors import ShopfloorError
 
 log = logging.getLogger(__name__)
@@ -39,10 +40,12 @@ class ZenohBus:
     Callbacks run on Zenoh's threads: they must be quick and must not block on the bus.
     """
 
-    def __init__(self, session: zenoh.Session, cell: str, *, owns_session: bool = False) -> None:
+    def __init__(self, session: zenoh.Session, cell: str, *, owns_session: bool = False,
+                 max_message_bytes: int = MAX_MESSAGE_BYTES) -> None:
         self.keys = Keys(cell)
         self.cell = cell
         self.session = session
+        self.max_message_bytes = max_message_bytes
         self._owns_session = owns_session
         self._lock = threading.Lock()
         self._declared: list[Any] = []
@@ -52,7 +55,8 @@ class ZenohBus:
     def open(cls, config: BusConfig, cell: str) -> ZenohBus:
         """Open a session for `cell` that this bus closes on `close()`."""
         Keys(cell)  # validate before opening anything
-        return cls(open_session(config), cell, owns_session=True)
+        return cls(open_session(config), cell, owns_session=True,
+                   max_message_bytes=config.max_message_bytes)
 
     def __enter__(self) -> ZenohBus:
         return self
@@ -71,17 +75,24 @@ class ZenohBus:
             raise BusMessageError(f"message for cell {msg.cell!r} on the bus of {self.cell!r}")
         self.session.put(key, msg.to_json())
 
-    def subscribe(self, key: str, callback: Callable[[Message], None]) -> zenoh.Subscriber:
-        """Deliver every decodable message on `key` (wildcards allowed) to `callback`, as
-        sent: duplicates and reordering are the receiver's to judge. Undecodable messages
-        and messages of another cell are logged and dropped."""
+    def subscribe(self, key: str, callback: Callable[[Message], None],
+                  on_reject: Callable[[Rejected], None] | None = None) -> zenoh.Subscriber:
+        """Deliver every valid message on `key` (wildcards allowed) to `callback`, as sent:
+        duplicates and reordering are the receiver's to judge. Messages that are undecodable,
+        oversized, of another cell, or for another agent than their key names are logged,
+        passed to `on_reject` if given, and dropped."""
 
         def on_sample(sample: zenoh.Sample) -> None:
-            msg = self._decode(sample)
-            if msg is None:
-                return
+            payload = sample.payload.to_bytes()
+            where = str(sample.key_expr)
+            msg = screen(self.keys, where, payload, self.max_message_bytes)
             try:
-                callback(msg)
+                if isinstance(msg, Rejected):
+                    log.warning("dropped message on %s: %s", where, msg.reason)
+                    if on_reject is not None:
+                        on_reject(msg)
+                else:
+                    callback(msg)
             except Exception:  # a subscriber's bug must not kill Zenoh's thread
                 log.exception("subscriber callback for %s failed", key)
 
@@ -90,13 +101,29 @@ class ZenohBus:
             self._declared.append(sub)
         return sub
 
-    def queue_subscribe(self, keys: Iterable[str]) -> queue.Queue[Message]:
+    def queue_subscribe(self, keys: Iterable[str]) -> queue.Queue[Message | Rejected]:
         """One thread-safe queue fed by subscriptions on all `keys`, for a single consumer
-        thread (the dispatcher's event loop)."""
-        events: queue.Queue[Message] = queue.Queue()
+        thread (the dispatcher's event loop); refused messages arrive as `Rejected`."""
+        events: queue.Queue[Message | Rejected] = queue.Queue()
         for key in keys:
-            self.subscribe(key, events.put)
+            self.subscribe(key, events.put, events.put)
         return events
+
+    def declare_token(self, key: str) -> zenoh.LivelinessToken:
+        """Declare a liveliness token: Zenoh withdraws it when the session closes or the
+        process dies, so it tells others who is really running."""
+        token = self.session.liveliness().declare_token(key)
+        with self._lock:
+            self._declared.append(token)
+        return token
+
+    def live_tokens(self, key: str, timeout: float = 1.0) -> list[str]:
+        """The keys of the live tokens matching `key`, as far as this session sees now."""
+        found = []
+        for reply in self.session.liveliness().get(key, timeout=timeout):
+            if reply.ok is not None:
+                found.append(str(reply.ok.key_expr))
+        return found
 
     def declare_state_queryable(self, fn: Callable[[], dict[str, Any]]) -> zenoh.Queryable:
         """Answer state queries with `fn()` as JSON; a failing `fn` answers with an error."""
@@ -166,14 +193,3 @@ class ZenohBus:
                 pass  # already gone with a closed session
         if self._owns_session:
             self.session.close()
-
-    def _decode(self, sample: zenoh.Sample) -> Message | None:
-        try:
-            msg = decode(sample.payload.to_bytes())
-        except BusMessageError as err:
-            log.warning("dropped message on %s: %s", sample.key_expr, err)
-            return None
-        if msg.cell != self.cell:
-            log.warning("dropped %s for cell %r on %s", msg.type, msg.cell, sample.key_expr)
-            return None
-        return msg

@@ -141,8 +141,8 @@ def _team_bus(args: argparse.Namespace, daemon_config: BusConfig, cell: Cell) ->
     """The simulated team's own session: a peer connected to the daemon, or the same router."""
     if daemon_config.mode == "client":
         return ZenohBus.open(daemon_config, cell.name)
-    return ZenohBus.open(BusConfig(mode="peer", connect=list(daemon_config.listen), source="team"),
-                    cell.name)
+    team = BusConfig(mode="peer", connect=list(daemon_config.listen), source="team")
+    return ZenohBus.open(team, cell.name)
 
 
 def _responder(args: argparse.Namespace, cell: Cell) -> Callable[[], Responder] | None:

@@ -22,7 +22,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from runtime.bus.keys import Keys
-from runtime.bus.messages import BusMessageError, Message, decode
+from runtime.bus.messages import MAX_MESSAGE_BYTES, BusMessageError, Message, Rejected
+from runtime.bus.screen import screen
 
 log = logging.getLogger(__name__)
 
@@ -47,6 +48,13 @@ class _Subscription:
     bus: MemoryBus
     key: str
     callback: Callable[[Message], None]
+    on_reject: Callable[[Rejected], None] | None = None
+
+
+@dataclass(eq=False)
+class _Token:
+    bus: MemoryBus
+    key: str
 
 
 @dataclass(eq=False)
@@ -56,6 +64,9 @@ class _Queryable:
     fn: Callable[[], dict[str, Any]]
 
 
+_Entity = _Subscription | _Queryable | _Token
+
+
 class MemoryNetwork:
     """What the buses of one test share: their subscriptions and queryables."""
 
@@ -63,21 +74,30 @@ class MemoryNetwork:
         self._lock = threading.Lock()
         self._subscriptions: list[_Subscription] = []
         self._queryables: list[_Queryable] = []
+        self._tokens: list[_Token] = []
 
     def bus(self, cell: str) -> MemoryBus:
         """A new bus of `cell` on this network."""
         return MemoryBus(self, cell)
 
-    def _add(self, entity: _Subscription | _Queryable) -> None:
-        with self._lock:
-            (self._subscriptions if isinstance(entity, _Subscription)
-             else self._queryables).append(entity)
+    def _entities(self, entity: _Entity) -> list:
+        if isinstance(entity, _Subscription):
+            return self._subscriptions
+        return self._queryables if isinstance(entity, _Queryable) else self._tokens
 
-    def _remove(self, entity: _Subscription | _Queryable) -> None:
+    def _add(self, entity: _Entity) -> None:
         with self._lock:
-            for entities in (self._subscriptions, self._queryables):
+            self._entities(entity).append(entity)
+
+    def _remove(self, entity: _Entity) -> None:
+        with self._lock:
+            for entities in (self._subscriptions, self._queryables, self._tokens):
                 if entity in entities:
                     entities.remove(entity)
+
+    def _live_tokens(self, key: str) -> list[str]:
+        with self._lock:
+            return [t.key for t in self._tokens if intersects(t.key, key)]
 
     def _matching(self, key: str) -> list[_Subscription]:
         with self._lock:
@@ -96,7 +116,7 @@ class MemoryBus:
         self.keys = Keys(cell)
         self.cell = cell
         self._lock = threading.Lock()
-        self._declared: list[_Subscription | _Queryable] = []
+        self._declared: list[_Entity] = []
         self._closed = False
 
     def __enter__(self) -> MemoryBus:
@@ -116,20 +136,33 @@ class MemoryBus:
             raise BusMessageError(f"message for cell {msg.cell!r} on the bus of {self.cell!r}")
         if "*" in key:
             raise ValueError(f"publish needs a key without wildcards, got {key!r}")
-        payload = msg.to_json()
+        self.put_raw(key, msg.to_json())
+
+    def put_raw(self, key: str, payload: bytes) -> None:
+        """Send bytes as they are, as any client of a real bus could (for tests of what the
+        receivers refuse)."""
         for sub in self.network._matching(key):
             sub.bus._deliver(sub, key, payload)
 
-    def subscribe(self, key: str, callback: Callable[[Message], None]) -> Any:
-        sub = _Subscription(self, key, callback)
+    def subscribe(self, key: str, callback: Callable[[Message], None],
+                  on_reject: Callable[[Rejected], None] | None = None) -> Any:
+        sub = _Subscription(self, key, callback, on_reject)
         self._declare(sub)
         return sub
 
-    def queue_subscribe(self, keys: Iterable[str]) -> queue.Queue[Message]:
-        events: queue.Queue[Message] = queue.Queue()
+    def queue_subscribe(self, keys: Iterable[str]) -> queue.Queue[Message | Rejected]:
+        events: queue.Queue[Message | Rejected] = queue.Queue()
         for key in keys:
-            self.subscribe(key, events.put)
+            self.subscribe(key, events.put, events.put)
         return events
+
+    def declare_token(self, key: str) -> Any:
+        token = _Token(self, key)
+        self._declare(token)
+        return token
+
+    def live_tokens(self, key: str, timeout: float = 1.0) -> list[str]:
+        return self.network._live_tokens(key)
 
     def declare_state_queryable(self, fn: Callable[[], dict[str, Any]]) -> Any:
         qbl = _Queryable(self, self.keys.state(), fn)
@@ -168,7 +201,7 @@ class MemoryBus:
         for entity in declared:
             self.network._remove(entity)
 
-    def _declare(self, entity: _Subscription | _Queryable) -> None:
+    def _declare(self, entity: _Entity) -> None:
         if self._closed:
             raise RuntimeError("declare on a closed bus")
         with self._lock:
@@ -176,17 +209,15 @@ class MemoryBus:
         self.network._add(entity)
 
     def _deliver(self, sub: _Subscription, key: str, payload: bytes) -> None:
-        """Decode for one subscriber and call it; like ZenohBus, undecodable messages and
-        those of another cell are dropped, and a failing callback is only logged."""
+        """Screen for one subscriber and call it, as ZenohBus does: refused messages go to
+        `on_reject` (or are only logged), and a failing callback is only logged."""
+        msg = screen(self.keys, key, payload, MAX_MESSAGE_BYTES)
         try:
-            msg = decode(payload)
-        except BusMessageError as err:
-            log.warning("dropped message on %s: %s", key, err)
-            return
-        if msg.cell != self.cell:
-            log.warning("dropped %s for cell %r on %s", msg.type, msg.cell, key)
-            return
-        try:
-            sub.callback(msg)
+            if isinstance(msg, Rejected):
+                log.warning("dropped message on %s: %s", key, msg.reason)
+                if sub.on_reject is not None:
+                    sub.on_reject(msg)
+            else:
+                sub.callback(msg)
         except Exception:
             log.exception("subscriber callback for %s failed", sub.key)
