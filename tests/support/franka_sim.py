@@ -289,6 +289,13 @@ def serve(mounts: Sequence[Mount], parts: Sequence[SimPart],
     """Run the simulated arms until killed."""
     import math
 
+    # libfranka makes the thread that opens a robot SCHED_FIFO 99 (even with
+    # RealtimeConfig.Ignore, and it succeeds as root), and every process spawned from that
+    # thread inherits it. A real-time simulator that cannot keep its 1 kHz pace never sleeps
+    # and starves the client's control loop, whose commands then stall and jump (Ruckig
+    # errors, "closed on nothing"). The simulator is not the robot: run it time-shared.
+    if hasattr(os, "sched_setscheduler"):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     _keep_udp_on_loopback()
     import franky_sim
     from franky_sim.mujoco_simulator import MujocoSimulator
