@@ -10,8 +10,10 @@ from __future__ import annotations
 import argparse
 import threading
 from collections.abc import Iterable
+from pathlib import Path
 from typing import Protocol
 
+from agents.journal import configured_journal
 from agents.protocol import Adapter, AgentConfig, Outcome, Report, serve
 from runtime.bus.interface import Bus
 from runtime.bus.messages import Command
@@ -31,11 +33,12 @@ class Responder(Protocol):
 
 
 class ScriptedResponder:
-    """Answers "finish" after `delay` seconds; the orders numbered in `problem_at`
-    (1-based) are answered "problem" instead."""
+    """Answers "finish" after `delay` seconds (None: after the order's own duration, as the
+    daemon scaled it); the orders numbered in `problem_at` (1-based) are answered "problem"
+    instead."""
 
-    def __init__(self, delay: float = 0.0, problem_at: Iterable[int] = ()) -> None:
-        if delay < 0:
+    def __init__(self, delay: float | None = 0.0, problem_at: Iterable[int] = ()) -> None:
+        if delay is not None and delay < 0:
             raise ShopfloorError(f"responder delay must be >= 0, got {delay}")
         self.delay = delay
         self.problem_at = set(problem_at)
@@ -48,7 +51,7 @@ class ScriptedResponder:
             number = len(self.answers) + 1
             answer = "problem" if number in self.problem_at else "finish"
             self.answers.append(answer)
-        if self._cancel.wait(self.delay):
+        if self._cancel.wait(cmd.duration if self.delay is None else self.delay):
             return Outcome(False, "order cancelled")
         if answer == "problem":
             return Outcome(False, PROBLEM_REASON)
@@ -60,11 +63,14 @@ class ScriptedResponder:
 
 
 class HumanProxy(Adapter):
-    """Adapter for a human worker: each command is one order through the responder."""
+    """Adapter for a human worker: each command is one order through the responder.
+
+    An answer that comes after the daemon gave up on the order (its timeout) is still
+    journaled and published as the final status of the original action id."""
 
     def __init__(self, bus: Bus, agent_id: str, responder: Responder,
-                 heartbeat_period: float = 0.5) -> None:
-        super().__init__(bus, agent_id, heartbeat_period)
+                 heartbeat_period: float = 0.5, *, journal: str | Path | None = None) -> None:
+        super().__init__(bus, agent_id, heartbeat_period, journal=journal)
         self.responder = responder
 
     def execute(self, cmd: Command, report: Report) -> Outcome:
@@ -80,8 +86,8 @@ class HumanProxy(Adapter):
 
 def main(config_path: str, argv: list[str]) -> int:
     """`shopfloor agent human --config FILE`: a human proxy as its own process. The YAML
-    holds cell, agent, bus, heartbeat_period and `responder: {kind: scripted, delay: s,
-    problem_at: [k, ...]}`."""
+    holds cell, agent, bus, heartbeat_period, journal and `responder: {kind: scripted,
+    delay: s, problem_at: [k, ...]}`."""
     parser = argparse.ArgumentParser(
         prog="shopfloor agent human",
         description="Run one human agent proxy on the bus until SIGTERM.",
@@ -90,6 +96,8 @@ def main(config_path: str, argv: list[str]) -> int:
     config = AgentConfig.load(config_path)
     opts = dict(config.options)
     spec = opts.pop("responder", {"kind": "scripted"})
+    journal = configured_journal(opts.pop("journal", None), config.cell, config.agent,
+                                 config.source)
     if opts:
         raise ShopfloorError(f"{config.source}: unknown key(s) {', '.join(sorted(opts))}")
     if not isinstance(spec, dict) or spec.get("kind") != "scripted":
@@ -106,6 +114,6 @@ def main(config_path: str, argv: list[str]) -> int:
     responder = ScriptedResponder(float(delay), problems)
 
     def make(bus: Bus, conf: AgentConfig) -> HumanProxy:
-        return HumanProxy(bus, conf.agent, responder, conf.heartbeat_period)
+        return HumanProxy(bus, conf.agent, responder, conf.heartbeat_period, journal=journal)
 
     return serve(config, make, "human")

@@ -17,9 +17,10 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
-from runtime.bus.config import BusConfig
+from agents.journal import AgentJournalError, Execution, ExecutionJournal
+from runtime.bus.config import BusConfig, Security
 from runtime.bus.interface import Bus
 from runtime.bus.keys import check_id
 from runtime.bus.messages import Command, Heartbeat, Message, Query, Status
@@ -50,9 +51,15 @@ class Adapter:
     command is answered with its recorded status), commands run one at a time in arrival
     order, an exception in `execute` becomes a failed status, and a `Query` is answered
     from the record (state "unknown" for an action never seen).
+
+    With a `journal` path the record survives the process (agents.journal): after a
+    restart finished actions are answered with their result, an action the dead process
+    left running or queued is failed with a reason saying so (never re-run), and those are
+    announced once on the status key, so a daemon waiting for them hears at once.
     """
 
-    def __init__(self, bus: Bus, agent_id: str, heartbeat_period: float = 0.5) -> None:
+    def __init__(self, bus: Bus, agent_id: str, heartbeat_period: float = 0.5, *,
+                 journal: str | Path | None = None) -> None:
         if heartbeat_period <= 0:
             raise ShopfloorError(f"heartbeat_period must be > 0, got {heartbeat_period}")
         self.bus = bus
@@ -61,6 +68,12 @@ class Adapter:
         self.stopping = threading.Event()  # set by stop()/die(); long actions wait on it
         self._lock = threading.Lock()
         self._records: dict[str | None, Status] = {}
+        self._journal = ExecutionJournal(journal, self.agent_id) if journal is not None else None
+        self._announce: list[Status] = []
+        if self._journal is not None:
+            for entry in self._journal.entries.values():
+                self._records[entry.action_id] = self._recorded(entry)
+            self._announce = [self._records[e.action_id] for e in self._journal.closed_out]
         self._received = 0
         self._queue: queue.Queue[Command | None] = queue.Queue()
         self._busy: str | None = None
@@ -89,11 +102,13 @@ class Adapter:
         """Listen for commands and queries, start the worker and the heartbeat."""
         if self._threads:
             raise ShopfloorError(f"adapter {self.agent_id} already started")
+        # Listening first: a daemon that hears this adapter (a heartbeat, an announcement)
+        # and answers at once must find its command key subscribed. Early commands queue.
+        self._sub = self.bus.subscribe(self.bus.keys.cmd(self.agent_id), self._on_message)
         for name, target in (("worker", self._work), ("heartbeat", self._heartbeat)):
             thread = threading.Thread(target=target, name=f"{self.agent_id}-{name}", daemon=True)
             thread.start()
             self._threads.append(thread)
-        self._sub = self.bus.subscribe(self.bus.keys.cmd(self.agent_id), self._on_message)
 
     def stop(self, timeout: float = 5.0) -> None:
         """Stop taking commands; a running action is asked to end (via `stopping`) and,
@@ -111,7 +126,9 @@ class Adapter:
             except queue.Empty:
                 break
             if cmd is not None:
-                self._publish(cmd, "failed", reason="adapter stopped")
+                self._end(cmd, self._status(cmd, "failed", reason="adapter stopped"))
+        if self._journal is not None:
+            self._journal.close()
 
     def die(self) -> None:
         """Stop everything at once, as if the process had died: no more statuses,
@@ -122,6 +139,13 @@ class Adapter:
         self.stopping.set()
         self._unsubscribe()
         self._queue.put(None)
+        if self._journal is not None:
+            self._journal.close()  # a dead process writes nothing more, not even the end
+
+    @property
+    def journal_path(self) -> Path | None:
+        """The file this adapter's record survives in (None: kept in memory only)."""
+        return self._journal.path if self._journal is not None else None
 
     @property
     def dead(self) -> bool:
@@ -212,11 +236,37 @@ class Adapter:
                      cmd.action_id)
             self._send(dataclasses.replace(recorded, stamp=time.time()))
             return
+        problem = self._journaled(lambda j: j.accept(cmd))
+        if problem is not None:  # not recorded, so not run: a restart could not answer for it
+            self._record(self._status(cmd, "failed", reason=f"not executed: {problem}"))
+            return
         self.on_receive(cmd, count)
         self._send(self._records[cmd.action_id])
         self._queue.put(cmd)
 
+    def _journaled(self, write: Callable[[ExecutionJournal], None]) -> str | None:
+        """Write to the journal if there is one; the problem, if it failed."""
+        if self._journal is None:
+            return None
+        try:
+            write(self._journal)
+        except AgentJournalError as err:
+            log.error("%s: %s", self.agent_id, err)
+            return str(err)
+        return None
+
+    def _recorded(self, entry: Execution) -> Status:
+        """The final status a journal entry stands for, as the last status sent."""
+        return Status(cell=self.bus.cell, action_id=entry.action_id,
+                      plan_version=entry.plan_version, agent=self.agent_id,
+                      state=entry.result or "failed", reason=entry.reason,
+                      learned=entry.learned)
+
     def _work(self) -> None:
+        if self._announce:  # what a dead predecessor left open: say so once somebody listens
+            self.bus.wait_for_subscriber(self.bus.keys.status(self.agent_id), timeout=2.0)
+            for status in self._announce:
+                self._send(dataclasses.replace(status, stamp=time.time()))
         while True:
             cmd = self._queue.get()
             if cmd is None or self.stopping.is_set():
@@ -226,6 +276,10 @@ class Adapter:
             self._run(cmd)
 
     def _run(self, cmd: Command) -> None:
+        problem = self._journaled(lambda j: j.start(cmd.action_id))
+        if problem is not None:
+            self._end(cmd, self._status(cmd, "failed", reason=f"not executed: {problem}"))
+            return
         self._busy = cmd.action_id
         self._publish(cmd, "running")
 
@@ -241,10 +295,20 @@ class Adapter:
             # Built here so that a malformed outcome (say, bad `learned`) also fails cleanly.
             final = self._status(cmd, "succeeded" if outcome.succeeded else "failed",
                                  reason=outcome.reason, learned=outcome.learned)
+            final.to_json()  # a value the bus cannot carry (NaN) fails here, not on the wire
         except Exception as err:
             log.exception("%s: %s %s raised", self.agent_id, cmd.action, cmd.action_id)
             final = self._status(cmd, "failed", reason=f"{type(err).__name__}: {err}")
         self._busy = None
+        self._end(cmd, final)
+
+    def _end(self, cmd: Command, final: Status) -> None:
+        """Journal a final status, then publish it: a result anyone heard is on disk. A dead
+        adapter does neither (as a killed process would not)."""
+        if self._dead:
+            return
+        # A journal that fails now cannot be helped: the truth still goes out on the bus.
+        self._journaled(lambda j: j.end(cmd.action_id, final.state, final.reason, final.learned))
         self._record(final)
 
     def _status(self, cmd: Command, state: str, **fields: Any) -> Status:
@@ -306,11 +370,17 @@ class AgentConfig:
     heartbeat_period: float = 0.5
     options: dict[str, Any] = field(default_factory=dict)
     source: str = "<config>"
+    # `--secure/--as/--insecure` of `shopfloor agent`: the kinds' `main`s load their config
+    # themselves, so the command sets this for the process before calling them.
+    security: ClassVar[Security] = Security()
 
     @classmethod
-    def load(cls, path: str | Path) -> AgentConfig:
-        """Read and check an agent YAML; errors name the file and the field."""
+    def load(cls, path: str | Path, security: Security | None = None) -> AgentConfig:
+        """Read and check an agent YAML; errors name the file and the field. The bus is
+        secured as `security` (default: the process's) says, as the agent's own identity
+        unless `--as` names another."""
         path = Path(path)
+        sec = security or cls.security
         r = FieldReader(str(path), AgentConfigError)
         data = r.mapping(load_yaml(path, AgentConfigError), "(top level)")
         for key in ("cell", "agent"):
@@ -318,9 +388,11 @@ class AgentConfig:
                 raise r.fail(key, "required, a string")
         bus_conf = data.get("bus", {})
         if isinstance(bus_conf, str):
-            bus = BusConfig.load(path.parent / bus_conf)
+            bus = BusConfig.load(path.parent / bus_conf, insecure=sec.insecure)
         else:
-            bus = BusConfig.from_dict(bus_conf, f"{path}: bus")
+            bus = BusConfig.from_dict(bus_conf, f"{path}: bus", insecure=sec.insecure,
+                                      base=path.parent)
+        bus = sec.apply(bus, check_id("agent", data["agent"]), data["cell"])
         period = r.number(data.get("heartbeat_period", 0.5), "heartbeat_period", positive=True)
         options = {k: v for k, v in data.items()
                    if k not in ("cell", "agent", "bus", "heartbeat_period")}

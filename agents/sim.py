@@ -1,18 +1,23 @@
 """A simulated manipulator: runs every action by waiting its nominal duration.
 
-It lets the whole runtime (planning, dispatch, replanning) run without hardware, at any
-speed (`time_scale`, 0 = instant), and injects the faults the dispatcher must survive:
-a failed action, a hung action, a crashed process and a silent (unreachable) agent.
+It lets the whole runtime (planning, dispatch, replanning) run without hardware and injects
+the faults the dispatcher must survive: a failed action, a hung action, a crashed process
+and a silent (unreachable) agent. Each action takes the duration its command carries, which
+the daemon has already scaled by its `--time-scale`; the arm's own `time_scale` (default 1)
+multiplies it again only for benchmarks and tests that talk to the arm directly (0 = instant).
 """
 
 from __future__ import annotations
 
 import argparse
 import hashlib
+import sys
 from collections.abc import Iterable
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
+from agents.journal import configured_journal
 from agents.protocol import Adapter, AgentConfig, Outcome, Report, serve
 from runtime.bus.interface import Bus
 from runtime.bus.keys import check_id
@@ -76,11 +81,13 @@ def learned_pose(location: str) -> list[float]:
 
 
 class SimArm(Adapter):
-    """A manipulator that sleeps `duration * time_scale` per action, reporting progress."""
+    """A manipulator that sleeps the command's `duration` (times `time_scale`, 1 unless a
+    test or benchmark wants it faster) per action, reporting progress."""
 
     def __init__(self, bus: Bus, agent_id: str, heartbeat_period: float = 0.5, *,
-                 time_scale: float = 1.0, faults: Iterable[Fault] = ()) -> None:
-        super().__init__(bus, agent_id, heartbeat_period)
+                 time_scale: float = 1.0, faults: Iterable[Fault] = (),
+                 journal: str | Path | None = None) -> None:
+        super().__init__(bus, agent_id, heartbeat_period, journal=journal)
         if time_scale < 0:
             raise ShopfloorError(f"time_scale must be >= 0, got {time_scale}")
         self.time_scale = time_scale
@@ -125,12 +132,16 @@ class SimArm(Adapter):
 def main(config_path: str, argv: list[str]) -> int:
     """`shopfloor agent sim --config FILE [--time-scale X] [--inject KIND:K ...]`: one
     simulated arm as its own process until SIGTERM. The YAML holds cell, agent, bus,
-    heartbeat_period, time_scale and faults."""
+    heartbeat_period, time_scale, faults and journal."""
     parser = argparse.ArgumentParser(
         prog="shopfloor agent sim",
-        description="Run one simulated arm on the bus until SIGTERM.",
+        description="Run one simulated arm on the bus until SIGTERM. Each action takes the "
+        "duration its command carries (already scaled by the daemon's --time-scale).",
     )
-    parser.add_argument("--time-scale", type=float, help="override the config's time_scale")
+    parser.add_argument("--time-scale", type=float,
+                        help="override the config's time_scale: a factor on each command's "
+                        "duration, on top of the daemon's scaling (default 1: as commanded; "
+                        "0: instant, for benchmarks)")
     parser.add_argument("--inject", action="append", default=[], metavar="KIND:K",
                         help="add a fault for this agent's K-th command (fail|hang|crash|silent)")
     args = parser.parse_args(argv)
@@ -138,6 +149,8 @@ def main(config_path: str, argv: list[str]) -> int:
     opts = dict(config.options)
     faults = faults_from_config(opts.pop("faults", None), f"{config.source}: faults")
     faults += [parse_fault(f"{config.agent}:{spec}")[1] for spec in args.inject]
+    journal = configured_journal(opts.pop("journal", None), config.cell, config.agent,
+                                 config.source)
     time_scale = opts.pop("time_scale", 1.0)
     if args.time_scale is not None:
         time_scale = args.time_scale
@@ -145,9 +158,12 @@ def main(config_path: str, argv: list[str]) -> int:
         raise ShopfloorError(f"{config.source}: time_scale: must be a number >= 0")
     if opts:
         raise ShopfloorError(f"{config.source}: unknown key(s) {', '.join(sorted(opts))}")
+    if time_scale != 1:
+        print(f"shopfloor agent sim {config.agent}: time_scale {time_scale:g} multiplies the "
+              "durations the daemon already scaled", file=sys.stderr, flush=True)
 
     def make(bus: Bus, conf: AgentConfig) -> SimArm:
         return SimArm(bus, conf.agent, conf.heartbeat_period, time_scale=float(time_scale),
-                      faults=faults)
+                      faults=faults, journal=journal)
 
     return serve(config, make, "sim")

@@ -3,9 +3,11 @@
     .venv/bin/python -m benchmarks.runtime_bus [--n 1000] [--json]
 
 Three topologies: two peer sessions in one process, two clients through a `shopfloor
-router` process, and the arm in its own `shopfloor agent sim` process. Target: p50 < 1 ms
-peer to peer. The round trip covers encode, Zenoh, decode, the adapter's accepted/running/
-succeeded publications and the worker thread hand-off.
+router` process, and the arm in its own `shopfloor agent sim` process; the first two also
+secure (mutual TLS with the cell's certificates and its access control, as --secure DIR
+sets up), side by side with plain TCP in the same run. Targets: p50 < 1 ms peer to peer,
+and secure p50 within 2x of plain. The round trip covers encode, Zenoh, decode, the
+adapter's accepted/running/succeeded publications and the worker thread hand-off.
 """
 
 from __future__ import annotations
@@ -30,6 +32,7 @@ from agents.sim import SimArm  # noqa: E402
 from runtime.bus.config import BusConfig, free_port  # noqa: E402
 from runtime.bus.interface import Bus  # noqa: E402
 from runtime.bus.messages import Command, Message, Status  # noqa: E402
+from runtime.bus.pki import CellPki, init_pki  # noqa: E402
 from runtime.bus.session import ZenohBus  # noqa: E402
 
 CELL = "bench"
@@ -37,8 +40,8 @@ AGENT = "robot1"
 CLI = [sys.executable, "-c", "import sys; from runtime.cli import main; sys.exit(main())"]
 
 
-def ep(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
+def ep(port: int, proto: str = "tcp") -> str:
+    return f"{proto}/127.0.0.1:{port}"
 
 
 @contextmanager
@@ -57,21 +60,49 @@ def child(argv: list[str], ready: str) -> Iterator[subprocess.Popen]:
 
 
 @contextmanager
-def peer_in_process() -> Iterator[Bus]:
+def certificates() -> Iterator[CellPki]:
+    """A throw-away cell CA with the daemon's and the arm's identities."""
+    with tempfile.TemporaryDirectory() as tmp:
+        yield init_pki(CELL, [AGENT], Path(tmp) / "pki")
+
+
+def _secured(config: BusConfig, pki: CellPki | None, name: str) -> BusConfig:
+    return config.secured(pki, name) if pki is not None else config
+
+
+@contextmanager
+def peer_in_process(pki: CellPki | None = None) -> Iterator[Bus]:
+    proto = "tls" if pki else "tcp"
     port = free_port()
-    with ZenohBus.open(BusConfig(mode="peer", listen=[ep(port)]), CELL) as daemon, \
-            ZenohBus.open(BusConfig(mode="peer", connect=[ep(port)]), CELL) as agent_bus, \
+    daemon_conf = _secured(BusConfig(mode="peer", listen=[ep(port, proto)]), pki, "daemon")
+    agent_conf = _secured(BusConfig(mode="peer", connect=[ep(port, proto)]), pki, AGENT)
+    with ZenohBus.open(daemon_conf, CELL) as daemon, ZenohBus.open(agent_conf, CELL) as agent_bus, \
             SimArm(agent_bus, AGENT, time_scale=0.0):
         yield daemon
 
 
 @contextmanager
-def through_router() -> Iterator[Bus]:
-    router = ep(free_port())
+def through_router(pki: CellPki | None = None) -> Iterator[Bus]:
+    proto = "tls" if pki else "tcp"
+    router = ep(free_port(), proto)
     client = BusConfig(mode="client", connect=[router])
-    with child([*CLI, "router", "--listen", router], "listening"), \
-            ZenohBus.open(client, CELL) as daemon, ZenohBus.open(client, CELL) as agent_bus, \
+    secure = ["--secure", str(pki.directory)] if pki else []
+    with child([*CLI, "router", "--listen", router, *secure], "listening"), \
+            ZenohBus.open(_secured(client, pki, "daemon"), CELL) as daemon, \
+            ZenohBus.open(_secured(client, pki, AGENT), CELL) as agent_bus, \
             SimArm(agent_bus, AGENT, time_scale=0.0):
+        yield daemon
+
+
+@contextmanager
+def secure_peer() -> Iterator[Bus]:
+    with certificates() as pki, peer_in_process(pki) as daemon:
+        yield daemon
+
+
+@contextmanager
+def secure_router() -> Iterator[Bus]:
+    with certificates() as pki, through_router(pki) as daemon:
         yield daemon
 
 
@@ -80,7 +111,9 @@ def agent_process() -> Iterator[Bus]:
     port = free_port()
     with tempfile.TemporaryDirectory() as tmp:
         conf = Path(tmp) / "robot1.yaml"
+        # its own execution journal in the temp dir: ids repeat from run to run here
         conf.write_text(yaml.safe_dump({"cell": CELL, "agent": AGENT, "time_scale": 0.0,
+                                        "journal": "robot1.journal",
                                         "bus": {"mode": "peer", "connect": [ep(port)]}}))
         with ZenohBus.open(BusConfig(mode="peer", listen=[ep(port)]), CELL) as daemon, \
                 child([*CLI, "agent", "sim", "--config", str(conf)], "ready"):
@@ -89,9 +122,14 @@ def agent_process() -> Iterator[Bus]:
 
 SCENARIOS: dict[str, Callable[[], contextmanager]] = {
     "peer, one process": peer_in_process,
+    "peer, one process, mTLS+ACL": secure_peer,
     "clients via router process": through_router,
+    "router, mTLS+ACL": secure_router,
     "peer, agent process": agent_process,
 }
+# secure scenario -> its plain counterpart, for the 2x target
+SECURE_PAIRS = {"peer, one process, mTLS+ACL": "peer, one process",
+                "router, mTLS+ACL": "clients via router process"}
 
 
 def round_trips(daemon: Bus, n: int, warmup: int) -> list[float]:
@@ -149,6 +187,11 @@ def main() -> int:
               f"{r['max_ms']:>8.3f}")
     ok = rows[0]["p50_ms"] < 1.0
     print(f"target p50 < 1 ms peer to peer: {'met' if ok else 'MISSED'}")
+    p50 = {r["scenario"]: r["p50_ms"] for r in rows}
+    for secure, plain in SECURE_PAIRS.items():
+        ratio = p50[secure] / p50[plain]
+        print(f"target {secure} p50 within 2x of plain: {ratio:.2f}x, "
+              f"{'met' if ratio <= 2.0 else 'MISSED'}")
     return 0
 
 

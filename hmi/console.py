@@ -2,7 +2,9 @@
 
 Used on demand (`--console`) and automatically when no audio input device exists. It shows
 the current order and accepts `finish`, `repeat`, `problem <reason>`, `status` and `help`.
-Input is polled, so a stopping proxy can cancel a pending order without a keypress.
+Input is polled, so a stopping proxy can cancel a pending order without a keypress. Once
+its input is gone (end of file, no stdin at all as under systemd, a hung-up terminal)
+nobody can answer any more: that order and every later one fail at once, saying so.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from hmi.phrasing import Phrasebook, order_request
 from runtime.bus.messages import Command
 
 HELP = "commands: finish | repeat | problem <reason> | status | help"
+CLOSED = "console input closed"
 
 
 class ConsoleResponder:
@@ -29,11 +32,12 @@ class ConsoleResponder:
                  stdout: TextIO | None = None, addressee: str = "Worker",
                  poll_s: float = 0.2) -> None:
         self.phrasebook = phrasebook or Phrasebook()
-        self.stdin = stdin or sys.stdin
+        self.stdin = stdin or sys.stdin  # None when the process has no stdin at all
         self.stdout = stdout or sys.stdout
         self.addressee = addressee
         self.poll_s = poll_s
         self.orders = 0
+        self.closed: str | None = None  # why the input is gone, once it is
         self._cancel = threading.Event()
         self._buffer = b""
 
@@ -43,13 +47,16 @@ class ConsoleResponder:
         text = self.phrasebook.order(order_request(cmd), self.addressee)
         started = time.monotonic()
         self._show(f"ORDER {self.orders} [{cmd.action_id}]: {text}")
+        if self.closed is not None:
+            return self._gone()
         self._show(HELP)
         while not self._cancel.is_set():
             line = self._readline()
             if line is None:
                 continue
             if line == "":  # end of input: nobody can answer any more
-                return Outcome(False, "console input closed")
+                self.closed = self.closed or "end of input"
+                return self._gone()
             word, _, rest = line.strip().partition(" ")
             word = word.lower()
             if word == "finish":
@@ -73,15 +80,28 @@ class ConsoleResponder:
         """End a pending order at once (the proxy is stopping)."""
         self._cancel.set()
 
-    def _readline(self) -> str | None:
-        """One line, "" at end of input, or None if nothing arrived within `poll_s`.
+    def _gone(self) -> Outcome:
+        self._show(f"cannot take the order: {CLOSED} ({self.closed})")
+        return Outcome(False, f"{CLOSED} ({self.closed})")
 
-        Reads the descriptor itself: a buffered text stream can hold typed lines that
-        `select` no longer sees, which would leave the worker's answer unread.
-        """
+    def _readline(self) -> str | None:
+        """One line, "" at end of input (or input that is gone), or None if nothing arrived
+        within `poll_s`."""
+        if self.stdin is None:
+            self.closed = "no standard input"
+            return ""
+        try:
+            return self._read_fd()
+        except (OSError, ValueError) as err:  # a closed stream, a hung-up terminal (EIO)
+            self.closed = f"{type(err).__name__}: {err}"
+            return ""
+
+    def _read_fd(self) -> str | None:
+        """Reads the descriptor itself: a buffered text stream can hold typed lines that
+        `select` no longer sees, which would leave the worker's answer unread."""
         try:
             fd = self.stdin.fileno()
-        except (OSError, ValueError):  # not a real file (e.g. StringIO): plain blocking read
+        except OSError:  # not a real file (e.g. StringIO): plain blocking read
             return self.stdin.readline()
         while b"\n" not in self._buffer:
             ready, _, _ = select.select([fd], [], [], self.poll_s)

@@ -20,6 +20,7 @@ import logging
 import threading
 from collections.abc import Sequence
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -27,6 +28,7 @@ import pinocchio as pin
 
 from agents.franka.arm import ConnectionLost, FrankaArm, MotionError
 from agents.franka.config import ArmConfig, pose_record
+from agents.journal import configured_journal
 from agents.protocol import Adapter, AgentConfig, Outcome, Report, serve
 from runtime.bus.interface import Bus
 from runtime.bus.messages import Command, Knowledge, Message, Query, Status
@@ -46,8 +48,8 @@ class FrankaAdapter(Adapter):
     arm; failures come back as failed statuses with the motion layer's reason."""
 
     def __init__(self, bus: Bus, config: ArmConfig, heartbeat_period: float = 0.5,
-                 arm: FrankaArm | None = None) -> None:
-        super().__init__(bus, config.arm, heartbeat_period)
+                 arm: FrankaArm | None = None, *, journal: str | Path | None = None) -> None:
+        super().__init__(bus, config.arm, heartbeat_period, journal=journal)
         self.config = config
         self.arm = arm or FrankaArm(config)
         self.last_error: str | None = None
@@ -239,8 +241,8 @@ def main(config_path: str, argv: list[str]) -> int:
     parser = argparse.ArgumentParser(
         prog="shopfloor agent franka",
         description="Run one Franka arm's adapter on the bus until SIGTERM. The YAML holds "
-        "cell, agent, bus, heartbeat_period and the arm: robot.host, base pose, named poses per "
-        "location, paths, part widths, motion, gripper, cooperate and reconnect settings "
+        "cell, agent, bus, heartbeat_period, journal and the arm: robot.host, base pose, named "
+        "poses per location, paths, part widths, motion, gripper, cooperate and reconnect settings "
         "(see deploy/franka_robot1.yaml).",
     )
     parser.add_argument("--host", help="override robot.host, e.g. a simulator's loopback address")
@@ -261,7 +263,10 @@ def main(config_path: str, argv: list[str]) -> int:
                   f"rpy {state['tcp']['rpy_deg']} deg, gripper {state['gripper_width']} m")
         return 0
 
+    journal = configured_journal(agent_config.options.get("journal"), agent_config.cell,
+                                 agent_config.agent, agent_config.source)
+
     def make(bus: Bus, conf: AgentConfig) -> FrankaAdapter:
-        return FrankaAdapter(bus, arm_config, conf.heartbeat_period)
+        return FrankaAdapter(bus, arm_config, conf.heartbeat_period, journal=journal)
 
     return serve(agent_config, make, "franka")

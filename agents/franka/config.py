@@ -19,7 +19,7 @@ import pinocchio as pin
 from runtime.config import FieldReader, load_yaml
 
 KNOWN_KEYS = {
-    "cell", "agent", "bus", "heartbeat_period",  # the agent process (agents.protocol)
+    "cell", "agent", "bus", "heartbeat_period", "journal",  # the agent process
     "robot", "base", "locations", "paths", "parts", "motion", "gripper", "cooperate",
     "reconnect",
 }
@@ -111,8 +111,8 @@ class ArmConfig:
     def from_dict(cls, raw: Any, file: str = "<config>") -> ArmConfig:
         """Validate a parsed arm file (see deploy/franka_robot1.yaml for every field).
 
-        `cell`, `agent`, `bus` and `heartbeat_period` are the agent-process keys that
-        agents.protocol.AgentConfig reads; the rest describe the arm."""
+        `cell`, `agent`, `bus`, `heartbeat_period` and `journal` are the agent-process keys
+        (agents.protocol.AgentConfig, agents.journal); the rest describe the arm."""
         r = FieldReader(file)
         top = r.mapping(raw, "(top level)")
         r.only(top, KNOWN_KEYS, "")

@@ -60,11 +60,18 @@ agents:
     strength: 23.0
     at: storage_3
 
+# How the daemon runs the cell. Every field is optional and these values are the defaults;
+# durations are seconds, scaled by `shopfloor run --time-scale`.
 execution:
   durations: {pick: 3.0, place: 3.0, assemble: 4.0, move: 6.0, cooperate: 10.0}
-  timeout_factor: 4.0
-  heartbeat_period: 0.5
-  heartbeat_timeout: 3.0
+  timeout_factor: 4.0      # an action times out after duration * factor + heartbeat_timeout
+  heartbeat_period: 0.5    # s between an agent's heartbeats
+  heartbeat_timeout: 3.0   # s without one and the agent is unreachable
+  recovery_grace: 15       # s an unreachable agent keeps its actions before it is lost
+  max_retries: 3           # same failure in a row before an agent is held out of the plan
+  retry_backoff: 1.0       # s a failed agent waits for new work; doubles with each failure
+  max_order_count: 100     # goal units one order may add
+  max_open_goals: 1000     # goal units not yet reached, orders included
 
 # Table I of the paper, as printed. Several of its figures cannot be derived from the paper's
 # own equations (e.g. robot1's safety 0 at storage_1 although D > 60); pinning them makes

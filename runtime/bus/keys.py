@@ -88,6 +88,18 @@ class Keys:
             return chunks[1]
         return None
 
+    def channel_of(self, key: str) -> str | None:
+        """What a key of this cell carries: cmd, status, heartbeat, knowledge, plan, events,
+        order or state (None for a key outside the scheme)."""
+        chunks = key.removeprefix(self.prefix + "/").split("/")
+        if len(chunks) == 3 and chunks[0] == "agent" and chunks[2] in ("cmd", "status", "heartbeat"):
+            return chunks[2]
+        if len(chunks) == 2 and chunks[0] == "knowledge":
+            return "knowledge"
+        if len(chunks) == 1 and chunks[0] in ("plan", "events", "order", "state"):
+            return chunks[0]
+        return None
+
     def everything(self) -> str:
         """Every key of the cell, for monitors and recorders."""
         return f"{self.prefix}/**"

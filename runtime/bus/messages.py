@@ -275,6 +275,7 @@ class Rejected:
     key: str
     reason: str
     size: int
+    impostor: bool = False  # it spoke for another agent than its key's: a security event
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {

@@ -19,7 +19,14 @@ import zenoh
 from runtime.bus.config import BusConfig
 from runtime.bus.keys import Keys
 from runtime.bus.messages import MAX_MESSAGE_BYTES, BusMessageError, Message, Rejected
-from runtime.bus.screen import screen
+from runtime.bus.screen import RefusalLog, screen
+from runtime.bus.signing import (
+    SignatureError,
+    StateSigner,
+    StateVerifier,
+    new_nonce,
+    state_signing,
+)
 from runtime.errors import ShopfloorError
 
 log = logging.getLogger(__name__)
@@ -31,6 +38,8 @@ def open_session(config: BusConfig) -> zenoh.Session:
         return zenoh.open(config.to_zenoh())
     except zenoh.ZError as err:
         hint = " (is `shopfloor router` running?)" if config.mode == "client" else ""
+        if config.identity is not None:
+            hint = " (is the other end running, with certificates of the same cell CA?)"
         raise ShopfloorError(f"cannot open bus session ({config.describe()}){hint}: {err}") from err
 
 
@@ -41,8 +50,11 @@ class ZenohBus:
     """
 
     def __init__(self, session: zenoh.Session, cell: str, *, owns_session: bool = False,
-                 max_message_bytes: int = MAX_MESSAGE_BYTES) -> None:
+                 max_message_bytes: int = MAX_MESSAGE_BYTES, signer: StateSigner | None = None,
+                 verifier: StateVerifier | None = None) -> None:
         self.keys = Keys(cell)
+        self.signer = signer  # signs this session's state answers (the secure daemon)
+        self.verifier = verifier  # state answers not signed for it are refused
         self.cell = cell
         self.session = session
         self.max_message_bytes = max_message_bytes
@@ -50,13 +62,19 @@ class ZenohBus:
         self._lock = threading.Lock()
         self._declared: list[Any] = []
         self._closed = False
+        self._refusals = RefusalLog()
 
     @classmethod
     def open(cls, config: BusConfig, cell: str) -> ZenohBus:
-        """Open a session for `cell` that this bus closes on `close()`."""
+        """Open a session for `cell` that this bus closes on `close()`. With an identity
+        (a secured config) state answers are verified, and signed if it is the daemon."""
         Keys(cell)  # validate before opening anything
+        if config.identity is not None and config.identity.cell != cell:
+            raise ShopfloorError(f"identity {config.identity.name!r} belongs to cell "
+                                 f"{config.identity.cell!r}, not {cell!r}")
+        signer, verifier = state_signing(config.identity) if config.identity else (None, None)
         return cls(open_session(config), cell, owns_session=True,
-                   max_message_bytes=config.max_message_bytes)
+                   max_message_bytes=config.max_message_bytes, signer=signer, verifier=verifier)
 
     def __enter__(self) -> ZenohBus:
         return self
@@ -88,7 +106,7 @@ class ZenohBus:
             msg = screen(self.keys, where, payload, self.max_message_bytes)
             try:
                 if isinstance(msg, Rejected):
-                    log.warning("dropped message on %s: %s", where, msg.reason)
+                    self._refusals(msg)
                     if on_reject is not None:
                         on_reject(msg)
                 else:
@@ -126,11 +144,14 @@ class ZenohBus:
         return found
 
     def declare_state_queryable(self, fn: Callable[[], dict[str, Any]]) -> zenoh.Queryable:
-        """Answer state queries with `fn()` as JSON; a failing `fn` answers with an error."""
+        """Answer state queries with `fn()` as JSON, signed for the query's nonce if this bus
+        has a signer; a failing `fn` answers with an error."""
 
         def on_query(query: zenoh.Query) -> None:
             try:
                 payload = json.dumps(fn(), allow_nan=False).encode()
+                if self.signer is not None:
+                    payload = self.signer.sign(query.parameters.get("nonce") or "", payload)
             except Exception as err:
                 log.exception("state queryable failed")
                 query.reply_err(f"{type(err).__name__}: {err}".encode())
@@ -144,13 +165,24 @@ class ZenohBus:
 
     def query_state(self, timeout: float = 1.0) -> dict[str, Any] | None:
         """The current state from whoever answers the state query, or None if nobody does
-        within `timeout` seconds (or the answer is unusable)."""
-        for reply in self.session.get(self.keys.state(), timeout=timeout):
+        within `timeout` seconds (or the answer is unusable; with a verifier, unless the
+        daemon signed it for this query)."""
+        nonce = new_nonce()
+        # Every answer, not one per key: a forged one must not hide the daemon's.
+        for reply in self.session.get(f"{self.keys.state()}?nonce={nonce}", timeout=timeout,
+                                      consolidation=zenoh.ConsolidationMode.NONE):
             if reply.ok is None:
                 log.warning("state query error: %s", reply.err.payload.to_string())
                 continue
+            payload = reply.ok.payload.to_bytes()
             try:
-                data = json.loads(reply.ok.payload.to_bytes())
+                if self.verifier is not None:
+                    payload = self.verifier.verify(nonce, payload)
+            except SignatureError as err:
+                log.warning("state query: answer refused: %s", err)
+                continue
+            try:
+                data = json.loads(payload)
             except (UnicodeDecodeError, json.JSONDecodeError):
                 log.warning("state query: reply is not JSON")
                 continue

@@ -7,10 +7,11 @@ problem, so a bad cell never gets as far as the planner.
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from runtime.cell.actions import ACTION_NAMES, SOLO_ACTION_TYPES
+from runtime.cell.actions import ACTION_NAMES, NO_INFO, NOTHING, SOLO_ACTION_TYPES
 from runtime.cell.model import (
     AGENT_KINDS,
     DEFAULT_DURATIONS,
@@ -112,6 +113,7 @@ def parse_cell(data: Any, file: str) -> Cell:
             raise r.fail(f"{where}.add", f"'{host}' is the host; it cannot also be added")
         at = r.ref(r.get(spec, "at", where), f"{where}.at", locations, "location")
         products[pname] = Product(pname, host, adds, at)
+    products = _stage_kinds(products, parts)
 
     agents: dict[str, Agent] = {}
     for aname, spec in r.mapping(r.get(top, "agents", ""), "agents").items():
@@ -121,6 +123,7 @@ def parse_cell(data: Any, file: str) -> Cell:
         agents[aname] = _agent(r, aname, r.mapping(spec, where), where, locations, paths)
     if not agents:
         raise r.fail("agents", "no agents defined")
+    _check_reserved(r, parts, products, agents)
 
     kinds = set(parts) | {s[2] for p in products.values() for s in p.stages()}
     goal: list[Goal] = []
@@ -227,6 +230,42 @@ def _agent(r: FieldReader, name: str, spec: dict, where: str, locations: dict,
                  computed, given)
 
 
+def _stage_kinds(products: dict[str, Product], parts: dict) -> dict[str, Product]:
+    """Name each product's intermediate kinds `<product>_stage<i>`, with a suffix where a part,
+    a product or an earlier stage already has that name: every kind needs its own name."""
+    taken = {*parts, *products, NOTHING}
+    named = {}
+    for pname, product in products.items():
+        kinds = []
+        for i in range(1, len(product.add)):
+            base = kind = f"{pname}_stage{i}"
+            n = 1
+            while kind in taken:
+                n += 1
+                kind = f"{base}_{n}"
+            taken.add(kind)
+            kinds.append(kind)
+        named[pname] = replace(product, stage_kinds=tuple(kinds))
+    return named
+
+
+def _check_reserved(r: FieldReader, parts: dict, products: dict, agents: dict) -> None:
+    """The two names the action library keeps for itself (every other name is free): the kind
+    an empty hand carries and the information item every agent has."""
+    for section, names in (("parts", parts), ("products", products)):
+        if NOTHING in names:
+            raise r.fail(f"{section}.{NOTHING}",
+                         f"'{NOTHING}' is reserved: it is the kind an empty hand carries")
+    for agent in agents.values():
+        if NO_INFO in agent.knows:
+            raise r.fail(f"agents.{agent.name}.knows",
+                         f"'{NO_INFO}' is reserved: it is the information every agent has")
+        for (action, place), item in agent.requires.items():
+            if item == NO_INFO:
+                raise r.fail(f"agents.{agent.name}.requires.{action}.{place}",
+                             f"'{NO_INFO}' is reserved: it is the information every agent has")
+
+
 def _check_goal_supply(r: FieldReader, goal: list[Goal], parts: dict, products: dict) -> None:
     """A goal kind must be a part or something a recipe produces from supplied parts."""
     need: dict[str, int] = {}
@@ -248,7 +287,9 @@ def _check_goal_supply(r: FieldReader, goal: list[Goal], parts: dict, products: 
 
 def _execution(r: FieldReader, data: Any) -> Execution:
     data = r.mapping(data, "execution")
-    r.only(data, {"durations", "timeout_factor", "heartbeat_period", "heartbeat_timeout"}, "execution")
+    r.only(data, {"durations", "timeout_factor", "heartbeat_period", "heartbeat_timeout",
+                  "recovery_grace", "max_retries", "retry_backoff", "max_order_count",
+                  "max_open_goals"}, "execution")
     durations = dict(DEFAULT_DURATIONS)
     for action, d in r.mapping(data.get("durations", {}), "execution.durations").items():
         if action not in ACTION_NAMES:
@@ -261,9 +302,22 @@ def _execution(r: FieldReader, data: Any) -> Execution:
     if timeout <= period:
         raise r.fail("execution.heartbeat_timeout",
                      f"must exceed heartbeat_period ({period} s), got {timeout} s")
-    return Execution(durations,
-                     r.number(data.get("timeout_factor", 4.0), "execution.timeout_factor",
-                              positive=True), period, timeout)
+    order = r.integer(data.get("max_order_count", 100), "execution.max_order_count", minimum=1)
+    open_goals = r.integer(data.get("max_open_goals", 1000), "execution.max_open_goals",
+                           minimum=1)
+    if open_goals < order:
+        raise r.fail("execution.max_open_goals",
+                     f"must be at least max_order_count ({order}), got {open_goals}")
+    return Execution(
+        durations,
+        r.number(data.get("timeout_factor", 4.0), "execution.timeout_factor", positive=True),
+        period, timeout,
+        recovery_grace=r.number(data.get("recovery_grace", 15.0), "execution.recovery_grace",
+                                minimum=0),
+        max_retries=r.integer(data.get("max_retries", 3), "execution.max_retries", minimum=0),
+        retry_backoff=r.number(data.get("retry_backoff", 1.0), "execution.retry_backoff",
+                               positive=True),
+        max_order_count=order, max_open_goals=open_goals)
 
 
 def _pin(r: FieldReader, data: Any, where: str, agents: dict, locations: dict, paths: dict) -> Pin:

@@ -53,11 +53,14 @@ class Product:
     host: str
     add: tuple[str, ...]
     at: str
+    # the kinds between host and product; the loader names them so that no name of the cell
+    # is taken (default `<name>_stage<i>`)
+    stage_kinds: tuple[str, ...] = ()
 
     def stages(self) -> list[tuple[str, str, str]]:
         """(host kind before, added kind, kind after) for each mounting step."""
-        kinds = [self.host] + [f"{self.name}_stage{i}" for i in range(1, len(self.add))]
-        kinds.append(self.name)
+        middle = self.stage_kinds or [f"{self.name}_stage{i}" for i in range(1, len(self.add))]
+        kinds = [self.host, *middle, self.name]
         return [(kinds[i], self.add[i], kinds[i + 1]) for i in range(len(self.add))]
 
 
@@ -106,10 +109,17 @@ class Pin:
 
 @dataclass(frozen=True)
 class Execution:
+    """How the daemon runs the cell (`execution:` in the cell file; defaults in the loader)."""
+
     durations: dict[str, float]
     timeout_factor: float
     heartbeat_period: float
     heartbeat_timeout: float
+    recovery_grace: float = 15.0  # s an unreachable agent keeps its actions before it is lost
+    max_retries: int = 3  # same failure of one agent in a row before it is held out
+    retry_backoff: float = 1.0  # s before a failed agent gets work again; doubles per failure
+    max_order_count: int = 100  # goal units one order may add
+    max_open_goals: int = 1000  # goal units not yet reached, orders included
 
 
 @dataclass(frozen=True)

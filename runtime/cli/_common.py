@@ -1,14 +1,27 @@
 """What several commands share.
 
 Opening a cell: the file checked, then capability maps applied where the cell asks for
-computed reachability (the only step that needs robot kinematics)."""
+computed reachability (the only step that needs robot kinematics).
+
+Opening the bus: every command that opens a session takes `--bus FILE` (or an endpoint)
+and the same security options, `--secure DIR` (the folder `shopfloor pki init` wrote),
+`--as NAME` and `--insecure`; the identity defaults to the command's role.
+"""
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 from pathlib import Path
 
+from runtime.bus.config import BusConfig, Security
+from runtime.bus.interface import Bus
+from runtime.bus.per_agent import PerAgentBus
+from runtime.bus.session import ZenohBus
 from runtime.cell.loader import load_cell
 from runtime.cell.model import Cell
+
+DAEMON_ENDPOINT = "tcp/127.0.0.1:7448"
 
 
 def open_cell(path: str | Path) -> Cell:
@@ -19,3 +32,86 @@ def open_cell(path: str | Path) -> Cell:
     from runtime.robots.capability import with_mapped_reachability  # loads pinocchio
 
     return with_mapped_reachability(cell)
+
+
+def tls_default(endpoint: str, secure: bool) -> str:
+    """A default endpoint, as tls/ when the session is secure."""
+    return "tls/" + endpoint.partition("/")[2] if secure else endpoint
+
+
+def security_options(p: argparse.ArgumentParser, identity: str) -> None:
+    """--secure, --as, --insecure; `identity` says whom the command speaks as by default."""
+    p.add_argument("--secure", metavar="DIR",
+                   help="the cell's certificate folder (from `shopfloor pki init`): mutual TLS "
+                   "on tls/ endpoints, the cell's access control, daemon-signed state answers "
+                   f"(default endpoints become tls/); speaks as {identity} unless --as")
+    p.add_argument("--as", dest="identity", metavar="NAME",
+                   help="with --secure: the identity to speak as (a name in DIR/cell.json)")
+    p.add_argument("--insecure", action="store_true",
+                   help="allow plain (non-TLS) endpoints off loopback; only on a network where "
+                   "every host is trusted")
+
+
+def security(args: argparse.Namespace) -> Security:
+    """The security options as given."""
+    return Security(Path(args.secure) if args.secure else None, args.identity, args.insecure)
+
+
+def bus_options(p: argparse.ArgumentParser, listen: bool = False,
+                identity: str | None = None) -> None:
+    """--bus, --listen (the daemon) or --connect (its tools), and the security options."""
+    p.add_argument("--bus", metavar="FILE", help="bus config (.json5/.json/.yaml), e.g. "
+                   "deploy/zenoh/client.json5 to go through `shopfloor router`")
+    if listen:
+        p.add_argument("--listen", metavar="ENDPOINT",
+                       help=f"where the daemon listens as a peer (default {DAEMON_ENDPOINT})")
+    else:
+        p.add_argument("--connect", metavar="ENDPOINT",
+                       help=f"the daemon's endpoint (default {DAEMON_ENDPOINT})")
+    security_options(p, identity or ("daemon" if listen else "operator"))
+
+
+def bus_config(args: argparse.Namespace, daemon: bool) -> BusConfig:
+    """The session config: the --bus file or the daemon's peer endpoint, secured as the
+    daemon (`daemon`) or the operator unless --as says otherwise."""
+    sec = security(args)
+    return sec.apply(_plain_config(args, daemon, sec), "daemon" if daemon else "operator")
+
+
+def _plain_config(args: argparse.Namespace, daemon: bool, sec: Security) -> BusConfig:
+    if args.bus:
+        return BusConfig.load(args.bus, insecure=sec.insecure)
+    default = tls_default(DAEMON_ENDPOINT, sec.secure)
+    if daemon:
+        return BusConfig(mode="peer", listen=[args.listen or default], connect=[],
+                         insecure=sec.insecure, source="--listen")
+    return BusConfig(mode="peer", connect=[getattr(args, "connect", None) or default],
+                     insecure=sec.insecure, source="--connect")
+
+
+def open_bus(args: argparse.Namespace, cell: Cell) -> ZenohBus:
+    """A session for one of the daemon's tools (status, watch, order)."""
+    return ZenohBus.open(bus_config(args, daemon=False), cell.name)
+
+
+def team_bus(args: argparse.Namespace, config: BusConfig, cell: Cell) -> Bus:
+    """The bus of a team of agents in one process. `config` is the daemon's (then the team
+    connects to it as peers, or to the same router) or the team's own. With --secure each
+    agent gets its own session as its own identity, since access control lets a session
+    speak only for its identity."""
+    if config.mode != "client":
+        config = dataclasses.replace(config, mode="peer", listen=[],
+                                     connect=list(config.listen or config.connect or []))
+    sec = security(args)
+    if not sec.secure:
+        return ZenohBus.open(config, cell.name)
+    pki = sec.pki(cell.name)
+    buses: dict[str, Bus] = {}
+    try:
+        for agent in cell.agents:
+            buses[agent] = ZenohBus.open(config.secured(pki, agent), cell.name)
+    except BaseException:
+        for bus in buses.values():
+            bus.close()
+        raise
+    return PerAgentBus(cell.name, buses)

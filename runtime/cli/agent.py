@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 
+from runtime.cli._common import security, security_options
 from runtime.errors import ShopfloorError
 
 KINDS = {
@@ -29,18 +30,26 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", metavar="FILE",
                    help="agent YAML (required): cell, agent, bus, heartbeat_period and kind "
                    "options")
+    security_options(p, "the config's agent")
     p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
     p.set_defaults(handler=cmd_agent)
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
-    # After KIND, argparse hands everything on unparsed; --config may be among it.
+    from agents.protocol import AgentConfig
+
+    # After KIND, argparse hands everything on unparsed; --config and the security options
+    # may be among it.
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--config")
+    security_options(pre, "")
     found, rest = pre.parse_known_args(args.rest)
     config = args.config or found.config
     if not config:
         raise ShopfloorError("agent: --config FILE is required")
+    for name in ("secure", "identity", "insecure"):
+        setattr(args, name, getattr(args, name) or getattr(found, name))
+    AgentConfig.security = security(args)  # the kind's main loads the config itself
     # Import only the requested kind: franka pulls in hardware bindings the others avoid.
     try:
         module = importlib.import_module(MODULES[args.kind])

@@ -11,12 +11,13 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from runtime.bus.config import BusConfig
-from runtime.bus.interface import Bus
 from runtime.bus.messages import Event, Order
 from runtime.bus.session import ZenohBus
 from runtime.cell.model import Cell
-from runtime.cli._common import open_cell
+from runtime.cli._common import bus_config as _bus_config
+from runtime.cli._common import bus_options as _bus_options
+from runtime.cli._common import open_bus, open_cell
+from runtime.cli._common import team_bus as _team_bus
 from runtime.errors import ShopfloorError
 from runtime.planning.solve import PLANNERS
 from runtime.signals import Shutdown
@@ -24,16 +25,14 @@ from runtime.signals import Shutdown
 if TYPE_CHECKING:
     from agents.human import Responder
 
-DAEMON_ENDPOINT = "tcp/127.0.0.1:7448"
-
-
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "run", help="run a cell's plan live on the bus (the daemon)",
         description="Plan the goal, dispatch the plan over Zenoh, follow every agent's status "
         "and heartbeat, and replan on failures, timeouts, lost agents, knowledge updates and "
-        "new orders. Every event goes to an fsync'd journal; --resume continues after a crash "
-        "without redoing or forgetting an action.")
+        "new orders. Every event goes to a checksummed, fsync'd journal; --resume continues "
+        "after a crash without redoing or forgetting an action. One daemon per journal and "
+        "per cell on a bus: a second one exits 1 naming the first.")
     p.add_argument("cell")
     p.add_argument("--cycles", type=int, default=1, help="production cycles (default 1)")
     p.add_argument("--sim-agents", action="store_true",
@@ -56,8 +55,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--audio-out", metavar="DIR",
                    help="with --human speech: write each spoken order as a WAV here")
     p.add_argument("--journal", help="journal file (default .shopfloor/<cell>.journal)")
-    p.add_argument("--resume", action="store_true",
-                   help="continue the run recorded in the journal")
+    p.add_argument("--resume", nargs="?", const=True, default=False, choices=("auto",),
+                   help="continue the run recorded in the journal; '--resume auto': only if "
+                   "it is unfinished (no end record), else start a new run (for services)")
     _bus_options(p, listen=True)
     p.add_argument("--planner", default="fd-opt", choices=PLANNERS)
     p.add_argument("--time-limit", type=float, default=60.0, help="planning budget per plan, s")
@@ -98,33 +98,19 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("sim-agents", help="run simulated arms and scripted workers for a cell",
                        description="The --sim-agents team of `shopfloor run` as its own "
-                       "process, so it survives a daemon restart. Runs until SIGTERM.")
+                       "process, so it survives a daemon restart. Runs until SIGTERM. Each "
+                       "agent keeps its own execution journal, so after its restart it "
+                       "answers for what it did and never runs an action twice.")
     p.add_argument("cell")
-    p.add_argument("--time-scale", type=float, default=0.02)
+    p.add_argument("--time-scale", type=float,
+                   help="accepted for old scripts and ignored: agents no longer rescale; each "
+                   "command carries its duration, already scaled by the daemon's --time-scale")
     p.add_argument("--inject", action="append", default=[], metavar="AGENT:KIND:K")
-    _bus_options(p)
+    p.add_argument("--journal-dir", metavar="DIR", default=".shopfloor/agents",
+                   help="where each agent keeps its journal, <cell>.<agent>.journal "
+                   "(default .shopfloor/agents)")
+    _bus_options(p, identity="each agent's own identity")
     p.set_defaults(handler=cmd_sim_agents)
-
-
-def _bus_options(p: argparse.ArgumentParser, listen: bool = False) -> None:
-    p.add_argument("--bus", metavar="FILE", help="bus config (.json5/.json/.yaml), e.g. "
-                   "deploy/zenoh/client.json5 to go through `shopfloor router`")
-    if listen:
-        p.add_argument("--listen", metavar="ENDPOINT",
-                       help=f"where the daemon listens as a peer (default {DAEMON_ENDPOINT})")
-    else:
-        p.add_argument("--connect", metavar="ENDPOINT",
-                       help=f"the daemon's endpoint (default {DAEMON_ENDPOINT})")
-
-
-def _bus_config(args: argparse.Namespace, daemon: bool) -> BusConfig:
-    if args.bus:
-        return BusConfig.load(args.bus)
-    if daemon:
-        return BusConfig(mode="peer", listen=[args.listen or DAEMON_ENDPOINT], connect=[],
-                         source="--listen")
-    return BusConfig(mode="peer", connect=[getattr(args, "connect", None) or DAEMON_ENDPOINT],
-                     source="--connect")
 
 
 def _faults(specs: list[str]) -> dict:
@@ -135,14 +121,6 @@ def _faults(specs: list[str]) -> dict:
         agent, fault = parse_fault(spec)
         faults.setdefault(agent, []).append(fault)
     return faults
-
-
-def _team_bus(args: argparse.Namespace, daemon_config: BusConfig, cell: Cell) -> Bus:
-    """The simulated team's own session: a peer connected to the daemon, or the same router."""
-    if daemon_config.mode == "client":
-        return ZenohBus.open(daemon_config, cell.name)
-    team = BusConfig(mode="peer", connect=list(daemon_config.listen), source="team")
-    return ZenohBus.open(team, cell.name)
 
 
 def _responder(args: argparse.Namespace, cell: Cell) -> Callable[[], Responder] | None:
@@ -164,6 +142,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     cell = open_cell(args.cell)
     if args.cycles < 1:
         raise ShopfloorError(f"--cycles must be at least 1, got {args.cycles}")
+    if not args.time_scale >= 0:
+        raise ShopfloorError(f"--time-scale must be >= 0, got {args.time_scale}")
     faults = _faults(args.inject)
     unknown = sorted(set(faults) - set(cell.agents))
     if unknown:
@@ -190,25 +170,31 @@ def cmd_run(args: argparse.Namespace) -> int:
                          keep_running=args.keep_running, max_seconds=args.max_seconds,
                          journal=Path(args.journal) if args.journal else None,
                          resume=args.resume)
-    daemon = Daemon(cell, options, say=say)
     config = _bus_config(args, daemon=True)
+    daemon = Daemon(cell, options, say=say)  # the lock first: a second daemon stops here
     team, team_bus = [], None
-    with Shutdown() as stop, ZenohBus.open(config, cell.name) as bus:
-        daemon.attach(bus)
-        try:
-            if args.sim_agents:
-                team_bus = _team_bus(args, config, cell)
-                team = start_team(cell, team_bus, time_scale=args.time_scale, faults=faults,
-                                  franka=franka, responder=_responder(args, cell))
-            say(f"bus: {config.describe()}; waiting for {len(cell.agents)} agents")
-            daemon.wait_for_agents()
-            daemon.start()
-            report = daemon.run_until(stop).to_json()
-        finally:
-            stop_team(team)
-            if team_bus is not None:
-                team_bus.close()
-            daemon.close()
+    try:
+        with Shutdown() as stop, ZenohBus.open(config, cell.name) as bus:
+            try:
+                daemon.attach(bus)
+                if args.sim_agents:
+                    team_bus = _team_bus(args, config, cell)
+                    # No time scale here: each command carries its duration, scaled once
+                    # by the daemon, and the agents run it as given. Their own execution
+                    # journals sit beside the daemon's, so a resumed run asks agents that
+                    # remember what they did.
+                    team = start_team(cell, team_bus, faults=faults, franka=franka,
+                                      responder=_responder(args, cell),
+                                      journal_dir=daemon.journal_path.parent / "agents")
+                say(f"bus: {config.describe()}; waiting for {len(cell.agents)} agents")
+                report = daemon.run_until(stop).to_json()
+            finally:
+                stop_team(team)
+                if team_bus is not None:
+                    team_bus.close()
+                daemon.close()
+    finally:
+        daemon.close()
     if args.json:
         print(json.dumps(report, indent=2))
     else:
@@ -228,7 +214,7 @@ def _print_report(report: dict) -> None:
     print(f"{'goal reached' if report['goal_reached'] else 'goal NOT reached'}: "
           f"{report['reason']}; cost {report['cost']:.3f}; {report['plan_versions']} plan version(s)")
     print("final: " + ", ".join(f"{p} at {loc}" for _, p, loc in stored))
-    print(f"journal: {report['journal']}")
+    print(f"run {report['run_id']}; journal: {report['journal']}")
 
 
 def cmd_status(args: argparse.Namespace) -> int:
@@ -240,15 +226,64 @@ def cmd_status(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(state, indent=2))
         return 0
-    print(f"{state['cell']}: plan v{state['plan_version']}, {state['done']}/{state['total']} "
-          f"actions done, cost so far {state['cost_so_far']:.3f}")
+    who = state.get("daemon") or {}
+    print(f"{state['cell']}: run {state.get('run_id')}, plan v{state['plan_version']}, "
+          f"{state['done']}/{state['total']} actions done, cost so far "
+          f"{state['cost_so_far']:.3f} (daemon on {who.get('host')}, pid {who.get('pid')}, "
+          f"since {who.get('started')})")
     for r in state["running"]:
         print(f"  running {r['action_id']}: {r['what']}")
-    if state["lost"]:
-        print(f"  lost: {', '.join(state['lost'])}")
+    for agent, why in sorted((state.get("missing") or {}).items()):
+        print(f"  waiting for {agent}: {why}")
     if state["no_plan"]:
         print(f"  NO PLAN: {state['no_plan']}")
+    if state.get("held"):
+        print(f"  HOLD: journal cannot be written: {state['held']}")
+    rejected = state.get("rejected") or {}
+    if rejected.get("count"):
+        print(f"  refused {rejected['count']} message(s), {rejected['security']} of them "
+              "security events; the last:")
+        for r in rejected["last"]:
+            tag = "SECURITY " if r["security"] else ""
+            print(f"    {tag}{r['type'] or 'message'} {r['key'] or r['agent'] or ''}: "
+                  f"{r['reason']}")
     return 0
+
+
+def _event_line(msg: Event) -> str:
+    """One line of `shopfloor watch` for a daemon event."""
+    data = msg.data
+    match msg.kind:
+        case "dispatch":
+            return f"-> {data['action_id']} {data['what']}"
+        case "done":
+            return f"<- {data['action_id']} {data['result']} {data['what']}"
+        case "late":
+            applied = "applied" if data["applied"] else f"NOT applied: {data['reason']}"
+            return f"<- {data['action_id']} succeeded after its timeout ({applied}) {data['what']}"
+        case "replan":
+            return f"replan ({data['trigger']}): {data['outcome']} {data['reason']}"
+        case "rejected" | "order_rejected":
+            tag = "SECURITY " if data.get("security") else ""
+            what = data.get("type") or "message"
+            where = data.get("key") or data.get("agent") or ""
+            return f"{tag}refused {what} {where}: {data['reason']}".replace("  ", " ")
+        case "unreachable" | "lost":
+            return f"{data['agent']} {msg.kind}: no heartbeat for {data['silent_s']} s"
+        case "back" | "reachable" | "restarted":
+            return f"{data['agent']} {msg.kind}"
+        case "failing":
+            return f"{data['agent']} keeps failing: {data['cause']}"
+        case "holding":
+            who = ", ".join(f"{a} ({why})" for a, why in sorted(data["missing"].items()))
+            return f"holding: no plan without {who}"
+        case "journal_held":
+            return f"HOLD: journal cannot be written: {data['error']}"
+        case "journal_ok":
+            return f"journal writable again after {data['held_s']} s"
+        case "finished":
+            return f"finished: {data['reason']}"
+    return f"{msg.kind}: {json.dumps(data)}"
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
@@ -259,18 +294,12 @@ def cmd_watch(args: argparse.Namespace) -> int:
     def on_event(msg) -> None:
         if not isinstance(msg, Event):
             return
-        data = msg.data
-        if msg.kind == "dispatch":
-            line = f"-> {data['action_id']} {data['what']}"
-        elif msg.kind == "done":
-            line = f"<- {data['action_id']} {data['result']} {data['what']}"
-        elif msg.kind == "replan":
-            line = f"replan ({data['trigger']}): {data['outcome']} {data['reason']}"
-        elif msg.kind == "finished":
-            line = f"finished: {data['reason']}"
+        if msg.kind == "finished":
             finished.set()
-        else:
-            line = f"{msg.kind}: {json.dumps(data)}"
+        try:
+            line = _event_line(msg)
+        except (KeyError, TypeError, AttributeError):  # an event not as the daemon sends them
+            line = f"{msg.kind}: {json.dumps(msg.data)}"
         print(f"[v{msg.plan_version}] {line}", flush=True)
 
     with ZenohBus.open(_bus_config(args, daemon=False), cell.name) as bus:
@@ -296,7 +325,7 @@ def cmd_order(args: argparse.Namespace) -> int:
         raise ShopfloorError(f"unknown location '{args.at}' (known: {', '.join(cell.locations)})")
     if args.count < 1:
         raise ShopfloorError(f"--count must be at least 1, got {args.count}")
-    with ZenohBus.open(_bus_config(args, daemon=False), cell.name) as bus:
+    with open_bus(args, cell) as bus:
         if not bus.wait_for_subscriber(bus.keys.order(), timeout=5.0):
             raise ShopfloorError(f"no daemon for cell {cell.name} is listening for orders")
         bus.publish(bus.keys.order(), Order(cell=cell.name, goal=[
@@ -310,8 +339,14 @@ def cmd_sim_agents(args: argparse.Namespace) -> int:
     from agents.team import start_team, stop_team
 
     cell = open_cell(args.cell)
-    with Shutdown() as stop, ZenohBus.open(_bus_config(args, daemon=False), cell.name) as bus:
-        team = start_team(cell, bus, time_scale=args.time_scale, faults=_faults(args.inject))
+    if args.time_scale is not None:
+        print("shopfloor sim-agents: --time-scale is ignored: the daemon's --time-scale already "
+              "scales every command's duration", file=sys.stderr, flush=True)
+    if args.identity:
+        raise ShopfloorError("sim-agents: each agent speaks as itself; --as does not apply")
+    config = _bus_config(args, daemon=False)
+    with Shutdown() as stop, _team_bus(args, config, cell) as bus:
+        team = start_team(cell, bus, faults=_faults(args.inject), journal_dir=args.journal_dir)
         print(f"shopfloor sim-agents {cell.name}: {', '.join(cell.agents)} ready", flush=True)
         try:
             if not stop.wait(until=lambda: all(a.dead for a in team)):

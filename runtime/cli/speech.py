@@ -11,6 +11,7 @@ import json
 import sys
 
 from hmi.asr import BACKENDS
+from runtime.cli._common import security, security_options
 from runtime.errors import ShopfloorError
 
 # Every `shopfloor` call imports this module to build its parser, so the handlers import
@@ -90,6 +91,7 @@ def _agent_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, metavar="FILE", help="agent config (YAML)")
     p.add_argument("--templates", metavar="FILE", default=None,
                    help="YAML order templates overriding the defaults")
+    security_options(p, "the config's agent (the worker)")
 
 
 def _say(args: argparse.Namespace) -> int:
@@ -122,15 +124,17 @@ def _hear(args: argparse.Namespace) -> int:
 
 def _hmi(args: argparse.Namespace) -> int:
     from agents.human import HumanProxy
+    from agents.journal import configured_journal
     from agents.protocol import AgentConfig, serve
     from hmi.phrasing import Phrasebook
     from hmi.responders import build_responder
 
-    config = AgentConfig.load(args.config)
-    if config.options:
-        raise ShopfloorError(
-            f"{config.source}: unknown key(s) {', '.join(sorted(config.options))}"
-        )
+    config = AgentConfig.load(args.config, security(args))
+    options = dict(config.options)
+    journal = configured_journal(options.pop("journal", None), config.cell, config.agent,
+                                 config.source)
+    if options:
+        raise ShopfloorError(f"{config.source}: unknown key(s) {', '.join(sorted(options))}")
     responder = build_responder(
         Phrasebook(args.templates), console=args.console, audio_in=args.audio_in,
         audio_out=args.audio_out, backend=args.backend, vosk_model=args.vosk_model,
@@ -138,6 +142,6 @@ def _hmi(args: argparse.Namespace) -> int:
     )
 
     def make(bus, conf: AgentConfig) -> HumanProxy:
-        return HumanProxy(bus, conf.agent, responder, conf.heartbeat_period)
+        return HumanProxy(bus, conf.agent, responder, conf.heartbeat_period, journal=journal)
 
     return serve(config, make, "hmi")

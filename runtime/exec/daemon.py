@@ -3,16 +3,20 @@
 `shopfloor run` parses its flags, opens the bus, starts an in-process team when asked, and
 drives this API:
 
-    daemon = Daemon(cell, RunOptions(...), say=say)  # a fresh journal, or the one to resume
-    daemon.attach(bus)                                # follow the agents, answer state queries
-    daemon.wait_for_agents()                          # once the agents' processes are up
-    daemon.start()                                    # the first plan, or the journal's run
-    report = daemon.run_until(stop)                   # until done, the deadline or a signal
+    daemon = Daemon(cell, RunOptions(...), say=say)  # the lock; the journal read, not touched
+    daemon.attach(bus)                                # the only daemon of the cell? then the journal
+    report = daemon.run_until(stop)                   # agents, plan, run: until done or a signal
     daemon.close()
+
+A start that fails (the lock held, another daemon's token on the bus, a bus that cannot be
+opened, a journal that does not prove its state) changes nothing on disk: a fresh run moves
+the earlier journal aside only once the lock, the bus and the token are its own.
 """
 
 from __future__ import annotations
 
+import os
+import signal
 import threading
 import time
 from collections.abc import Callable
@@ -25,11 +29,16 @@ from runtime.bus.messages import ActionState
 from runtime.cell.model import Cell
 from runtime.errors import ShopfloorError
 from runtime.exec import journal as J
-from runtime.exec.dispatcher import Dispatcher, Executed
+from runtime.exec.dispatcher import Dispatcher, Executed, History, new_run_id
 from runtime.exec.knowledge import KnowledgeBase
+from runtime.exec.lock import DaemonLock, describe, holder, lock_path
 from runtime.exec.recovery import restore
 from runtime.planning.task import goal_units, initial_state
 from runtime.signals import Shutdown
+
+AUTO = "auto"
+# Run-ending reasons that leave the run unfinished in the journal (a restart resumes it).
+INTERRUPTED = ("stopped by signal", "stopped", "dispatcher failed")
 
 
 @dataclass(frozen=True)
@@ -43,9 +52,10 @@ class RunOptions:
     time_limit: float = 60.0  # planning budget per plan, s
     time_scale: float = 1.0  # multiplies the cell's action durations
     keep_running: bool = False  # stay up after the goal is reached, waiting for orders
-    max_seconds: float | None = None  # give up after this long (None: generous)
+    max_seconds: float | None = None  # give up after this long (None: generous; none at all
+    # with keep_running)
     journal: Path | None = None  # None: default_journal(cell)
-    resume: bool = False  # continue the run recorded in the journal
+    resume: bool | str = False  # True: continue the journal's run; "auto": if it is unfinished
 
 
 def default_journal(cell: Cell) -> Path:
@@ -66,6 +76,7 @@ class RunReport:
     journal: Path
     planning_seconds: float
     execution_seconds: float  # the run's time without planning
+    run_id: str
 
     @property
     def cost(self) -> float:
@@ -78,17 +89,14 @@ class RunReport:
             "plan_versions": self.plan_versions, "replans": self.replans,
             "executed": [e.to_json() for e in self.executed], "cost": round(self.cost, 6),
             "final_state": self.final_state, "journal": str(self.journal),
+            "run_id": self.run_id,
             "timing": {"planning_s": round(self.planning_seconds, 4),
                        "execution_s": round(self.execution_seconds, 4)},
         }
 
 
 class Daemon:
-    """One run of a cell: its journal, knowledge base and dispatcher.
-
-    Constructing it settles the journal before any bus is opened: a new run keeps an
-    earlier run's journal under a timestamped name; a resumed run needs a recorded start.
-    """
+    """One run of a cell: its lock, journal, knowledge base and dispatcher."""
 
     def __init__(self, cell: Cell, options: RunOptions, *,
                  say: Callable[[str], None] | None = None) -> None:
@@ -96,20 +104,40 @@ class Daemon:
         self._say = say or (lambda _m: None)
         self.journal_path = options.journal or default_journal(cell)
         self.journal_path.parent.mkdir(parents=True, exist_ok=True)
-        self._records: list[dict[str, Any]] = []
-        if options.resume:
-            self._records = J.replay(self.journal_path)
-            start = next((r["data"] for r in self._records if r["kind"] == J.START), None)
-            if start is None:
-                raise ShopfloorError(f"{self.journal_path}: nothing to resume (no run recorded)")
+        self.identity = holder()
+        self._journal: J.Journal | None = None
+        self._dispatcher: Dispatcher | None = None
+        self._bus: Bus | None = None
+        self._token: Any = None
+        self._lock: DaemonLock | None = DaemonLock.acquire(lock_path(self.journal_path),
+                                                           self.identity)
+        try:
+            self._settle()
+        except BaseException:
+            self.close()
+            raise
+
+    def _settle(self) -> None:
+        """Decide between a new run and the journal's, reading (never writing) the journal:
+        a resumed run must be one the records prove."""
+        records: list[dict[str, Any]] = []
+        if self.options.resume:
+            records = J.replay(self.journal_path)
+        self.resuming = bool(self.options.resume is True or (
+            self.options.resume == AUTO and J.unfinished(records)))
+        start = next((r["data"] for r in records if r["kind"] == J.START), None)
+        if self.resuming and start is None:
+            raise ShopfloorError(f"{self.journal_path}: nothing to resume (no run recorded)")
+        if self.resuming:
             self._cycles, self._computed = start["cycles"], start["computed"]
         else:
-            _keep_earlier_run(self.journal_path)
-            self._cycles, self._computed = options.cycles, options.computed
-        self._journal = J.Journal(self.journal_path)
-        self.kb = KnowledgeBase(cell, initial_state(cell, self._cycles),
-                                goal_units(cell, self._cycles), computed=self._computed)
-        self._dispatcher: Dispatcher | None = None
+            self._cycles, self._computed = self.options.cycles, self.options.computed
+        self.kb = KnowledgeBase(self.cell, initial_state(self.cell, self._cycles),
+                                goal_units(self.cell, self._cycles), computed=self._computed)
+        self._history = restore(self.kb, records, str(self.journal_path)) if self.resuming \
+            else History()
+        self.run_id = self._history.run_id or new_run_id()
+        self.identity["run_id"] = self.run_id
 
     @property
     def dispatcher(self) -> Dispatcher:
@@ -119,74 +147,161 @@ class Daemon:
         return self._dispatcher
 
     def attach(self, bus: Bus) -> None:
-        """Follow the agents' statuses, heartbeats and knowledge and the orders on `bus`, and
-        answer its state queries. Before the agents start, so none of their news is missed."""
+        """Make sure no other daemon of the cell is on `bus`, claim it with a liveliness
+        token, then settle the journal (a new run keeps an earlier run's journal under a
+        timestamped name) and follow the agents. Before the agents start, so none of their
+        news is missed."""
         if self._dispatcher is not None:
             raise RuntimeError("the daemon is already attached to a bus")
+        self._bus = bus
+        self._claim(bus)
+        if not self.resuming:
+            _keep_earlier_run(self.journal_path)
+        self._journal = J.Journal(self.journal_path)
         o = self.options
-        self._dispatcher = Dispatcher(self.kb, bus, self._journal, planner=o.planner,
-                                      time_limit=o.time_limit, time_scale=o.time_scale,
-                                      keep_running=o.keep_running, say=self._say)
+        self._dispatcher = Dispatcher(self.kb, bus, self._journal, run_id=self.run_id,
+                                      planner=o.planner, time_limit=o.time_limit,
+                                      time_scale=o.time_scale, keep_running=o.keep_running,
+                                      say=self._say, identity=dict(self.identity))
+        if self.resuming:
+            self._dispatcher.resume(self._history)
 
-    def wait_for_agents(self) -> None:
-        """Wait for every agent's first heartbeat (the silent ones are lost from the start),
-        then for the live ones to listen for commands."""
-        self.dispatcher.wait_for_agents(
-            timeout=max(5.0, 3 * self.cell.execution.heartbeat_timeout))
+    def _claim(self, bus: Bus) -> None:
+        """One daemon per cell on a bus: refuse to start beside a live token, then declare
+        ours, and look again (two daemons starting at once: the greater name gives way)."""
+        ours = bus.keys.daemon(f"{self.identity['host']}-{self.identity['pid']}")
+        others = bus.live_tokens(bus.keys.daemons())
+        if others:
+            raise ShopfloorError(self._other_daemon(bus, others))
+        self._token = bus.declare_token(ours)
+        others = [k for k in bus.live_tokens(bus.keys.daemons()) if k != ours]
+        if others and min(others) < ours:
+            bus.undeclare(self._token)
+            self._token = None
+            raise ShopfloorError(self._other_daemon(bus, others))
 
-    def start(self) -> None:
-        """Begin the run: a new run is journaled and planned; a resumed one takes up the
-        journal's state, asks the agents about the actions that were in flight, and replans."""
-        d = self.dispatcher
-        if self.options.resume:
-            history = restore(self.kb, self._records)
-            d.resume(history)
-            self._say(f"resumed from {self.journal_path}: {len(d.executed)} actions recorded, "
-                      f"{len(history.in_flight)} in flight")
-            d.query_in_flight(timeout=self.cell.execution.heartbeat_timeout)
-            d.replan("resume", f"restart with {len(d.in_flight)} actions still running")
-            return
-        self._journal.append(J.START, {"cell": self.cell.name, "source": self.cell.source,
-                                       "cycles": self._cycles, "computed": self._computed,
-                                       "goal": [[u.kind, u.at] for u in self.kb.goal]})
-        d.first_plan()
+    def _other_daemon(self, bus: Bus, tokens: list[str]) -> str:
+        """Who the other daemon is: its token names host and pid; its state the start."""
+        host, _, pid = tokens[0].rpartition("/")[2].rpartition("-")
+        who = {"host": host, "pid": pid}
+        state = bus.query_state(timeout=1.0) or {}
+        theirs = state.get("daemon") if isinstance(state.get("daemon"), dict) else {}
+        if str(theirs.get("pid")) == pid:
+            who = theirs
+        return f"another daemon runs cell {self.cell.name} on this bus ({describe(who)})"
 
     def run_until(self, stop: Shutdown) -> RunReport:
-        """Execute until the run ends: the goal reached or no plan left (unless
-        `keep_running`), the time budget spent, or a signal caught by `stop`."""
+        """Wait for the agents, plan (or take up the journal's run) and execute until the
+        run ends: the goal reached, no plan while no agent is missing (unless
+        `keep_running`), the time budget spent, or a signal caught by `stop`. All of it runs
+        on a worker thread, so a signal ends it at any point, planning included."""
         d = self.dispatcher
-        # Generous by default: ten times the plan's pace, plus time to replan and recover.
-        budget = self.options.max_seconds or 120.0 + 10 * self.options.time_scale * sum(
-            self.cell.duration(s.action) for s in d.plan)
-        began, planned_before = time.monotonic(), d.planning_seconds
-        reason = _run_in_thread(d, began + budget, stop)
-        loop_s = time.monotonic() - began - (d.planning_seconds - planned_before)
-        d.announce_end(reason)
+        outcome: dict[str, Any] = {}
+        worker = threading.Thread(target=self._work, args=(outcome,), daemon=True)
+        worker.start()
+        if stop.wait(until=lambda: not worker.is_alive()):
+            reason = "stopped by signal"
+            d.stop()
+            _end_planning(worker)
+        else:
+            reason = outcome.get("reason", "dispatcher failed")
+        if reason.startswith(INTERRUPTED):
+            d.announce_end(reason)  # monitors stop watching; the journal stays unfinished
+        else:
+            d.end(reason)
+        began = outcome.get("began", time.monotonic())
+        loop_s = time.monotonic() - began - (d.planning_seconds - outcome.get("planned", 0.0))
         return RunReport(goal_reached=self.kb.goal_reached(), reason=reason,
                          plan_versions=d.version, replans=d.replans, executed=d.executed,
                          final_state=self.kb.atoms(), journal=self.journal_path,
-                         planning_seconds=d.planning_seconds, execution_seconds=loop_s)
+                         planning_seconds=d.planning_seconds,
+                         execution_seconds=max(0.0, loop_s), run_id=self.run_id)
+
+    def _work(self, outcome: dict[str, Any]) -> None:
+        """The worker thread: the whole run; its reason (or its failure) goes to `outcome`."""
+        d = self.dispatcher
+        try:
+            d.wait_for_agents(timeout=max(5.0, 3 * self.cell.execution.heartbeat_timeout))
+            self._begin()
+            o = self.options
+            # Generous by default: ten times the plan's pace, plus time to replan and recover.
+            budget = o.max_seconds or (float("inf") if o.keep_running else (
+                120.0 + 10 * o.time_scale * sum(self.cell.duration(s.action) for s in d.plan)
+                + self.cell.execution.recovery_grace))
+            outcome["began"], outcome["planned"] = time.monotonic(), d.planning_seconds
+            outcome["reason"] = d.run(time.monotonic() + budget)
+        except Exception as err:  # reported in the run's reason, not as a traceback
+            outcome["reason"] = f"dispatcher failed: {type(err).__name__}: {err}"
+
+    def _begin(self) -> None:
+        """A new run is journaled and planned; a resumed one asks the agents about the
+        actions that were in flight, and replans."""
+        d, journal = self.dispatcher, self._journal
+        who = {k: self.identity[k] for k in ("host", "pid")}
+        if self.resuming:
+            journal.append(J.RESUME, {"run_id": self.run_id, **who})
+            self._say(f"resumed run {self.run_id} from {self.journal_path}: "
+                      f"{len(d.executed)} actions recorded, {len(d.in_flight)} in flight")
+            d.query_in_flight(timeout=self.cell.execution.heartbeat_timeout)
+            d.replan("resume", f"restart with {len(d.in_flight)} actions still running")
+            return
+        journal.append(J.START, {"run_id": self.run_id, "cell": self.cell.name,
+                                 "source": self.cell.source, "cycles": self._cycles,
+                                 "computed": self._computed,
+                                 "goal": [[u.kind, u.at] for u in self.kb.goal], **who})
+        self._say(f"run {self.run_id}: journal {self.journal_path}")
+        d.first_plan()
 
     def close(self) -> None:
-        """Stop answering state queries and close the journal."""
+        """Stop answering state queries, close the journal, give up the token and the lock.
+        Safe to call more than once."""
         if self._dispatcher is not None:
             self._dispatcher.close()
-        else:
-            self._journal.close()
+            self._dispatcher = None
+        if self._token is not None and self._bus is not None and not self._bus.closed:
+            self._bus.undeclare(self._token)
+        self._token = None
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
 
 
 def _keep_earlier_run(path: Path) -> None:
-    """Never lose an earlier run's record: move a non-empty journal aside."""
-    if path.exists() and path.stat().st_size:
-        path.rename(path.with_suffix(f".{time.strftime('%Y%m%d-%H%M%S')}.journal"))
+    """Never lose an earlier run's record: move a non-empty journal aside, under a name
+    no other kept journal has."""
+    if not (path.exists() and path.stat().st_size):
+        return
+    stem = f"{path.stem}.{time.strftime('%Y%m%d-%H%M%S')}"
+    kept = path.with_name(f"{stem}{path.suffix}")
+    for n in range(1, 1000):
+        if not kept.exists():
+            break
+        kept = path.with_name(f"{stem}-{n}{path.suffix}")
+    else:
+        raise ShopfloorError(f"{path}: cannot find a free name to keep the earlier run under")
+    path.rename(kept)
 
 
-def _run_in_thread(d: Dispatcher, deadline: float, stop: Shutdown) -> str:
-    """Run the dispatcher on a worker thread, so that this thread sees signals; a SIGTERM
-    ends the run between events (the journal is complete)."""
-    result: list[str] = []
-    worker = threading.Thread(target=lambda: result.append(d.run(deadline)), daemon=True)
-    worker.start()
-    if stop.wait(until=lambda: not worker.is_alive()):
-        return "stopped by signal"
-    return result[0] if result else "dispatcher stopped"
+def _end_planning(worker: threading.Thread, seconds: float = 2.0) -> None:
+    """After a signal: give the worker a moment to stop; if it is still busy (planning),
+    end the planner processes it started, so nothing outlives the daemon."""
+    worker.join(0.3)
+    end = time.monotonic() + seconds
+    while worker.is_alive() and time.monotonic() < end:
+        for pid in _children():
+            try:
+                os.kill(pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        worker.join(0.1)
+
+
+def _children() -> set[int]:
+    """This process's child processes (the planner's search, when one runs)."""
+    pids: set[int] = set()
+    for path in Path(f"/proc/{os.getpid()}/task").glob("*/children"):
+        try:
+            pids |= {int(p) for p in path.read_text().split()}
+        except OSError:
+            continue  # the thread ended meanwhile
+    return pids

@@ -12,7 +12,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, field
 from typing import Any
 
-from runtime.cell.actions import ground
+from runtime.cell.actions import PREDICATES, Atom, ground
 from runtime.cell.model import Cell
 from runtime.planning.costs import CostModel
 from runtime.planning.plan import PlanStep
@@ -35,6 +35,19 @@ class KnowledgeBase:
     def apply(self, step: PlanStep) -> None:
         """The effects of a step that succeeded."""
         self.state = ground(step.action, step.args).apply(self.state)
+
+    def unmet(self, step: PlanStep, state: State | None = None) -> list[Atom]:
+        """The step's physical preconditions that do not hold in `state` (default: now).
+        What an agent knows is left out: a knowledge message may change it at any time."""
+        state = self.state if state is None else state
+        return sorted(a for a in ground(step.action, step.args).pre
+                      if a[0] != "knows" and not PREDICATES[a[0]][1] and a not in state)
+
+    def items(self) -> frozenset[str]:
+        """The information items the cell declares: what agents know or require."""
+        agents = self.cell.agents.values()
+        return frozenset(k for a in agents for k in a.knows) | frozenset(
+            i for a in agents for i in a.requires.values())
 
     def learn(self, agent: str, item: str, known: bool, value: Any = None) -> bool:
         """An information-level update; True when I_k actually changed."""

@@ -71,7 +71,7 @@ def test_human_agent_process(tmp_path: Path, free_port, loopback_config) -> None
     port = free_port()
     path = tmp_path / "human1.yaml"
     path.write_text(yaml.safe_dump({
-        "cell": CELL, "agent": "human1", "heartbeat_period": 0.05,
+        "cell": CELL, "agent": "human1", "heartbeat_period": 0.05, "journal": "human1.journal",
         "bus": {"mode": "peer", "connect": [endpoint(port)]},
         "responder": {"kind": "scripted", "delay": 0.0, "problem_at": [1]},
     }))

@@ -194,8 +194,10 @@ def test_fault_specs_parse_and_bad_ones_are_refused() -> None:
 
 def agent_config(tmp_path: Path, bus: dict, **extra) -> Path:
     path = tmp_path / "robot1.yaml"
+    # Its own journal: the default one in the working tree would outlive the test.
     path.write_text(yaml.safe_dump({"cell": CELL, "agent": "robot1", "bus": bus,
-                                    "heartbeat_period": 0.05, "time_scale": 0.0, **extra}))
+                                    "heartbeat_period": 0.05, "time_scale": 0.0,
+                                    "journal": "robot1.journal", **extra}))
     return path
 
 

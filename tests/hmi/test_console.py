@@ -72,7 +72,7 @@ def test_console_dialogue() -> None:
     assert bare.reason == PROBLEM_REASON
     term.hang_up()
     gone = console.order(command("c4"))
-    assert (gone.succeeded, gone.reason) == (False, "console input closed")
+    assert (gone.succeeded, gone.reason) == (False, "console input closed (end of input)")
     screen = term.screen()
     order = "Worker, please carry the ring from storage two to the workspace."
     assert screen.count(f"ORDER 1 [c1]: {order}") == 2  # shown, then repeated
@@ -127,3 +127,85 @@ def test_console_in_a_real_terminal(tmp_path, free_port) -> None:
             bus.close()
     finally:
         subprocess.run([*tmux, "kill-server"], capture_output=True)
+
+
+def test_a_console_without_input_fails_every_order_at_once(monkeypatch, tmp_path) -> None:
+    """No stdin (fd 0 closed, as a service may run), a closed stream, end of input: each
+    order fails at once, naming why, and so does every later one (no spinning)."""
+    term = Terminal()
+    term.hang_up()
+    closed = open(tmp_path / "x", "w+")
+    closed.close()
+    monkeypatch.setattr("sys.stdin", None)
+    consoles = {"no standard input": ConsoleResponder(stdout=term.stdout),
+                "ValueError": ConsoleResponder(stdin=closed, stdout=term.stdout),
+                "end of input": ConsoleResponder(stdin=term.stdin, stdout=term.stdout)}
+    for why, console in consoles.items():
+        for n in (1, 2):
+            start = time.monotonic()
+            outcome = console.order(command(f"c{n}"))
+            assert time.monotonic() - start < 0.5
+            assert not outcome.succeeded and outcome.reason.startswith("console input closed (")
+            assert why in outcome.reason
+    assert term.screen().count("cannot take the order: console input closed") == 6
+
+
+def test_a_late_answer_is_published_for_the_original_action() -> None:
+    """The daemon may have given up on the order (its timeout); the worker's answer still
+    reaches it as the final status of that action id."""
+    from agents.human import HumanProxy
+    from tests.support.memory_bus import MemoryNetwork
+
+    network = MemoryNetwork()
+    term = Terminal()
+    console = ConsoleResponder(stdin=term.stdin, stdout=term.stdout, poll_s=0.02)
+    monitor = Monitor(network.bus(CELL), "human1")
+    with HumanProxy(network.bus(CELL), "human1", console, 0.05):
+        late = Command(cell=CELL, action_id="run7-v1s3", plan_version=1, agent="human1",
+                       action="move", args=["human1"], timeout=0.1,
+                       details={"kind": "ring", "from": "storage_2", "to": "workspace"})
+        monitor.send(late)
+        wait_until(lambda: "progress" in monitor.states("run7-v1s3"), 5, "the order shown")
+        time.sleep(0.3)  # well past the command's timeout
+        assert not any(s.final for s in monitor.statuses)
+        term.type("finish")
+        final = monitor.wait_final("run7-v1s3")
+    assert (final.state, final.plan_version, final.agent) == ("succeeded", 1, "human1")
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("how", ["devnull", "no-stdin"])
+@pytest.mark.parametrize("hmi", ["console", "hmi"])
+def test_a_console_process_without_input_fails_orders_at_once(tmp_path, free_port, how,
+                                                              hmi) -> None:
+    """`shopfloor console`, and `shopfloor hmi` falling back to the console when there is no
+    audio device, with stdin at /dev/null or closed altogether (as under systemd)."""
+    from hmi.audio import find_input_device
+
+    if hmi == "hmi" and find_input_device() is not None:
+        pytest.skip("an audio input device exists: hmi would not fall back to the console")
+    port = free_port()
+    config = tmp_path / "human1.yaml"
+    config.write_text(yaml.safe_dump({
+        "cell": CELL, "agent": "human1", "heartbeat_period": 0.2,
+        "bus": {"mode": "peer", "listen": [endpoint(port)]}}))
+    proc = subprocess.Popen(
+        [*SHOPFLOOR, hmi, "--config", str(config)], cwd=REPO, text=True,
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        stdin=subprocess.DEVNULL if how == "devnull" else None,
+        preexec_fn=(lambda: os.close(0)) if how == "no-stdin" else None)
+    try:
+        with ZenohBus.open(BusConfig(mode="peer", connect=[endpoint(port)]), CELL) as bus:
+            monitor = Monitor(bus, "human1")
+            wait_until(lambda: monitor.beats, 60, "the HMI's first heartbeat")
+            for n in (1, 2):
+                start = time.monotonic()
+                monitor.send(command(f"n{n}"))
+                final = monitor.wait_final(f"n{n}", 5)
+                assert final.state == "failed" and final.reason.startswith("console input closed")
+                assert time.monotonic() - start < 2.0
+    finally:
+        proc.terminate()
+        out, err = proc.communicate(timeout=20)
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err

@@ -23,7 +23,7 @@ from typing import Any
 
 from runtime.bus.keys import Keys
 from runtime.bus.messages import MAX_MESSAGE_BYTES, BusMessageError, Message, Rejected
-from runtime.bus.screen import screen
+from runtime.bus.screen import RefusalLog, screen
 
 log = logging.getLogger(__name__)
 
@@ -118,6 +118,7 @@ class MemoryBus:
         self._lock = threading.Lock()
         self._declared: list[_Entity] = []
         self._closed = False
+        self._refusals = RefusalLog()
 
     def __enter__(self) -> MemoryBus:
         return self
@@ -214,7 +215,7 @@ class MemoryBus:
         msg = screen(self.keys, key, payload, MAX_MESSAGE_BYTES)
         try:
             if isinstance(msg, Rejected):
-                log.warning("dropped message on %s: %s", key, msg.reason)
+                self._refusals(msg)
                 if sub.on_reject is not None:
                     sub.on_reject(msg)
             else:

@@ -148,7 +148,8 @@ def test_other_endpoints_are_refused_unless_remote_is_allowed(ep: str) -> None:
     with pytest.raises(BusConfigError):
         BusConfig(mode="peer", connect=[ep])
     if ":" in ep.rpartition("/")[2] and ep.rpartition(":")[2].isdigit():
-        BusConfig(mode="peer", connect=[ep], allow_remote=True)
+        # off loopback a plain link needs `insecure` too (tests/runtime/bus/test_security.py)
+        BusConfig(mode="peer", connect=[ep], allow_remote=True, insecure=True)
 
 
 def test_defaults_are_a_loopback_client_of_the_local_router() -> None:

@@ -111,3 +111,28 @@ def test_another_cells_message_is_refused():
                                  b'{"type":"status","cell":"testcell","agent":1,"state":"x"}'])
 def test_garbage_and_wrong_shapes_are_refused(raw):
     refused(KEYS.status("robot1"), raw)
+
+
+def test_a_message_of_the_wrong_kind_for_its_key_is_refused():
+    from runtime.bus.messages import Order
+
+    order = Order(cell=CELL, goal=[{"kind": "base", "at": "storage_1", "count": 1}]).to_json()
+    reason = refused(KEYS.status("robot1"), order)
+    assert "order" in reason and "status" in reason
+
+
+def test_only_speaking_for_another_agent_is_flagged_as_an_impostor():
+    impostor = screen(KEYS, KEYS.status("intruder"), compact(status()).encode(), LIMIT)
+    garbage = screen(KEYS, KEYS.status("robot1"), b"not json", LIMIT)
+    assert isinstance(impostor, Rejected) and impostor.impostor
+    assert isinstance(garbage, Rejected) and not garbage.impostor
+
+
+def test_a_flood_of_refusals_logs_a_bounded_number_of_lines(caplog):
+    from runtime.bus.screen import RefusalLog
+
+    log = RefusalLog(burst=5, period=60.0)
+    with caplog.at_level("WARNING", logger="runtime.bus.screen"):
+        for _ in range(10_000):
+            log(Rejected("k", "garbage", 3))
+    assert len(caplog.records) == 5

@@ -3,7 +3,9 @@ processes on a `MemoryNetwork`, plus a dispatcher and a recorder of its events.
 
 A `ScriptedAgent` answers each command at once with accepted, running and succeeded, or as
 its script says for its k-th command (1-based): `fail` (accepted, running, failed), `hang`
-(accepted, running, then nothing) or `crash` (nothing, and no heartbeat any more). Queries
+(accepted, running, then nothing), `crash` (nothing, and no heartbeat any more) or `cut` (a
+network cut begins: it does the work, counts its heartbeats on, but nothing it sends or is
+sent arrives, for `cut_for` seconds or until `mend()`). Queries
 are answered from its record, "unknown" for an action it never saw, as the real adapters
 do (those are tested in tests/agents). The memory bus delivers synchronously, so answers
 are queued for the dispatcher before its `publish` returns; only heartbeats come from a
@@ -21,7 +23,7 @@ from typing import Any
 from runtime.bus.messages import ActionState, Command, Event, Heartbeat, Message, Query, Status
 from runtime.cell.loader import load_cell
 from runtime.cell.model import Cell
-from runtime.exec.dispatcher import Dispatcher
+from runtime.exec.dispatcher import Dispatcher, new_run_id
 from runtime.exec.journal import Journal
 from runtime.exec.knowledge import KnowledgeBase
 from runtime.planning.task import goal_units, initial_state
@@ -32,13 +34,19 @@ PAPER_CELL = REPO / "domains" / "paper_cell"
 BEAT_PERIOD = 0.05
 
 
-def paper_cell(heartbeat_timeout: float | None = None) -> Cell:
-    """The paper's cell; a short `heartbeat_timeout` makes losses and timeouts quick."""
+# What in-process tests change of the paper cell's execution fields: waits a test would
+# otherwise sit through (a failed agent's backoff, an unreachable agent's grace).
+QUICK = {"retry_backoff": 0.02, "recovery_grace": 0.2}
+
+
+def paper_cell(heartbeat_timeout: float | None = None, **execution: float) -> Cell:
+    """The paper's cell with QUICK waits; a short `heartbeat_timeout` makes losses and
+    timeouts quick; other `execution` fields (recovery_grace, max_order_count, ...) as given."""
     cell = load_cell(PAPER_CELL)
-    if heartbeat_timeout is None:
-        return cell
-    return dataclasses.replace(cell, execution=dataclasses.replace(
-        cell.execution, heartbeat_timeout=heartbeat_timeout))
+    changes: dict = {**QUICK, **execution}
+    if heartbeat_timeout is not None:
+        changes["heartbeat_timeout"] = heartbeat_timeout
+    return dataclasses.replace(cell, execution=dataclasses.replace(cell.execution, **changes))
 
 
 class ScriptedAgent:
@@ -51,6 +59,9 @@ class ScriptedAgent:
         self.queries: list[Query] = []
         self.records: dict[str, Status] = {}  # action id -> last status sent
         self.alive = True
+        self.connected = True  # False during a network cut
+        self.cut_for: float | None = None  # how long a scripted cut lasts (None: until mend)
+        self._mending: threading.Timer | None = None
         self._seq = 0
         self._lock = threading.Lock()
         bus.subscribe(bus.keys.cmd(name), self._on_message)
@@ -61,8 +72,20 @@ class ScriptedAgent:
                 return
             self._seq += 1
             seq = self._seq
+            if not self.connected:
+                return
         self.bus.publish(self.bus.keys.heartbeat(self.name),
                          Heartbeat(cell=self.bus.cell, agent=self.name, seq=seq))
+
+    def mend(self) -> None:
+        """End a network cut: what it sends arrives again."""
+        with self._lock:
+            self.connected = True
+
+    def close(self) -> None:
+        if self._mending is not None:
+            self._mending.cancel()
+        self.bus.close()
 
     def remember(self, action_id: str, plan_version: int, state: ActionState) -> None:
         """Hold a status for `action_id` as if it had been sent before a restart."""
@@ -70,7 +93,7 @@ class ScriptedAgent:
                                          plan_version=plan_version, agent=self.name, state=state)
 
     def _on_message(self, msg: Message) -> None:
-        if not self.alive:
+        if not self.alive or not self.connected:
             return
         if isinstance(msg, Query):
             self.queries.append(msg)
@@ -86,6 +109,12 @@ class ScriptedAgent:
             with self._lock:
                 self.alive = False
             return
+        if fault == "cut":
+            with self._lock:
+                self.connected = False
+            if self.cut_for is not None:
+                self._mending = threading.Timer(self.cut_for, self.mend)
+                self._mending.start()
         for state in (ActionState.ACCEPTED, ActionState.RUNNING):
             self._answer(msg, state)
         if fault == "hang":
@@ -107,7 +136,8 @@ class ScriptedAgent:
         self._publish(status)
 
     def _publish(self, status: Status) -> None:
-        self.bus.publish(self.bus.keys.status(self.name), status)
+        if self.connected:
+            self.bus.publish(self.bus.keys.status(self.name), status)
 
 
 class ScriptedTeam:
@@ -132,7 +162,7 @@ class ScriptedTeam:
         self._stop.set()
         self._thread.join(5.0)
         for agent in self.agents.values():
-            agent.bus.close()
+            agent.close()
 
     def _beat(self) -> None:
         while True:
@@ -162,7 +192,8 @@ def dispatcher(network: MemoryNetwork, cell: Cell, journal: Path, *, cycles: int
     """A dispatcher for a new run of `cell` on its own bus; `time_scale` 0 gives timeouts of
     one heartbeat timeout."""
     kb = KnowledgeBase(cell, initial_state(cell, cycles), goal_units(cell, cycles))
-    return Dispatcher(kb, network.bus(cell.name), Journal(journal), time_scale=time_scale)
+    return Dispatcher(kb, network.bus(cell.name), Journal(journal), run_id=new_run_id(),
+                      time_scale=time_scale)
 
 
 def start(d: Dispatcher) -> None:

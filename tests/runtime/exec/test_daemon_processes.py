@@ -135,7 +135,7 @@ def test_duplicate_and_out_of_order_statuses_are_ignored(tmp_path, free_port):
 def test_killed_daemon_resumes_without_redoing(tmp_path, free_port):
     port = free_port()
     agents = spawn([*SHOPFLOOR, "sim-agents", CELL, "--connect", endpoint(port),
-                    "--time-scale", "0.1"])
+                    "--journal-dir", str(tmp_path / "agents")])
     journal = tmp_path / "cell.journal"
     try:
         first = daemon(tmp_path, port, "--cycles", "2", "--time-scale", "0.1", name="first")
@@ -170,7 +170,8 @@ def test_daemon_and_agents_in_two_processes(tmp_path, free_port, router, via_rou
     else:
         port = free_port()
         bus_args = ["--connect", endpoint(port)]
-    agents = spawn([*SHOPFLOOR, "sim-agents", CELL, "--time-scale", "0.05", *bus_args])
+    agents = spawn([*SHOPFLOOR, "sim-agents", CELL, "--journal-dir", str(tmp_path / "agents"),
+                    *bus_args])
     try:
         proc = daemon(tmp_path, port, *(["--bus", bus_args[1]] if via_router else []))
         rep, log = report(proc, tmp_path)
@@ -209,4 +210,4 @@ def test_status_and_watch_follow_a_running_daemon(tmp_path, free_port):
     state = json.loads(status.stdout)
     assert state["plan_version"] == 1 and state["total"] == len(rep["executed"])
     assert "finished: goal reached" in watch.stdout
-    assert "<- v1s" in watch.stdout and "[progress]" in watch.stderr
+    assert f"<- {rep['run_id']}-v1s" in watch.stdout and "[progress]" in watch.stderr

@@ -10,7 +10,7 @@ import pytest
 
 from runtime.bus.messages import ActionState, Event, Knowledge, Order, Status
 from runtime.exec.dispatcher import cost_place
-from runtime.exec.journal import DISPATCH, DONE, GOAL, PLAN, REPLAN, STATUS, replay
+from runtime.exec.journal import DISPATCH, DONE, GOAL, PLAN, REJECTED, REPLAN, STATUS, replay
 from tests.runtime.exec.scripted import (
     EventLog,
     ScriptedTeam,
@@ -49,7 +49,8 @@ def test_a_run_reaches_the_goal_with_every_step_dispatched_once(tmp_path):
     assert all(e.status == ActionState.SUCCEEDED for e in d.executed)
     # one command per participant: a cooperation reaches both of its agents
     commands = Counter(c.action_id for a in team.agents.values() for c in a.commands)
-    assert commands == Counter({f"v1s{s.index}": len(s.agents) for s in d.plan})
+    run_id = dispatched[0].rpartition("-")[0]
+    assert commands == Counter({f"{run_id}-v1s{s.index}": len(s.agents) for s in d.plan})
     (plan,) = records(tmp_path, PLAN)
     assert sum(e.step.cost for e in d.executed) == pytest.approx(plan["cost"])
     snapshot = d.snapshot()
@@ -184,7 +185,9 @@ def test_an_order_for_an_unknown_place_is_rejected_without_replanning(tmp_path):
         monitor.publish(monitor.keys.order(), Order(cell=cell.name, goal=goal))
         assert finish(d) == "goal reached"
         d.close()
-    assert log.of("order_rejected") == [{"goal": goal}]
+    (event,) = log.of("order_rejected")
+    assert event["reason"] == "unknown location 'the_moon'" and event["type"] == "order"
+    assert [r["reason"] for r in records(tmp_path, REJECTED)] == [event["reason"]]
     assert len(d.kb.goal) == 1 and d.replans == [] and records(tmp_path, GOAL) == []
 
 

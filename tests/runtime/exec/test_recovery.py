@@ -3,14 +3,16 @@ agents are asked about what was in flight, and the run ends without redoing anyt
 
 from __future__ import annotations
 
+import re
+import shutil
 from collections import Counter
 from pathlib import Path
 
 import pytest
 
 from runtime.bus.messages import ActionState, Knowledge, Order
-from runtime.exec.dispatcher import Dispatcher
-from runtime.exec.journal import DISPATCH, DONE, PLAN, Journal, replay
+from runtime.exec.dispatcher import Dispatcher, new_run_id
+from runtime.exec.journal import DISPATCH, DONE, PLAN, Journal, JournalError, replay
 from runtime.exec.knowledge import KnowledgeBase
 from runtime.exec.recovery import restore
 from runtime.planning.task import goal_units, initial_state
@@ -26,9 +28,26 @@ def interrupted_run(journal: Path) -> Dispatcher:
     network, cell = MemoryNetwork(), paper_cell()
     with ScriptedTeam(network, cell, {"robot2": {1: "hang"}}):
         d = dispatcher(network, cell, journal)
-        assert run(d, seconds=0.8) == "deadline reached"
+        assert run(d, seconds=0.3) == "deadline reached"  # the rest is done well before
         d.close()
     return d
+
+
+@pytest.fixture(scope="module")
+def interrupted_once(tmp_path_factory) -> tuple[Path, Dispatcher]:
+    """One interrupted run for the whole module (each run waits out its deadline)."""
+    journal = tmp_path_factory.mktemp("interrupted") / "cell.journal"
+    return journal, interrupted_run(journal)
+
+
+@pytest.fixture
+def interrupted(tmp_path, interrupted_once) -> tuple[Path, Dispatcher]:
+    """The interrupted run's journal, copied for a test that writes to it, and the
+    dispatcher that wrote it."""
+    journal, before = interrupted_once
+    copy = tmp_path / "cell.journal"
+    shutil.copyfile(journal, copy)
+    return copy, before
 
 
 def fresh_kb() -> KnowledgeBase:
@@ -36,9 +55,8 @@ def fresh_kb() -> KnowledgeBase:
     return KnowledgeBase(cell, initial_state(cell), goal_units(cell))
 
 
-def test_a_journal_written_mid_run_restores_state_executed_and_in_flight(tmp_path):
-    journal = tmp_path / "cell.journal"
-    before = interrupted_run(journal)
+def test_a_journal_written_mid_run_restores_state_executed_and_in_flight(interrupted):
+    journal, before = interrupted
     (hung,) = before.in_flight
     dispatched = {r["data"]["action_id"] for r in replay(journal) if r["kind"] == DISPATCH}
     done = {r["data"]["action_id"] for r in replay(journal) if r["kind"] == DONE}
@@ -55,12 +73,13 @@ def test_a_journal_written_mid_run_restores_state_executed_and_in_flight(tmp_pat
 
 
 @pytest.mark.parametrize("answer", ["unknown", "silent"])
-def test_query_in_flight_fails_actions_unknown_to_the_agent(tmp_path, answer):
-    journal = tmp_path / "cell.journal"
-    hung = interrupted_run(journal).in_flight[0]
+def test_query_in_flight_fails_actions_unknown_to_the_agent(interrupted, answer):
+    journal, before = interrupted
+    hung = before.in_flight[0]
     network, kb = MemoryNetwork(), fresh_kb()
     with ScriptedTeam(network, kb.cell) as team:
-        d = Dispatcher(kb, network.bus(kb.cell.name), Journal(journal), time_scale=0.0)
+        d = Dispatcher(kb, network.bus(kb.cell.name), Journal(journal), run_id=new_run_id(),
+                       time_scale=0.0)
         d.wait_for_agents(timeout=2.0)
         d.resume(restore(kb, replay(journal)))
         state = kb.state
@@ -75,14 +94,14 @@ def test_query_in_flight_fails_actions_unknown_to_the_agent(tmp_path, answer):
         assert [(q.action_id, q.plan_version) for q in team["robot2"].queries] == [(hung, 1)]
 
 
-def test_a_restarted_dispatcher_neither_redoes_nor_forgets_an_action(tmp_path):
-    journal = tmp_path / "cell.journal"
-    before = interrupted_run(journal)
+def test_a_restarted_dispatcher_neither_redoes_nor_forgets_an_action(interrupted):
+    journal, before = interrupted
     hung = before.in_flight[0]
     network, kb = MemoryNetwork(), fresh_kb()
     with ScriptedTeam(network, kb.cell) as team:
         team["robot2"].remember(hung, 1, ActionState.SUCCEEDED)  # it finished meanwhile
-        d = Dispatcher(kb, network.bus(kb.cell.name), Journal(journal), time_scale=0.0)
+        d = Dispatcher(kb, network.bus(kb.cell.name), Journal(journal), run_id=new_run_id(),
+                       time_scale=0.0)
         d.wait_for_agents(timeout=2.0)
         d.resume(restore(kb, replay(journal)))
         d.query_in_flight(timeout=1.0)
@@ -121,5 +140,48 @@ def test_knowledge_and_orders_are_replayed_from_the_journal(tmp_path):
     history = restore(kb, replay(journal))
     assert kb.goal == d.kb.goal and len(kb.goal) == 2
     assert kb.state == d.kb.state and ("knows", "robot2", "base_pose_at_workspace") in kb.state
-    assert history.replans == d.replans and history.version == d.version == 3
+    # the knowledge and the order arrived together: one replan answered both
+    assert history.replans == d.replans and history.version == d.version == 2
+    assert "(and 1 more: order)" in d.replans[0]["detail"]
     assert history.in_flight == [] and len(history.executed) == len(d.executed)
+
+
+def rewritten(journal: Path, out: Path, edit) -> list[dict]:
+    """The journal's records as `edit` changes them, written anew with sound sequence numbers
+    and checksums: what a buggy writer (not a damaged disk) would leave."""
+    j = Journal(out)
+    for rec in edit(replay(journal)):
+        j.append(rec["kind"], rec["data"])
+    j.close()
+    return replay(out)
+
+
+def first_of(records: list[dict], kind: str, what: str) -> int:
+    """The first record of `kind` for one of robot1's `what` actions."""
+    return next(i for i, r in enumerate(records) if r["kind"] == kind
+                and r["data"]["action"] == what and r["data"]["agents"] == ["robot1"])
+
+
+@pytest.mark.parametrize("edit, problem", [
+    (lambda rs: [r for r in rs if r["kind"] != DISPATCH or r["data"]["action"] != "pick"],
+     r"done \S+-v1s\d+ without its dispatch"),
+    (lambda rs: rs + [r for r in rs if r["kind"] == DONE][:1],
+     r"done \S+ a second time"),
+    (lambda rs: [moved_first(r) if i == first_of(rs, DONE, "pick") else r
+                 for i, r in enumerate(rs)],
+     r"robot1 moves storage_1 -> workspace along path_1 carrying base\) succeeded, but its "
+     r"preconditions do not hold in the replayed state: carries robot1 base"),
+])
+def test_a_journal_that_does_not_prove_its_state_is_refused(tmp_path, interrupted, edit,
+                                                           problem):
+    bad = rewritten(interrupted[0], tmp_path / "bad.journal", edit)
+    with pytest.raises(JournalError, match=problem) as err:
+        restore(fresh_kb(), bad, "bad.journal")
+    assert re.match(r"bad\.journal:(\d+): seq \1: ", str(err.value))
+
+
+def moved_first(done: dict) -> dict:
+    """robot1's first result, claiming it moved with the base it has not picked yet."""
+    data = {**done["data"], "action": "move",
+            "args": ["robot1", "base", "path_1", "storage_1", "workspace"]}
+    return {**done, "data": data}

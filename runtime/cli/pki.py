@@ -1,0 +1,114 @@
+"""`shopfloor pki init | issue | acl`: the cell's certificate authority and identities."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from cryptography import x509
+
+from runtime.bus.access import cell_access_control
+from runtime.bus.pki import DAYS, CellPki, Identity, Role, init_pki
+from runtime.cell.loader import load_cell
+
+_ADDRESSES = ("extra addresses others reach this identity at, for a listener off loopback "
+              "(127.0.0.1, ::1 and localhost are always in)")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "pki", help="make the cell's certificates: a CA and one identity per process",
+        description="A secure bus (--secure DIR on every command) needs one certificate "
+        "authority per cell and one certificate + key per identity: daemon (commands, plan, "
+        "events, the state answer), operator (orders; reads state and events), router "
+        "(routes, speaks for nobody) and one per agent of the cell (its own status, "
+        "heartbeat and knowledge; a worker's HMI speaks as the worker's agent). A "
+        "certificate's common name is its identity's name; access control matches on it.")
+    psub = p.add_subparsers(dest="verb", required=True, metavar="VERB")
+
+    init = psub.add_parser(
+        "init", help="create the cell CA and every identity of a cell",
+        description="Create DIR (new or empty, mode 0700) with ca.pem and ca.key (the cell "
+        "CA), cell.json (cell and identities) and NAME.pem + NAME.key (0600) for daemon, "
+        "operator, router and each agent of CELL. Keep ca.key off the cell's hosts: copy "
+        "each host only ca.pem, cell.json and its own identities.")
+    init.add_argument("cell", help="the cell directory or its cell.yaml")
+    init.add_argument("--out", required=True, metavar="DIR", help="folder to create")
+    _issue_options(init)
+    init.set_defaults(handler=cmd_init)
+
+    issue = psub.add_parser(
+        "issue", help="add (or --renew) one identity",
+        description="Issue a new key and certificate for NAME with the CA in DIR and record "
+        "it in DIR/cell.json; --renew replaces an existing one (certificate rotation: restart "
+        "the process that uses it). Routers and daemons that load the folder pick a new "
+        "agent up when they restart.")
+    issue.add_argument("name", help="identity name, also the certificate's common name")
+    issue.add_argument("--dir", required=True, metavar="DIR", help="folder from `pki init`")
+    issue.add_argument("--role", choices=[str(r) for r in Role], default=str(Role.AGENT),
+                       help="what the identity may do (default agent; daemon, operator and "
+                       "router are issued by init)")
+    issue.add_argument("--renew", action="store_true",
+                       help="replace the key and certificate of an existing identity")
+    _issue_options(issue)
+    issue.set_defaults(handler=cmd_issue)
+
+    acl = psub.add_parser(
+        "acl", help="print the access control the cell's sessions use",
+        description="Print the Zenoh access_control block generated from DIR/cell.json (the "
+        "same one every --secure session loads), as JSON.")
+    acl.add_argument("dir", metavar="DIR")
+    acl.set_defaults(handler=cmd_acl)
+
+
+def _issue_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--ip", action="append", default=[], metavar="ADDRESS",
+                   help=f"IP address, repeatable: {_ADDRESSES}; with init, for daemon and router")
+    p.add_argument("--dns", action="append", default=[], metavar="NAME",
+                   help="host name, repeatable, like --ip")
+    p.add_argument("--days", type=int, default=DAYS,
+                   help=f"certificate lifetime in days (default {DAYS})")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+
+
+def cmd_init(args: argparse.Namespace) -> int:
+    cell = load_cell(args.cell)
+    pki = init_pki(cell.name, list(cell.agents), args.out, ips=args.ip, dns=args.dns,
+                   days=args.days)
+    _print(pki, [pki.identity(n) for n in pki.identities], args.json)
+    return 0
+
+
+def cmd_issue(args: argparse.Namespace) -> int:
+    pki = CellPki.load(args.dir)
+    ident = pki.issue(args.name, Role(args.role), ips=args.ip, dns=args.dns, days=args.days,
+                      renew=args.renew)
+    _print(pki, [ident], args.json)
+    return 0
+
+
+def cmd_acl(args: argparse.Namespace) -> int:
+    pki = CellPki.load(args.dir)
+    print(json.dumps(cell_access_control(pki.cell, pki.identities), indent=2))
+    return 0
+
+
+def _print(pki: CellPki, idents: list[Identity], as_json: bool) -> None:
+    rows = [_describe(i) for i in idents]
+    if as_json:
+        print(json.dumps({"cell": pki.cell, "dir": str(pki.directory), "ca": str(pki.ca_cert),
+                          "identities": rows}, indent=2))
+        return
+    print(f"cell {pki.cell}: CA {pki.ca_cert}")
+    for r in rows:
+        print(f"  {r['name']:<12} {r['role']:<9} {r['cert']}  (key {r['key']}, "
+              f"until {r['not_after'][:10]}; {', '.join(r['addresses'])})")
+
+
+def _describe(ident: Identity) -> dict:
+    cert = x509.load_pem_x509_certificate(Path(ident.cert).read_bytes())
+    sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    return {"name": ident.name, "role": str(ident.role), "cert": str(ident.cert),
+            "key": str(ident.key), "not_after": cert.not_valid_after_utc.isoformat(),
+            "addresses": [str(n.value) for n in sans]}
