@@ -1,10 +1,16 @@
-"""Planning benchmark: cost, proven optimality, time and peak memory per planner and cycle count.
+"""Planning benchmark: cost, makespan, proven optimality, time and peak memory per cell, cycle
+count, planner and objective.
 
-    .venv/bin/python -m benchmarks.planning [--cycles 1,2,5,10,20] [--mono-limit 60]
+    .venv/bin/python -m benchmarks.planning [--cycles 1,2,5,10,20,1000] [--limit 60]
 
-Each configuration runs in its own process so that peak memory (of Python and of the planner
-subprocesses it starts) is measured per run. Plain monolithic A* stops being run for larger
-cycle counts once it has timed out.
+Rows: the paper cell at each cycle count with fd-opt (objectives cost and makespan), plain
+monolithic A* (fd-mono), LAMA and POPF where a popf binary is installed; then the cells of
+issue 13: a three-stage four-kind product (three_stage, and three_stage_taught where a robot
+must be taught first) at 10 cycles, and three robots with two workers (five_agents) at 100 and
+1000 cycles. `plan s` is solve(); `sched s` lifts the plan to the schedule the dispatcher
+starts from, so plan s + sched s is the time to the first dispatch. Each run is its own
+process, so peak memory (Python and the planner processes it starts) is per run. Plain A* and
+LAMA are not run again for larger cycle counts once they found nothing.
 """
 
 from __future__ import annotations
@@ -12,81 +18,120 @@ from __future__ import annotations
 import argparse
 import json
 import resource
-import shutil
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-CELL = str(REPO / "domains" / "paper_cell")
+NEW_CELLS = [("three_stage", 10), ("three_stage_taught", 10), ("five_agents", 100),
+             ("five_agents", 1000)]
 
 
-def one(planner: str, cycles: int, limit: float) -> None:
-    """Child mode: plan once and print a JSON record."""
+def one(cell_name: str, planner: str, objective: str, cycles: int, limit: float) -> None:
+    """Child mode: plan and schedule once, print a JSON record."""
     from runtime.cell.loader import load_cell
     from runtime.errors import PlanningError
+    from runtime.planning.schedule import schedule
     from runtime.planning.solve import solve
     from runtime.planning.task import goal_units, initial_state
 
-    cell = load_cell(CELL)
+    cell = load_cell(REPO / "domains" / cell_name)
     start = time.monotonic()
+    rec: dict = {"cost": None, "makespan": None, "optimal": False, "bound": None, "sched_s": None}
     try:
         plan = solve(cell, initial_state(cell, cycles), goal_units(cell, cycles), planner=planner,
-                     time_limit=limit)
-        rec = {"cost": plan.total_cost, "optimal": plan.optimal, "bound": plan.lower_bound,
-               "status": "ok"}
+                     time_limit=limit, objective=objective)
+        rec["plan_s"] = time.monotonic() - start
+        rec.update(cost=plan.total_cost, optimal=plan.optimal, bound=plan.lower_bound,
+                   status="ok")
+        before = time.monotonic()
+        rec["makespan"] = schedule(cell, plan.steps).makespan
+        rec["sched_s"] = time.monotonic() - before
     except PlanningError as err:
-        rec = {"cost": None, "optimal": False, "bound": None, "status": str(err)[:60]}
-    rec["plan_s"] = time.monotonic() - start
+        rec["plan_s"] = time.monotonic() - start
+        rec["status"] = f"exit {err.exit_code}: {str(err)[:70]}"
     peak = max(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
                resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)
     rec["peak_mb"] = peak / 1024
     print(json.dumps(rec))
 
 
-def run(planner: str, cycles: int, limit: float) -> dict:
+def run(cell: str, planner: str, objective: str, cycles: int, limit: float) -> dict:
     start = time.monotonic()
-    out = subprocess.run([sys.executable, "-m", "benchmarks.planning", "--one", planner,
-                          str(cycles), str(limit)], cwd=REPO, capture_output=True, text=True,
-                         timeout=limit + 120)
-    rec = json.loads(out.stdout.strip().splitlines()[-1])
+    out = subprocess.run([sys.executable, "-m", "benchmarks.planning", "--one", cell, planner,
+                          objective, str(cycles), str(limit)], cwd=REPO, capture_output=True,
+                         text=True, timeout=limit + 300)
+    lines = out.stdout.strip().splitlines()
+    if not lines:
+        return {"status": f"crashed: {out.stderr.strip().splitlines()[-1:]}", "cost": None,
+                "makespan": None, "optimal": False, "bound": None, "plan_s": None,
+                "sched_s": None, "peak_mb": None, "wall_s": time.monotonic() - start}
+    rec = json.loads(lines[-1])
     rec["wall_s"] = time.monotonic() - start
     return rec
 
 
+def _f(value: float | None, fmt: str) -> str:
+    return "-" if value is None else format(value, fmt)
+
+
+HEADER = (f"{'cell':<19} {'cycles':>6} {'planner':<16} {'cost':>11} {'makespan':>9} "
+          f"{'optimal':>7} {'bound':>11} {'plan s':>7} {'sched s':>7} {'wall s':>7} "
+          f"{'peak MB':>7}  status")
+
+
+def row(cell: str, cycles: int, label: str, r: dict) -> str:
+    return (f"{cell:<19} {cycles:>6} {label:<16} {_f(r['cost'], '.4f'):>11} "
+            f"{_f(r['makespan'], 'g'):>9} {str(r['optimal']):>7} {_f(r['bound'], '.4f'):>11} "
+            f"{_f(r['plan_s'], '.2f'):>7} {_f(r['sched_s'], '.2f'):>7} {r['wall_s']:>7.2f} "
+            f"{_f(r['peak_mb'], '.0f'):>7}  {r['status']}")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--cycles", default="1,2,5,10,20")
+    ap.add_argument("--cycles", default="1,2,5,10,20,1000", help="paper cell cycle counts")
     ap.add_argument("--limit", type=float, default=60.0, help="time limit for fd-opt, s")
     ap.add_argument("--mono-limit", type=float, default=60.0, help="time limit for fd-mono, s")
-    ap.add_argument("--lama-limit", type=float, default=10.0, help="time limit for lama, s")
-    ap.add_argument("--one", nargs=3, help=argparse.SUPPRESS)
+    ap.add_argument("--lama-limit", type=float, default=10.0, help="time limit for lama and popf, s")
+    ap.add_argument("--no-new-cells", action="store_true", help="the paper cell only")
+    ap.add_argument("--one", nargs=5, help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.one:
-        one(args.one[0], int(args.one[1]), float(args.one[2]))
+        cell, planner, objective, cycles, limit = args.one
+        one(cell, planner, objective, int(cycles), float(limit))
         return 0
-    planners = [("fd-opt", args.limit), ("fd-mono", args.mono_limit), ("lama", args.lama_limit)]
-    if shutil.which("popf"):
-        planners.append(("popf", args.lama_limit))
-    print(f"{'cycles':>6} {'planner':<8} {'cost':>10} {'optimal':>8} {'bound':>10} "
-          f"{'plan s':>8} {'wall s':>8} {'peak MB':>8}  status")
+    from runtime.planning.backends.popf import Popf
+
+    popf_missing = Popf.available()
+    configs = [("fd-opt", "cost", args.limit), ("fd-opt", "makespan", args.limit),
+               ("fd-mono", "cost", args.mono_limit), ("lama", "cost", args.lama_limit)]
+    if not popf_missing:
+        configs.append(("popf", "cost", args.lama_limit))
+    print(HEADER, flush=True)
     gave_up: dict[str, int] = {}
     for n in (int(c) for c in args.cycles.split(",")):
-        for planner, limit in planners:
+        for planner, objective, limit in configs:
+            label = planner if planner != "fd-opt" else f"fd-opt/{objective}"
             if planner in gave_up:
-                print(f"{n:>6} {planner:<8} {'-':>10} {'-':>8} {'-':>10} {'-':>8} {'-':>8} "
-                      f"{'-':>8}  skipped: timed out at {gave_up[planner]} cycles")
+                print(f"{'paper_cell':<19} {n:>6} {label:<16} {'':>81}skipped: found nothing "
+                      f"at {gave_up[planner]} cycles", flush=True)
                 continue
-            print(f"[bench] {planner} {n} cycles ...", file=sys.stderr, flush=True)
-            r = run(planner, n, limit)
-            cost = f"{r['cost']:.3f}" if r["cost"] is not None else "-"
-            bound = f"{r['bound']:.3f}" if r["bound"] is not None else "-"
-            print(f"{n:>6} {planner:<8} {cost:>10} {str(r['optimal']):>8} {bound:>10} "
-                  f"{r['plan_s']:>8.2f} {r['wall_s']:>8.2f} {r['peak_mb']:>8.0f}  {r['status']}",
-                  flush=True)
+            print(f"[bench] paper_cell {label} {n} cycles ...", file=sys.stderr, flush=True)
+            r = run("paper_cell", planner, objective, n, limit)
+            print(row("paper_cell", n, label, r), flush=True)
             if r["cost"] is None and planner != "fd-opt":
                 gave_up[planner] = n
+        if popf_missing:
+            print(f"{'paper_cell':<19} {n:>6} {'popf':<16} {'':>81}not installed "
+                  f"({popf_missing})", flush=True)
+    if not args.no_new_cells:
+        for cell, n in NEW_CELLS:
+            for objective in ("cost", "makespan"):
+                print(f"[bench] {cell} fd-opt/{objective} {n} cycles ...", file=sys.stderr,
+                      flush=True)
+                print(row(cell, n, f"fd-opt/{objective}",
+                          run(cell, "fd-opt", objective, n, args.limit)), flush=True)
     return 0
 
 

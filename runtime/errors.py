@@ -25,10 +25,18 @@ class CellError(ConfigError):
 
 
 class PlanningError(ShopfloorError):
-    """No plan: the goal is unreachable, the planner failed or ran out of time."""
+    """No plan, and no proof that none exists: the time limit ran out, or the planner is
+    missing or failed. Planning again with more time (or a planner) may succeed. (Exit 5 is
+    the execution layer's: an unsound journal.)"""
 
-    exit_code = 3
+    exit_code = 6
 
     def __init__(self, message: str, cause: str | None = None) -> None:
         self.cause = cause
         super().__init__(message if cause is None else f"{message}: {cause}")
+
+
+class NoPlanError(PlanningError):
+    """Proven: no plan reaches the goal from this state; `cause` says why where it is known."""
+
+    exit_code = 3

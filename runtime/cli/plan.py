@@ -10,10 +10,11 @@ from pathlib import Path
 
 from runtime.cell.model import Cell
 from runtime.cli._common import open_cell
+from runtime.errors import ShopfloorError
 from runtime.planning.costs import CostModel, cost_table
 from runtime.planning.plan import describe
 from runtime.planning.schedule import schedule
-from runtime.planning.solve import PLANNERS, solve
+from runtime.planning.solve import OBJECTIVES, PLANNERS, solve
 from runtime.planning.task import bind_units, build_task, goal_units, initial_state
 
 
@@ -31,12 +32,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("cell")
     p.add_argument("--computed", action="store_true",
                    help="ignore pinned terms; marks where the result departs from the pinned one")
+    p.add_argument("--kind", metavar="KIND",
+                   help="the part kind carried or placed (default: the heaviest, the "
+                   "conservative figure); the COOPERATE rows list every kind")
     p.add_argument("--json", action="store_true", help="print the cost document as JSON")
     p.set_defaults(handler=cmd_costs)
 
     p = sub.add_parser("pddl", help="write the PDDL domain and problem",
-                       description="Write the classical form (Fast Downward: action costs in "
-                       "thousandths) and the temporal form (POPF: durative actions, fluents).")
+                       description="Write the classical form (Fast Downward: integer action "
+                       "costs, on the scale its first line states) and the temporal form (POPF: "
+                       "durative actions, fluents).")
     p.add_argument("cell")
     p.add_argument("--out", required=True, help="directory to write into")
     p.add_argument("--cycles", type=int, default=1, help="production cycles (default 1)")
@@ -45,13 +50,19 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("plan", help="find a cost-optimal plan and its schedule",
                        description="Plan the cell's goal for N cycles and lift the plan to a "
-                       "parallel schedule. fd-opt (default) plans unit by unit with A* + LM-cut "
+                       "parallel schedule. fd-opt (default) plans unit by unit with optimal A* "
                        "and proves optimality with a flow lower bound; fd-mono is plain A* on "
                        "the whole task; lama is anytime; popf needs a popf binary on PATH.")
     p.add_argument("cell")
     p.add_argument("--cycles", type=int, default=1, help="production cycles (default 1)")
     p.add_argument("--planner", choices=PLANNERS, default="fd-opt")
-    p.add_argument("--time-limit", type=float, default=60.0, help="seconds (default 60)")
+    p.add_argument("--objective", choices=OBJECTIVES, default="cost",
+                   help="cost (default): cost-optimal, the shortest schedule among equally "
+                   "cheap allocations; makespan: the shortest schedule unit by unit, at any "
+                   "cost; balanced: cost + makespan weighed by the cell's cost per second "
+                   "(fd-opt only)")
+    p.add_argument("--time-limit", type=float, default=60.0,
+                   help="seconds of wall-clock time for all of planning (default 60)")
     p.add_argument("--computed", action="store_true", help="costs without pinned terms")
     p.add_argument("--json", action="store_true", help="print the plan as JSON")
     p.add_argument("--gantt", metavar="FILE", help="draw the schedule (.png or .svg)")
@@ -61,8 +72,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _cycles(args: argparse.Namespace) -> int:
     if args.cycles < 1:
-        from runtime.errors import ShopfloorError
-
         raise ShopfloorError(f"--cycles must be at least 1, got {args.cycles}")
     return args.cycles
 
@@ -93,20 +102,23 @@ def cmd_validate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _fmt(v: float | str) -> str:
+def _fmt(v: float | str, decimals: int = 6) -> str:
     if v == "inf" or (isinstance(v, float) and math.isinf(v)):
         return "inf"
-    return f"{float(v):.3f}".rstrip("0").rstrip(".")
+    return f"{float(v):.{decimals}f}".rstrip("0").rstrip(".")
 
 
 def cmd_costs(args: argparse.Namespace) -> int:
     cell = open_cell(args.cell)
-    doc = cost_table(CostModel(cell, computed=args.computed))
+    if args.kind is not None and args.kind not in cell.kinds():
+        raise ShopfloorError(f"--kind: unknown part kind '{args.kind}' in {cell.source} "
+                             f"(kinds: {', '.join(cell.kinds())})")
+    doc = cost_table(CostModel(cell, computed=args.computed), args.kind)
     if args.json:
         print(json.dumps(doc, indent=2))
         return 0
     pinned = {(e["agent"], e["action"], e["place"]): e["total"]
-              for e in cost_table(CostModel(cell))["entries"]} if args.computed else {}
+              for e in cost_table(CostModel(cell), args.kind)["entries"]} if args.computed else {}
     by = {(e["agent"], e["action"], e["place"]): e for e in doc["entries"]}
 
     def cell_text(agent: str, action: str, place: str) -> str:
@@ -121,6 +133,12 @@ def cmd_costs(args: argparse.Namespace) -> int:
     mode = "computed from the equations (pinned value in brackets)" if args.computed else \
         "with the cell's pinned terms"
     print(f"{cell.name}: costs {mode}")
+    others = [k for k in doc["kinds"] if k != doc["kind"]]
+    if doc["kind_chosen_as"] == "heaviest":
+        print(f"for part kind {doc['kind']}, the heaviest"
+              + (f" (--kind for another: {', '.join(others)})" if others else ""))
+    else:
+        print(f"for part kind {doc['kind']}")
     for title, action, places in (("PICK/PLACE (Table II)", "pick", list(cell.locations)),
                                   ("MOVE (Table III)", "move", list(cell.paths))):
         print(f"\n{title}")
@@ -159,8 +177,7 @@ def cmd_costs(args: argparse.Namespace) -> int:
 
 
 def cmd_pddl(args: argparse.Namespace) -> int:
-    from runtime.planning.backends.fast_downward import COST_SCALE
-    from runtime.planning.pddl import domain, problem
+    from runtime.planning.pddl import domain, problem, task_scale
 
     cell = open_cell(args.cell)
     cycles = _cycles(args)
@@ -173,7 +190,7 @@ def cmd_pddl(args: argparse.Namespace) -> int:
     name = f"{cell.name}-{cycles}"
     files = {
         "domain.pddl": domain(),
-        "problem.pddl": problem(task, name, cost_scale=COST_SCALE),
+        "problem.pddl": problem(task, name, scale=task_scale(task)),
         "domain-temporal.pddl": domain(temporal=True, durations=cell.execution.durations),
         "problem-temporal.pddl": problem(task, name, temporal=True),
     }
@@ -187,7 +204,8 @@ def plan_document(cell: Cell, plan, sched) -> dict:
     """The `shopfloor plan --json` document (a stable contract)."""
     slots = {s.step.index: s for s in sched.slots}
     return {
-        "cell": cell.name, "planner": plan.planner, "optimal": plan.optimal,
+        "cell": cell.name, "planner": plan.planner, "objective": plan.objective,
+        "optimal": plan.optimal,
         "total_cost": round(plan.total_cost, 6),
         "lower_bound": None if plan.lower_bound is None else round(plan.lower_bound, 6),
         "makespan": sched.makespan, "seconds": round(plan.seconds, 3), "detail": plan.detail,
@@ -207,7 +225,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
             print(f"[plan] {msg}", file=sys.stderr, flush=True)
 
     plan = solve(cell, initial_state(cell, cycles), goal_units(cell, cycles), planner=args.planner,
-                 time_limit=args.time_limit, computed=args.computed, progress=progress)
+                 time_limit=args.time_limit, computed=args.computed, progress=progress,
+                 objective=args.objective)
     sched = schedule(cell, plan.steps)
     if args.gantt:
         from runtime.planning.gantt import draw
@@ -218,13 +237,14 @@ def cmd_plan(args: argparse.Namespace) -> int:
         return 0
     slots = {s.step.index: s for s in sched.slots}
     print(f"{cell.name}: {cycles} cycle(s), planner {plan.planner}")
-    print(f"  {'#':>3}  {'agents':<16} {'action':<10} {'cost':>7} {'start':>7} {'end':>7}  what")
+    print(f"  {'#':>3}  {'agents':<16} {'action':<10} {'cost':>9} {'start':>7} {'end':>7}  what")
     for s in plan.steps:
         sl = slots[s.index]
-        print(f"  {s.index:>3}  {','.join(s.agents):<16} {s.action:<10} {s.cost:>7.3f} "
+        print(f"  {s.index:>3}  {','.join(s.agents):<16} {s.action:<10} {_fmt(s.cost):>9} "
               f"{sl.start:>7.1f} {sl.end:>7.1f}  {describe(s)}")
-    status = "optimal (proven)" if plan.optimal else f"not proven optimal (bound {plan.lower_bound:.3f})"
-    print(f"total cost {plan.total_cost:.3f}, {status}; makespan {sched.makespan:g} s "
+    bound = "none" if plan.lower_bound is None else _fmt(plan.lower_bound)
+    status = "optimal (proven)" if plan.optimal else f"not proven optimal (bound {bound})"
+    print(f"total cost {_fmt(plan.total_cost)}, {status}; makespan {sched.makespan:g} s "
           f"(sequential {sum(cell.duration(s.action) for s in plan.steps):g} s); "
           f"planned in {plan.seconds:.2f} s")
     print(f"  {plan.detail}")

@@ -11,6 +11,7 @@ import math
 from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
+from typing import Any
 
 from runtime.cell.model import TERMS, Agent, Cell
 from runtime.errors import CellError
@@ -149,6 +150,8 @@ class CostModel:
     unavailable: frozenset[str] = frozenset()
     banned: frozenset[tuple[str, str, str]] = frozenset()
     _d_cache: dict[tuple[str, str], tuple[float, ...]] = field(default_factory=dict, repr=False)
+    # tables derived from the model alone (e.g. a task's statics), kept by their users
+    memo: dict[str, Any] = field(default_factory=dict, repr=False, compare=False)
 
     def known(self, agent: str) -> frozenset[str]:
         if self.knowledge is not None and agent in self.knowledge:
@@ -250,16 +253,18 @@ def table_kind(cell: Cell) -> str:
     return max(cell.kinds(), key=cell.weight)
 
 
-def cost_table(model: CostModel) -> dict:
-    """The `shopfloor costs --json` document."""
+def cost_table(model: CostModel, kind: str | None = None) -> dict:
+    """The `shopfloor costs --json` document for a part of `kind` (default: the heaviest)."""
     cell = model.cell
+    chosen = kind or table_kind(cell)
+    if chosen not in cell.kinds():
+        raise ValueError(f"unknown part kind {chosen!r}")
     entries = []
     for agent in cell.agents:
         for action in ("pick", "place", "move"):
             places = cell.paths if action == "move" else cell.locations
-            kind = table_kind(cell)
             for place in places:
-                c = model.cost(agent, action, kind, place)
+                c = model.cost(agent, action, chosen, place)
                 entries.append({
                     "agent": agent, "action": action, "place": place, "kind": c.kind,
                     "total": _num(c.total), "informed_total": _num(c.informed_total),
@@ -276,8 +281,9 @@ def cost_table(model: CostModel) -> dict:
             "kind": t.kind, "place": t.place, "C_P": round(t.C_P, 6), "total": _num(t.total),
             "members": [{"agent": m.agent, "total": _num(m.total)} for m in t.members],
         })
-    return {"cell": cell.name, "computed": model.computed, "entries": entries,
-            "cooperative": cooperative}
+    return {"cell": cell.name, "computed": model.computed, "kind": chosen,
+            "kind_chosen_as": "given" if kind else "heaviest", "kinds": cell.kinds(),
+            "entries": entries, "cooperative": cooperative}
 
 
 def guided_placements(model: CostModel) -> Iterator[tuple[tuple[str, str, str], TeamCost]]:

@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-from runtime.cell.actions import BY_NAME, bindings, ground
+from runtime.cell.actions import BY_NAME, NOTHING, bindings, ground
 from runtime.errors import PlanningError
 from runtime.planning.task import State, Task
 
@@ -46,6 +46,7 @@ class Plan:
     final_state: State
     detail: str = ""
     bindings: dict[int, str] = field(default_factory=dict)  # goal unit index -> part
+    objective: str = "cost"  # what chose among equally valid plans (see solve.OBJECTIVES)
 
     @property
     def total_cost(self) -> float:
@@ -94,6 +95,6 @@ def describe(step: PlanStep) -> str:
             return (f"{b['?g']} guides {b['?a']} to mount {b['?p']} on {b['?h']} at {b['?l']}"
                     f" -> {b['?r']}")
         case "move":
-            held = "" if b["?k"] == "nothing" else f" carrying {b['?k']}"
+            held = "" if b["?k"] == NOTHING else f" carrying {b['?k']}"
             return f"{b['?a']} moves {b['?from']} -> {b['?to']} along {b['?w']}{held}"
     return f"{step.action} {' '.join(step.args)}"

@@ -11,9 +11,10 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Iterable
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 
-from runtime.cell.actions import NO_INFO, NOTHING, Atom
+from runtime.cell.actions import BY_NAME, NO_INFO, NOTHING, Atom, ground
 from runtime.cell.model import Cell
 from runtime.planning.costs import CostModel, guided_placements
 
@@ -93,12 +94,12 @@ def parts_in(state: State) -> dict[str, str]:
     return {a[1]: a[2] for a in state if a[0] == "kind"}
 
 
-def locate(state: State, part: str) -> str | None:
-    """The location of a part, or None when held or mounted."""
-    return next((a[2] for a in state if a[0] == "at" and a[1] == part), None)
+def locations(state: State) -> dict[str, str]:
+    """part -> location, for the parts that lie somewhere (not held, not mounted)."""
+    return {a[1]: a[2] for a in state if a[0] == "at"}
 
 
-def achieved(state: State, unit: Unit, part: str) -> bool:
+def achieved(state: AbstractSet[Atom], unit: Unit, part: str) -> bool:
     return ("at", part, unit.at) in state and ("kind", part, unit.kind) in state
 
 
@@ -120,46 +121,144 @@ def bind_units(cell: Cell, state: State, units: Iterable[Unit],
     """
     binding = dict(taken or {})
     used = set(binding.values())
-    kinds = parts_in(state)
+    kinds, where = parts_in(state), locations(state)
+    # Units alike rank the parts alike: sort once per (kind, place), then take the first unused.
+    ranked: dict[Unit, tuple[list[str], int]] = {}
     for i, unit in enumerate(units):
         if i in binding:
             continue
-        chain = kind_chain(cell, unit.kind)
-        candidates = [p for p, k in kinds.items() if k in chain and p not in used]
-        if not candidates:
-            continue
+        if unit not in ranked:
+            chain = kind_chain(cell, unit.kind)
+            home = cell.parts[chain[0]].at
 
-        def progress(p: str, unit: Unit = unit, chain: list[str] = chain) -> tuple:
-            return (-int(achieved(state, unit, p)), -chain.index(kinds[p]),
-                    -int(locate(state, p) != cell.parts[chain[0]].at), part_index(p)[1])
+            def progress(p: str, unit: Unit = unit, chain: list[str] = chain,
+                         home: str = home) -> tuple:
+                return (-int(kinds[p] == unit.kind and where.get(p) == unit.at),
+                        -chain.index(kinds[p]), -int(where.get(p) != home), part_index(p)[1])
 
-        best = min(candidates, key=progress)
-        binding[i] = best
-        used.add(best)
+            ranked[unit] = (sorted((p for p, k in kinds.items() if k in chain), key=progress), 0)
+        order, next_ = ranked[unit]
+        while next_ < len(order) and order[next_] in used:
+            next_ += 1
+        ranked[unit] = (order, next_)
+        if next_ < len(order):
+            binding[i] = order[next_]
+            used.add(order[next_])
     return binding
 
 
-def needed_parts(cell: Cell, state: State, hosts: Iterable[str]) -> set[str]:
-    """The parts a task needs: every part already in play, the bound hosts, and one untouched
-    supply part of each kind still to be mounted on a bound host."""
-    kinds = parts_in(state)
-    in_play = {p for p, k in kinds.items()
-               if k not in cell.parts or locate(state, p) != cell.parts[k].at}
-    chosen = set(in_play) | set(hosts)
-    for host in hosts:
-        kind = kinds[host]
-        for product in cell.products.values():
-            stages = product.stages()
-            after = [s[2] for s in stages]
-            if kind != product.host and kind not in after:
-                continue
-            start = 0 if kind == product.host else after.index(kind) + 1
-            for _, added, _ in stages[start:]:
-                free = sorted((p for p, k in kinds.items() if k == added and p not in chosen),
-                              key=lambda p: part_index(p)[1])
-                if free:
-                    chosen.add(free[0])
-    return chosen
+def stages_left(cell: Cell, kind: str) -> list[str]:
+    """The kinds still to be mounted on a part of `kind`, product by product."""
+    out = []
+    for product in cell.products.values():
+        after = [s[2] for s in product.stages()]
+        if kind == product.host:
+            out += product.add
+        elif kind in after:
+            out += product.add[after.index(kind) + 1:]
+    return out
+
+
+class Frontier:
+    """A state advanced step by step and indexed by part, so that building the next unit's
+    task costs what that task holds, not what the whole state holds.
+
+    A part is *in play* once it has left its supply location (or has become a product stage);
+    untouched supply parts are interchangeable and are handed out lowest index first. Parts of
+    finished units are retired: later tasks leave them alone.
+    """
+
+    def __init__(self, cell: Cell, state: State) -> None:
+        self.cell = cell
+        self.atoms = set(state)
+        self._by_part: dict[str | None, set[Atom]] = {}
+        for atom in state:
+            self._by_part.setdefault(_part_of(atom), set()).add(atom)
+        self.kinds, self.where = parts_in(state), locations(state)
+        self.retired: set[str] = set()
+        self.active: set[str] = set()  # in play, not retired
+        self._untouched: set[str] = set()
+        # per raw kind: its parts by index, and where the lowest untouched one may be
+        self._supply: dict[str, list[str]] = {}
+        for p in sorted(self.kinds, key=lambda p: part_index(p)[1]):
+            if self.kinds[p] in cell.parts:
+                self._supply.setdefault(self.kinds[p], []).append(p)
+        self._rank = {p: i for parts in self._supply.values() for i, p in enumerate(parts)}
+        self._first = dict.fromkeys(self._supply, 0)
+        for p in self.kinds:
+            self._classify(p)
+
+    def _classify(self, part: str) -> None:
+        kind = self.kinds.get(part)
+        raw = kind in self.cell.parts
+        untouched = raw and self.where.get(part) == self.cell.parts[kind].at
+        if untouched and part not in self._untouched:
+            self._untouched.add(part)
+            self._first[kind] = min(self._first[kind], self._rank[part])
+        elif not untouched:
+            self._untouched.discard(part)
+        if kind is not None and not untouched and part not in self.retired:
+            self.active.add(part)
+        else:
+            self.active.discard(part)
+
+    def apply(self, action: str, args: tuple[str, ...]) -> None:
+        g = ground(action, args)
+        for atom in g.delete:
+            self.atoms.discard(atom)
+            self._by_part.get(_part_of(atom), set()).discard(atom)
+            if atom[0] == "kind":
+                self.kinds.pop(atom[1], None)
+            elif atom[0] == "at":
+                self.where.pop(atom[1], None)
+        for atom in g.add:
+            self.atoms.add(atom)
+            self._by_part.setdefault(_part_of(atom), set()).add(atom)
+            if atom[0] == "kind":
+                self.kinds[atom[1]] = atom[2]
+            elif atom[0] == "at":
+                self.where[atom[1]] = atom[2]
+        for (_, typ), arg in zip(BY_NAME[action].params, args):
+            if typ == "part":
+                self._classify(arg)
+
+    def achieved(self, unit: Unit, part: str) -> bool:
+        return achieved(self.atoms, unit, part)
+
+    def retire(self, part: str) -> None:
+        self.retired.add(part)
+        self.active.discard(part)
+
+    def _lowest_free(self, kind: str, chosen: set[str]) -> str | None:
+        parts, i = self._supply.get(kind, []), self._first.get(kind, 0)
+        while i < len(parts) and parts[i] not in self._untouched:
+            i += 1
+        if kind in self._first:
+            self._first[kind] = i
+        return next((p for p in parts[i:] if p in self._untouched and p not in chosen), None)
+
+    def task_parts(self, hosts: Iterable[str]) -> set[str]:
+        """The parts a task for `hosts` needs: every active part, the hosts, and one untouched
+        supply part of each kind still to be mounted on a host."""
+        hosts = list(hosts)
+        chosen = self.active | set(hosts)
+        for host in hosts:
+            for added in stages_left(self.cell, self.kinds[host]):
+                free = self._lowest_free(added, chosen)
+                if free is not None:
+                    chosen.add(free)
+        return chosen - self.retired
+
+    def substate(self, parts: Iterable[str]) -> State:
+        """The atoms of `parts` and those that name no part (agents and their knowledge)."""
+        out = set(self._by_part.get(None, ()))
+        for p in parts:
+            out |= self._by_part.get(p, set())
+        return frozenset(out)
+
+    @property
+    def state(self) -> State:
+        return frozenset(self.atoms)
 
 
 def _part_of(atom: Atom) -> str | None:
@@ -175,11 +274,34 @@ def build_task(cell: Cell, model: CostModel, state: State, goal: Iterable[tuple[
     all_parts = parts_in(state)
     keep = set(all_parts) if parts is None else set(parts)
     init = frozenset(a for a in state if _part_of(a) in keep or _part_of(a) is None)
+    info = {NO_INFO} | {i for a in cell.agents.values() for i in (*a.requires.values(), *a.knows)}
+    info |= {a[2] for a in state if a[0] == "knows"}
+    static, costs = _statics(cell, model)
+    goal_atoms = frozenset(atom for unit, part in goal
+                           for atom in (("at", part, unit.at), ("kind", part, unit.kind)))
+    objects = {
+        "agent": tuple(cell.agents),
+        "part": tuple(sorted(keep, key=part_index)),
+        "parttype": (*cell.kinds(), NOTHING),
+        "location": tuple(cell.locations),
+        "path": tuple(cell.paths),
+        "info": tuple(sorted(info)),
+    }
+    return Task(objects, static, init, goal_atoms, costs)
+
+
+def _statics(cell: Cell, model: CostModel) -> tuple[frozenset[Atom], dict[Atom, float]]:
+    """The facts and costs that depend on the cost model alone, not on the state: computed
+    once per model (a model does not change), since every unit's task needs them."""
+    if "statics" not in model.memo:
+        model.memo["statics"] = _compute_statics(cell, model)
+    return model.memo["statics"]
+
+
+def _compute_statics(cell: Cell, model: CostModel) -> tuple[frozenset[Atom], dict[Atom, float]]:
     kinds = cell.kinds()
     static: set[Atom] = set()
     costs: dict[Atom, float] = {}
-    info = {NO_INFO} | {i for a in cell.agents.values() for i in (*a.requires.values(), *a.knows)}
-    info |= {a[2] for a in state if a[0] == "knows"}
 
     def offer(fact: Atom, key: Atom, value: float) -> None:
         if not math.isinf(value):
@@ -210,14 +332,4 @@ def build_task(cell: Cell, model: CostModel, state: State, goal: Iterable[tuple[
         guide, lead = team.agents
         offer(("can-guide", guide, lead, added, team.place),
               ("guide-cost", guide, lead, added, team.place), team.total)
-    goal_atoms = frozenset(atom for unit, part in goal
-                           for atom in (("at", part, unit.at), ("kind", part, unit.kind)))
-    objects = {
-        "agent": tuple(cell.agents),
-        "part": tuple(sorted(keep, key=part_index)),
-        "parttype": (*kinds, NOTHING),
-        "location": tuple(cell.locations),
-        "path": tuple(cell.paths),
-        "info": tuple(sorted(info)),
-    }
-    return Task(objects, frozenset(static), init, goal_atoms, costs)
+    return frozenset(static), costs

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
+import os
 import re
+import signal
+import subprocess
+import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -25,10 +30,11 @@ class BackendResult:
 
     status: BackendStatus
     steps: list[Step] = field(default_factory=list)
-    optimal: bool = False  # the backend proved this plan optimal for the task it was given
     detail: str = ""
     seconds: float = 0.0
-    lower_bound: float | None = None  # a proven bound on the optimal cost, if the search had one
+    # A sound bound on the task's optimal cost (real costs, not the planner's integers), if the
+    # search proved one; whether a plan is optimal is decided against it (solve.gap_closed).
+    lower_bound: float | None = None
 
 
 class Backend(ABC):
@@ -54,6 +60,40 @@ class Backend(ABC):
     @abstractmethod
     def _solve(self, task: Task, time_limit: float, *, optimal: bool) -> BackendResult:
         """The backend's search, on a task and limit `solve()` has checked."""
+
+
+@dataclass
+class Run:
+    """A finished (or killed) planner process: its exit code and all it printed."""
+
+    returncode: int
+    stdout: str
+    stderr: str
+    killed: bool  # stopped at the deadline
+
+
+def run_until(cmd: list[str], deadline: float, cwd: str | os.PathLike, stdin=subprocess.DEVNULL) -> Run:
+    """Run `cmd` and kill it, with every process it started, at `deadline` (time.monotonic()).
+
+    Planners' own limits count CPU time or apply per sub-process; this one is wall-clock and
+    covers the whole process group, so a caller's time limit holds to a fraction of a second.
+    """
+    proc = subprocess.Popen(cmd, cwd=cwd, stdin=stdin, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, errors="replace",
+                            start_new_session=True)
+    try:
+        out, err = proc.communicate(timeout=max(deadline - time.monotonic(), 0.0))
+        return Run(proc.returncode, out, err, False)
+    except subprocess.TimeoutExpired:
+        with contextlib.suppress(ProcessLookupError):
+            os.killpg(proc.pid, signal.SIGKILL)
+        out, err = proc.communicate()  # what it printed before the kill
+        return Run(proc.returncode, out, err, True)
+    finally:
+        if proc.poll() is None:  # interrupted (e.g. KeyboardInterrupt): leave nothing behind
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
 
 
 _STEP = re.compile(r"^\s*(?:[\d.]+\s*:\s*)?\(([^)]*)\)")

@@ -1,31 +1,37 @@
 """Fast Downward, the binary shipped in the `up-fast-downward` wheel, run as a subprocess.
 
-Optimal search is A* with LM-cut; the anytime alternative is LAMA (seq-sat-lama-2011), whose
-last plan is its best. Costs are scaled to integers because Fast Downward needs them.
+Optimal search is A* with landmark cost partitioning, Fast Downward's `seq-opt-bjolp` (on these
+tasks it expands more states than LM-cut but each far faster: 14x on a unit of the three-stage
+cell, and the three-cycle paper cell, out of LM-cut's reach in a minute, takes 7 s); the
+anytime alternative is LAMA (seq-sat-lama-2011), whose last plan is its best.
+
+Costs become integers (Fast Downward needs them) on a scale chosen per task
+(`pddl.cost_scale`): exact where the costs allow it, else rounded down, so that A*'s integer
+bounds, scaled back, are sound bounds on the real costs.
 """
 
 from __future__ import annotations
 
-import contextlib
 import importlib.util
-import io
 import re
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import ClassVar
 
-from runtime.planning.backends.base import Backend, BackendResult, BackendStatus, parse_plan
-from runtime.planning.pddl import domain, problem
+from runtime.planning.backends.base import Backend, BackendResult, BackendStatus, Run, parse_plan, run_until
+from runtime.planning.pddl import Scale, domain, names_for, problem, task_scale
 from runtime.planning.task import Task
 
-COST_SCALE = 1000
 # Fast Downward driver exit codes (driver/returncodes.py).
 _UNSOLVABLE = {10, 11}
 _TIMEOUT = {21, 23}
 _MEMORY = {20, 22}
+_MARGIN = 0.3  # s before the deadline at which A* is asked to stop by itself
+# seq-opt-bjolp (driver/aliases.py), with a time limit
+_OPTIMAL = ("let(lmc, landmark_cost_partitioning(lm_reasonable_orders_hps(lm_merged([lm_rhw(),"
+            "lm_hm(m=1)]))), astar(lmc, lazy_evaluator=lmc, max_time={budget:.3f}))")
 
 
 def driver() -> Path | None:
@@ -47,33 +53,30 @@ class FastDownward(Backend):
 
     def _solve(self, task: Task, time_limit: float, *, optimal: bool) -> BackendResult:
         start = time.monotonic()
+        deadline = start + time_limit
         with tempfile.TemporaryDirectory(prefix="shopfloor-fd-") as tmp:
             work = Path(tmp)
             (work / "domain.pddl").write_text(domain())
-            (work / "problem.pddl").write_text(problem(task, "task", cost_scale=COST_SCALE))
-            limit = max(1, int(time_limit + 0.999))
-            try:
-                run = _optimal(work, limit) if optimal else _lama(work, limit)
-            except subprocess.TimeoutExpired:
-                return BackendResult(BackendStatus.TIMEOUT,
-                                     detail=f"Fast Downward did not stop after {limit} s",
-                                     seconds=time.monotonic() - start)
-            plans = sorted(work.glob("plan*"), key=_plan_number)
-            text = plans[-1].read_text() if plans else ""
+            scale, names = task_scale(task), names_for(task)
+            (work / "problem.pddl").write_text(problem(task, "task", scale=scale, names=names))
+            run = _optimal(work, deadline) if optimal else _lama(work, deadline)
+            text = _last_plan(work)
         seconds = time.monotonic() - start
-        bound = _last_f_bound(run.stdout)
+        # Only A* with an admissible heuristic logs f-values that bound the optimum.
+        bound = _bound(run.stdout, scale) if optimal else None
         if text and (run.returncode == 0 or not optimal):
-            # Anytime LAMA is stopped by the time limit (exit 23) with its plans written so far;
-            # the last one is its best. Only A* finishing (exit 0) proves optimality.
+            # Anytime LAMA is stopped at the deadline with its plans written so far; the last
+            # one is its best. A* finishing (exit 0) logs the integer cost of its plan, an
+            # optimum for the integer costs: scaled back, a bound on the real ones.
             detail = "" if run.returncode == 0 else "anytime search stopped at the time limit"
-            return BackendResult(BackendStatus.SOLVED, parse_plan(text), optimal=optimal, seconds=seconds,
-                                 lower_bound=bound, detail=detail)
+            return BackendResult(BackendStatus.SOLVED, names.back(parse_plan(text)),
+                                 seconds=seconds, lower_bound=bound, detail=detail)
         if run.returncode in _UNSOLVABLE:
             return BackendResult(BackendStatus.UNSOLVABLE, detail="Fast Downward proved the goal unreachable",
                                  seconds=seconds)
-        if run.returncode in _TIMEOUT or "time limit reached" in run.stdout.lower():
-            return BackendResult(BackendStatus.TIMEOUT, detail=f"no plan within {limit} s", seconds=seconds,
-                                 lower_bound=bound)
+        if run.killed or run.returncode in _TIMEOUT or "time limit reached" in run.stdout.lower():
+            return BackendResult(BackendStatus.TIMEOUT, detail=f"no plan within {time_limit:.3g} s",
+                                 seconds=seconds, lower_bound=bound)
         if run.returncode in _MEMORY:
             return BackendResult(BackendStatus.ERROR,
                                  detail="Fast Downward ran out of memory", seconds=seconds)
@@ -82,42 +85,41 @@ class FastDownward(Backend):
                              detail=f"Fast Downward exited with {run.returncode}: {' | '.join(tail)}")
 
 
-def _optimal(work: Path, limit: int) -> subprocess.CompletedProcess:
-    """A* + LM-cut: Fast Downward's translator (Python) in this process, then its search
-    binary. The driver would start two more interpreters, which costs a replan ~0.1 s."""
-    translate = _translate(work)
-    if translate.returncode != 0:
+def _optimal(work: Path, deadline: float) -> Run:
+    """Optimal A*: Fast Downward's translator, then its search binary, both killed at the
+    deadline (the driver would add an interpreter and count CPU time, not wall time)."""
+    translate = run_until([sys.executable, "-m", "fast_downward.translate", "domain.pddl",
+                           "problem.pddl", "--sas-file", "output.sas"], deadline, work)
+    if translate.returncode != 0 or translate.killed:
         return translate
     search = Path(driver()).parent / "builds" / "release" / "bin" / "downward"
+    # A* stops itself a little before the kill, so that its log ends with its best bound.
+    budget = max(deadline - time.monotonic() - _MARGIN, 0.01)
     with open(work / "output.sas") as sas:
-        return subprocess.run(
-            [str(search), "--search", f"astar(lmcut(), max_time={limit})",
-             "--internal-plan-file", "plan"], cwd=work, stdin=sas, capture_output=True, text=True,
-            timeout=limit + 30)
+        return run_until([str(search), "--search", _OPTIMAL.format(budget=budget),
+                          "--internal-plan-file", "plan"], deadline, work, stdin=sas)
 
 
-def _translate(work: Path) -> subprocess.CompletedProcess:
-    """PDDL -> output.sas with the translator's own entry point; its log is captured."""
-    from fast_downward.translate import options as translate_options
-    from fast_downward.translate.main import main as translate_main
-
-    translate_options.set_options([str(work / "domain.pddl"), str(work / "problem.pddl"),
-                                   "--sas-file", str(work / "output.sas")])
-    log, code = io.StringIO(), 0
-    try:
-        with contextlib.redirect_stdout(log):
-            translate_main()
-    except SystemExit as err:  # the translator exits on input errors
-        code = err.code if isinstance(err.code, int) else 31
-    return subprocess.CompletedProcess(["translate"], code, log.getvalue(), "")
+def _lama(work: Path, deadline: float) -> Run:
+    """Anytime LAMA through the driver, which runs its iterated configurations; the kill at
+    the deadline ends the driver and its translator and search processes alike. The driver's
+    own limit (CPU time, rounded down: near the deadline it would abort the translator at
+    once) is set well past the deadline, only so that LAMA, which never stops by itself, ends
+    even when this process is killed before it can kill LAMA."""
+    backstop = int(deadline - time.monotonic()) + 30
+    return run_until([sys.executable, str(driver()), "--overall-time-limit", f"{backstop}s",
+                      "--plan-file", "plan", "--alias", "seq-sat-lama-2011", "domain.pddl",
+                      "problem.pddl"], deadline, work)
 
 
-def _lama(work: Path, limit: int) -> subprocess.CompletedProcess:
-    """Anytime LAMA through the driver, which runs its iterated configurations."""
-    return subprocess.run(
-        [sys.executable, str(driver()), "--overall-time-limit", f"{limit}s", "--plan-file", "plan",
-         "--alias", "seq-sat-lama-2011", "domain.pddl", "problem.pddl"],
-        cwd=work, capture_output=True, text=True, timeout=limit + 30)
+def _last_plan(work: Path) -> str:
+    """The last complete plan file: Fast Downward ends each with its `; cost = ` line, which a
+    kill in mid-write leaves out."""
+    for path in sorted(work.glob("plan*"), key=_plan_number, reverse=True):
+        text = path.read_text()
+        if "; cost = " in text:
+            return text
+    return ""
 
 
 def _plan_number(p: Path) -> int:
@@ -125,7 +127,8 @@ def _plan_number(p: Path) -> int:
     return int(suffix) if suffix.isdigit() else 0
 
 
-def _last_f_bound(log: str) -> float | None:
-    """A* logs `f = N` each time its f-layer grows: a proven lower bound (scaled back)."""
-    values = re.findall(r"\bf = (\d+)", log)
-    return int(values[-1]) / COST_SCALE if values else None
+def _bound(log: str, scale: Scale) -> float | None:
+    """A* logs `f = N` each time its f-layer grows, and `Plan cost: N` for the plan it proved
+    optimal: integer bounds, turned into sound bounds on the real costs."""
+    values = re.findall(r"\bf = (\d+)", log) + re.findall(r"Plan cost: (\d+)", log)
+    return scale.lower_bound(max(map(int, values))) if values else None

@@ -21,8 +21,8 @@ from pathlib import Path
 from typing import ClassVar
 
 from runtime.errors import PlanningError
-from runtime.planning.backends.base import Backend, BackendResult, BackendStatus, parse_plan
-from runtime.planning.pddl import domain, problem
+from runtime.planning.backends.base import Backend, BackendResult, BackendStatus, parse_plan, run_until
+from runtime.planning.pddl import domain, names_for, problem
 from runtime.planning.plan import Step, validate
 from runtime.planning.task import Task
 
@@ -42,11 +42,6 @@ def _anytime(exe: str) -> bool:
     except (OSError, subprocess.TimeoutExpired):
         return False
     return "Unrecognised command-line switch" not in run.stdout + run.stderr
-
-
-def _text(out: str | bytes | None) -> str:
-    # TimeoutExpired carries the bytes read so far even when the run asked for text.
-    return out.decode(errors="replace") if isinstance(out, bytes) else (out or "")
 
 
 class Popf(Backend):
@@ -71,15 +66,12 @@ class Popf(Backend):
         with tempfile.TemporaryDirectory(prefix="shopfloor-popf-") as tmp:
             work = Path(tmp)
             (work / "domain.pddl").write_text(domain(temporal=True, durations=self.durations))
-            (work / "problem.pddl").write_text(problem(task, "task", temporal=True))
-            try:
-                run = subprocess.run(cmd, cwd=work, stdin=subprocess.DEVNULL, capture_output=True, text=True,
-                                     timeout=max(time_limit - (time.monotonic() - start), 0.1))
-                out, errs, timed_out = run.stdout, run.stderr, False
-            except subprocess.TimeoutExpired as err:
-                out, errs, timed_out = _text(err.stdout), _text(err.stderr), True
+            names = names_for(task)
+            (work / "problem.pddl").write_text(problem(task, "task", temporal=True, names=names))
+            run = run_until(cmd, start + time_limit, work)
+            out, errs, timed_out = run.stdout, run.stderr, run.killed
         seconds = time.monotonic() - start
-        plans = [steps for steps in map(_steps, _plan_texts(out)) if steps]
+        plans = [names.back(steps) for steps in map(_steps, _plan_texts(out)) if steps]
         if plans:
             return BackendResult(BackendStatus.SOLVED, _best(task, plans), seconds=seconds,
                                  detail="anytime search stopped at the time limit" if timed_out else "")

@@ -1,6 +1,7 @@
 """The CLI's JSON contracts and exit codes."""
 
 import json
+import shutil
 
 import pytest
 
@@ -60,3 +61,43 @@ def test_unreachable_goal_exit_code(tmp_path, capsys):
     (tmp_path / "cell.yaml").write_text(text)
     assert main(["plan", str(tmp_path), "--quiet"]) == 3
     assert "no agent can lift part base" in capsys.readouterr().err
+
+
+def test_no_plan_in_time_exits_6_not_3(capsys):
+    """Running out of time proves nothing: exit 6, while a proven impossibility is exit 3."""
+    code = main(["plan", "domains/paper_cell", "--cycles", "8", "--planner", "fd-mono",
+                 "--time-limit", "0.5", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 6 and "no plan found within 0.5 s" in err and "not proven impossible" in err
+    assert "Traceback" not in err
+
+
+@pytest.mark.skipif(shutil.which("popf") is not None, reason="popf is installed here")
+def test_missing_planner_exits_6(capsys):
+    assert main(["plan", "domains/paper_cell", "--planner", "popf", "--quiet"]) == 6
+    assert "planner popf is not available" in capsys.readouterr().err
+
+
+def test_costs_per_kind_and_the_default_says_which(tmp_path, capsys):
+    """With base 2.9 kg and ring 0.2 kg the finished part (3.1 kg) is too heavy for the 3 kg
+    robots, the base is not: the table depends on the kind, so it must say which it shows."""
+    text = open("domains/paper_cell/cell.yaml").read().replace("weight: 0.135", "weight: 2.9")
+    (tmp_path / "cell.yaml").write_text(text.replace("weight: 0.073", "weight: 0.2"))
+
+    def robot1_picks_at_storage_1(*extra):
+        code, doc = run_json(capsys, "costs", str(tmp_path), "--json", *extra)
+        assert code == 0
+        e = next(e for e in doc["entries"]
+                 if (e["agent"], e["action"], e["place"]) == ("robot1", "pick", "storage_1"))
+        return doc, e
+
+    doc, e = robot1_picks_at_storage_1()
+    assert (doc["kind"], doc["kind_chosen_as"]) == ("finished_part", "heaviest")
+    assert e["terms"]["F_S"] == "inf" and e["total"] == "inf"
+    doc, e = robot1_picks_at_storage_1("--kind", "base")
+    assert (doc["kind"], doc["kind_chosen_as"]) == ("base", "given") and e["total"] == 1
+    assert main(["costs", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "for part kind finished_part, the heaviest (--kind for another: base, ring)" in out
+    assert main(["costs", str(tmp_path), "--kind", "nope"]) == 1
+    assert "--kind: unknown part kind 'nope'" in capsys.readouterr().err

@@ -22,7 +22,9 @@ def test_classical_form_parses_with_costs_and_goal(pddl_dir):
     assert len(problem.goals) >= 1
     assert problem.quality_metrics, "minimize (total-cost) must be declared"
     text = (pddl_dir / "problem.pddl").read_text()
-    assert "(= (guide-cost worker robot2 ring workspace) 2983)" in text  # 2.9832 in thousandths
+    # 2.9832 needs four decimals: the scale is the coarsest that keeps every cost exact
+    assert text.startswith("; action costs in units of 1/10000, exactly")
+    assert "(= (guide-cost worker robot2 ring workspace) 29832)" in text
     # infeasible groundings are left out: robot1 cannot pick at storage_2
     assert "(can-pick robot1 ring storage_2)" not in text
 
