@@ -290,10 +290,15 @@ def decode(data: bytes | str, max_bytes: int = MAX_MESSAGE_BYTES) -> Message:
     return Message.from_json(data)
 
 
+def shorten(text: str, limit: int) -> str:
+    """`text` cut to at most `limit` characters: never a whole oversized payload in a log, an
+    error message or the journal."""
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _short(value: Any, limit: int = 120) -> str:
-    """A value for an error message: never a whole oversized payload in a log or journal."""
-    text = repr(value) if not isinstance(value, BaseException) else str(value)
-    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} chars)"
+    """A value as an error message shows it, shortened."""
+    return shorten(repr(value) if not isinstance(value, BaseException) else str(value), limit)
 
 
 def _check_depth(data: bytes | str) -> None:

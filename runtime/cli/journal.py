@@ -10,9 +10,6 @@ from typing import Any
 from runtime.cell.loader import load_cell
 from runtime.errors import ConfigError, ShopfloorError
 from runtime.exec import journal as J
-from runtime.exec.knowledge import KnowledgeBase
-from runtime.exec.recovery import restore
-from runtime.planning.task import goal_units, initial_state
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -33,6 +30,10 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def verdict(path: Path, cell_path: str | None = None) -> dict[str, Any]:
     """What `journal check` finds, as JSON data."""
+    # here, not at the top: every `shopfloor` call imports this module to build its parser
+    from runtime.exec.knowledge import KnowledgeBase
+    from runtime.exec.recovery import restore
+
     result = J.scan(path)
     problems = [p.describe(path) for p in result.problems]
     records = result.records
@@ -47,8 +48,7 @@ def verdict(path: Path, cell_path: str | None = None) -> dict[str, Any]:
         except ConfigError as err:
             replayed = f"skipped: cannot load the run's cell: {err}"
         else:
-            kb = KnowledgeBase(cell, initial_state(cell, start["cycles"]),
-                               goal_units(cell, start["cycles"]), computed=start["computed"])
+            kb = KnowledgeBase.at_start(cell, start["cycles"], start["computed"])
             try:
                 restore(kb, records, str(path))
                 replayed = True

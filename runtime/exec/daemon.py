@@ -33,7 +33,6 @@ from runtime.exec.dispatcher import Dispatcher, Executed, History, new_run_id
 from runtime.exec.knowledge import KnowledgeBase
 from runtime.exec.lock import DaemonLock, describe, holder, lock_path
 from runtime.exec.recovery import restore
-from runtime.planning.task import goal_units, initial_state
 from runtime.signals import Shutdown
 
 AUTO = "auto"
@@ -132,8 +131,7 @@ class Daemon:
             self._cycles, self._computed = start["cycles"], start["computed"]
         else:
             self._cycles, self._computed = self.options.cycles, self.options.computed
-        self.kb = KnowledgeBase(self.cell, initial_state(self.cell, self._cycles),
-                                goal_units(self.cell, self._cycles), computed=self._computed)
+        self.kb = KnowledgeBase.at_start(self.cell, self._cycles, self._computed)
         self._history = restore(self.kb, records, str(self.journal_path)) if self.resuming \
             else History()
         self.run_id = self._history.run_id or new_run_id()

@@ -16,7 +16,15 @@ from runtime.cell.actions import PREDICATES, Atom, ground
 from runtime.cell.model import Cell
 from runtime.planning.costs import CostModel
 from runtime.planning.plan import PlanStep
-from runtime.planning.task import State, Unit, achieved, bind_units, knowledge_of
+from runtime.planning.task import (
+    State,
+    Unit,
+    achieved,
+    bind_units,
+    goal_units,
+    initial_state,
+    knowledge_of,
+)
 
 
 @dataclass
@@ -31,6 +39,11 @@ class KnowledgeBase:
     lost: set[str] = field(default_factory=set)
     values: dict[tuple[str, str], Any] = field(default_factory=dict)  # (agent, item) -> value
     banned: set[tuple[str, str, str]] = field(default_factory=set)  # failed (agent, action, place)
+
+    @classmethod
+    def at_start(cls, cell: Cell, cycles: int, computed: bool = False) -> KnowledgeBase:
+        """The beliefs a run of `cycles` production cycles starts from, before any record."""
+        return cls(cell, initial_state(cell, cycles), goal_units(cell, cycles), computed=computed)
 
     def apply(self, step: PlanStep) -> None:
         """The effects of a step that succeeded."""

@@ -18,7 +18,7 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
-from runtime.bus.messages import Order
+from runtime.bus.messages import Order, shorten
 from runtime.exec import journal as J
 from runtime.exec.knowledge import KnowledgeBase
 from runtime.planning.task import achieved, bind_units
@@ -31,7 +31,7 @@ LAST = 5  # refusals `status` shows
 
 def short(text: str, limit: int = MAX_REASON) -> str:
     """A reason as the journal keeps it: never more than `limit` characters."""
-    return text if len(text) <= limit else text[: limit - 3] + "..."
+    return shorten(text, limit)
 
 
 def order_problem(kb: KnowledgeBase, order: Order) -> str | None:
