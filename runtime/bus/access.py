@@ -32,23 +32,26 @@ _GRANTS: dict[Role, tuple[Grant, ...]] = {
     Role.DAEMON: (
         ("ingress", ("put",), ("agent/*/cmd", "plan", "events")),
         ("ingress", ("declare_subscriber",),
-         ("agent/*/status", "agent/*/heartbeat", "knowledge/*", "order")),
+         ("agent/*/status", "agent/*/heartbeat", "knowledge/*", "order", "control")),
         ("ingress", ("declare_queryable", "reply"), ("state",)),
         ("ingress", LIVELINESS, ("daemon/*",)),
-        ("egress", ("put",), ("agent/*/status", "agent/*/heartbeat", "knowledge/*", "order")),
+        ("egress", ("put",), ("agent/*/status", "agent/*/heartbeat", "knowledge/*", "order",
+                              "control")),
         # what lets the daemon see that an agent listens before the first command
         ("egress", ("declare_subscriber",), ("agent/*/cmd", "plan", "events")),
         ("egress", ("query",), ("state",)),
         ("egress", ("liveliness_token",), ("daemon/*",)),
     ),
     Role.OPERATOR: (
-        ("ingress", ("put",), ("order",)),
+        ("ingress", ("put",), ("order", "control")),
         ("ingress", ("query",), ("state",)),
-        ("ingress", ("declare_subscriber",), ("events", "plan")),
+        # a supervisor (the dashboard) also follows the agents' own reports
+        ("ingress", ("declare_subscriber",),
+         ("events", "plan", "agent/*/status", "agent/*/heartbeat")),
         ("ingress", ("liveliness_query", "declare_liveliness_subscriber"), ("daemon/*",)),
-        ("egress", ("put",), ("events", "plan")),
+        ("egress", ("put",), ("events", "plan", "agent/*/status", "agent/*/heartbeat")),
         ("egress", ("reply", "declare_queryable"), ("state",)),
-        ("egress", ("declare_subscriber",), ("order",)),
+        ("egress", ("declare_subscriber",), ("order", "control")),
         ("egress", ("liveliness_token",), ("daemon/*",)),
     ),
     Role.AGENT: (

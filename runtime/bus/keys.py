@@ -61,6 +61,11 @@ class Keys:
         """New goals submitted at run time."""
         return f"{self.prefix}/order"
 
+    def control(self) -> str:
+        """An operator's controls of a run: pause, resume, cancel, orders, agents in or out
+        of service."""
+        return f"{self.prefix}/control"
+
     def all_status(self) -> str:
         """Every agent's statuses: what the dispatcher follows."""
         return self.status("*")
@@ -90,13 +95,13 @@ class Keys:
 
     def channel_of(self, key: str) -> str | None:
         """What a key of this cell carries: cmd, status, heartbeat, knowledge, plan, events,
-        order or state (None for a key outside the scheme)."""
+        order, control or state (None for a key outside the scheme)."""
         chunks = key.removeprefix(self.prefix + "/").split("/")
         if len(chunks) == 3 and chunks[0] == "agent" and chunks[2] in ("cmd", "status", "heartbeat"):
             return chunks[2]
         if len(chunks) == 2 and chunks[0] == "knowledge":
             return "knowledge"
-        if len(chunks) == 1 and chunks[0] in ("plan", "events", "order", "state"):
+        if len(chunks) == 1 and chunks[0] in ("plan", "events", "order", "control", "state"):
             return chunks[0]
         return None
 

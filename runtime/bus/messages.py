@@ -248,6 +248,48 @@ class Order(Message):
                 raise BusMessageError(f"order: goal entries are {{kind, at, count>=0}}, got {g}")
 
 
+class ControlCommand(StrEnum):
+    """What an operator may ask of a running daemon."""
+
+    PAUSE = "pause"  # dispatch nothing new; actions in flight finish
+    RESUME = "resume"
+    CANCEL = "cancel"  # end the run after the actions in flight
+    ORDER_ADD = "order_add"  # `goal` as in Order
+    ORDER_REMOVE = "order_remove"  # `target`: the order id the daemon gave it
+    AGENT_OUT = "agent_out"  # `target`: the agent taken out of service (replans without it)
+    AGENT_IN = "agent_in"  # `target`: the agent back in service
+
+
+@dataclass(kw_only=True)
+class Control(Message):
+    """An operator's control of a running daemon. The daemon journals what it honours and
+    answers every control with a `control` event saying whether it was applied, and why not."""
+
+    type: ClassVar[str] = "control"
+    command: ControlCommand
+    target: str | None = None
+    goal: list[dict[str, Any]] = field(default_factory=list)
+    reason: str = ""
+    by: str = ""  # who asked, for the journal (the operator's name)
+
+    def validate(self) -> None:
+        if self.command not in tuple(ControlCommand):
+            raise BusMessageError(f"control: command must be one of {_names(ControlCommand)}, "
+                                  f"got {self.command!r}")
+        self.command = ControlCommand(self.command)
+        needs_target = (ControlCommand.ORDER_REMOVE, ControlCommand.AGENT_OUT,
+                        ControlCommand.AGENT_IN)
+        if (self.command in needs_target) != (self.target is not None):
+            raise BusMessageError(f"control: {self.command} "
+                                  f"{'needs' if self.command in needs_target else 'takes no'} target")
+        if (self.command == ControlCommand.ORDER_ADD) != bool(self.goal):
+            raise BusMessageError(f"control: {self.command} "
+                                  f"{'needs' if self.command == ControlCommand.ORDER_ADD else 'takes no'}"
+                                  " goal")
+        if self.goal:
+            Order(cell=self.cell, goal=self.goal)  # the same entries as an order's
+
+
 @dataclass(kw_only=True)
 class PlanUpdate(Message):
     """The plan being executed: its steps as JSON data, its cost and makespan."""
@@ -279,7 +321,8 @@ class Rejected:
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    cls.type: cls for cls in (Command, Query, Status, Heartbeat, Knowledge, Order, PlanUpdate, Event)
+    cls.type: cls for cls in (Command, Query, Status, Heartbeat, Knowledge, Order, Control,
+                              PlanUpdate, Event)
 }
 
 

@@ -16,6 +16,7 @@ from runtime.bus.keys import Keys
 from runtime.bus.messages import (
     BusMessageError,
     Command,
+    Control,
     Event,
     Heartbeat,
     Knowledge,
@@ -32,6 +33,7 @@ from runtime.bus.messages import (
 CARRIES: dict[str, tuple[type[Message], ...]] = {
     "cmd": (Command, Query), "status": (Status,), "heartbeat": (Heartbeat,),
     "knowledge": (Knowledge,), "plan": (PlanUpdate,), "events": (Event,), "order": (Order,),
+    "control": (Control,),
 }
 
 

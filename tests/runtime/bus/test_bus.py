@@ -16,6 +16,7 @@ from runtime.bus.messages import (
     MESSAGE_TYPES,
     BusMessageError,
     Command,
+    Control,
     Event,
     Heartbeat,
     Knowledge,
@@ -44,6 +45,8 @@ SAMPLES: list[Message] = [
     Knowledge(cell=CELL, agent="robot2", item="assembly_pose", known=True, value=[1.0],
               source="robot2 guided by human1"),
     Order(cell=CELL, goal=[{"kind": "finished_part", "at": "storage_3", "count": 2}]),
+    Control(cell=CELL, command="agent_out", target="robot1", reason="gripper service",
+            by="operator"),
     PlanUpdate(cell=CELL, plan_version=2, steps=[{"action": "pick", "args": ["robot1"]}], cost=12.5),
     Event(cell=CELL, kind="dispatch", data={"action_id": "a1"}),
 ]

@@ -211,7 +211,9 @@ def test_the_acl_gives_each_role_exactly_its_keys(pki: CellPki) -> None:
         f"{p}/agent/*/cmd", f"{p}/plan", f"{p}/events"}
     assert grants(acl, "daemon", "ingress", "reply") == {f"{p}/state"}
     assert grants(acl, "daemon", "ingress", "liveliness_token") == {f"{p}/daemon/*"}
-    assert grants(acl, "operator", "ingress", "put") == {f"{p}/order"}
+    assert grants(acl, "operator", "ingress", "put") == {f"{p}/order", f"{p}/control"}
+    assert grants(acl, "operator", "ingress", "declare_subscriber") == {
+        f"{p}/events", f"{p}/plan", f"{p}/agent/*/status", f"{p}/agent/*/heartbeat"}
     assert grants(acl, "operator", "ingress", "query") == {f"{p}/state"}
     assert grants(acl, "router", "ingress", "put") == {f"{p}/**"}
 
