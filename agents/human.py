@@ -13,7 +13,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Protocol
 
-from agents.journal import configured_journal
+from agents.journal import ExecutionJournal, configured_journal
 from agents.protocol import Adapter, AgentConfig, Outcome, Report, serve
 from runtime.bus.interface import Bus
 from runtime.bus.messages import Command
@@ -84,6 +84,27 @@ class HumanProxy(Adapter):
         super().stop(timeout)
 
 
+def worker_journal(config: AgentConfig) -> ExecutionJournal:
+    """The execution journal of a worker's agent config whose only option is `journal`
+    (the console, speech and screen HMIs); any other key is refused, naming the file."""
+    options = dict(config.options)
+    journal = configured_journal(options.pop("journal", None), config.cell, config.agent,
+                                 config.source)
+    if options:
+        raise ShopfloorError(f"{config.source}: unknown key(s) {', '.join(sorted(options))}")
+    return journal
+
+
+def serve_worker(config: AgentConfig, responder: Responder, journal: ExecutionJournal,
+                 kind: str) -> int:
+    """Run the worker `config` names, answered by `responder`, until SIGTERM (`serve`)."""
+
+    def make(bus: Bus, conf: AgentConfig) -> HumanProxy:
+        return HumanProxy(bus, conf.agent, responder, conf.heartbeat_period, journal=journal)
+
+    return serve(config, make, kind)
+
+
 def main(config_path: str, argv: list[str]) -> int:
     """`shopfloor agent human --config FILE`: a human proxy as its own process. The YAML
     holds cell, agent, bus, heartbeat_period, journal and `responder: {kind: scripted,
@@ -111,9 +132,4 @@ def main(config_path: str, argv: list[str]) -> int:
     ):
         raise ShopfloorError(f"{config.source}: responder: delay is seconds, problem_at a list "
                              "of order numbers")
-    responder = ScriptedResponder(float(delay), problems)
-
-    def make(bus: Bus, conf: AgentConfig) -> HumanProxy:
-        return HumanProxy(bus, conf.agent, responder, conf.heartbeat_period, journal=journal)
-
-    return serve(config, make, "human")
+    return serve_worker(config, ScriptedResponder(float(delay), problems), journal, "human")

@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import queue
-import sys
 import threading
 import time
 from collections.abc import Callable
@@ -28,6 +27,7 @@ from runtime.bus.session import ZenohBus
 from runtime.config import FieldReader, load_yaml
 from runtime.errors import ConfigError, ShopfloorError
 from runtime.signals import Shutdown
+from runtime.systemd import Notifier
 
 log = logging.getLogger(__name__)
 
@@ -403,13 +403,16 @@ class AgentConfig:
 def serve(config: AgentConfig, make: Callable[[Bus, AgentConfig], Adapter], kind: str) -> int:
     """Run one adapter until SIGTERM/SIGINT (exit 0) or until it dies (exit 1, as a
     crashed process would). Prints one "ready" line once commands are accepted."""
+    notifier = Notifier.from_env()  # under a Type=notify unit: READY, WATCHDOG, STOPPING
     with Shutdown() as shutdown, ZenohBus.open(config.bus, config.cell) as bus:
         adapter = make(bus, config)
         adapter.start()
         print(f"shopfloor agent {kind} {config.agent}: ready on cell {config.cell} "
               f"({config.bus.describe()})", flush=True)
-        if not shutdown.wait(until=lambda: adapter.dead):
-            print(f"shopfloor agent {kind} {config.agent}: died", file=sys.stderr, flush=True)
+        notifier.ready(f"{kind} {config.agent} on cell {config.cell}")
+        if not shutdown.wait(until=notifier.pinging(lambda: adapter.dead)):
+            log.error("shopfloor agent %s %s: died", kind, config.agent)
             return 1
+        notifier.stopping()
         adapter.stop()
         return 0

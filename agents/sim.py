@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import sys
+import logging
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,6 +26,8 @@ from runtime.errors import ShopfloorError
 
 FAULT_KINDS = ("fail", "hang", "crash", "silent")
 PROGRESS_STEPS = 4
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -159,8 +161,8 @@ def main(config_path: str, argv: list[str]) -> int:
     if opts:
         raise ShopfloorError(f"{config.source}: unknown key(s) {', '.join(sorted(opts))}")
     if time_scale != 1:
-        print(f"shopfloor agent sim {config.agent}: time_scale {time_scale:g} multiplies the "
-              "durations the daemon already scaled", file=sys.stderr, flush=True)
+        log.info("shopfloor agent sim %s: time_scale %g multiplies the durations the daemon "
+                 "already scaled", config.agent, time_scale)
 
     def make(bus: Bus, conf: AgentConfig) -> SimArm:
         return SimArm(bus, conf.agent, conf.heartbeat_period, time_scale=float(time_scale),

@@ -1,16 +1,27 @@
-"""Speech command recognition: accuracy, false accepts and latency per spoken word.
+"""Voice confirmations: how often "finish" gets through, in how many turns, and whether
+anything else ever does.
 
-    .venv/bin/python -m benchmarks.asr [--backend pocketsphinx|vosk] [--voices 24] [--seeds 1]
-                                       [--held-out] [--json]
+    .venv/bin/python -m benchmarks.asr [--set test|held-out|enrolment-test|enrolment|all]
+                                       [--limit N] [--audio-dir DIR] [--json]
 
-Utterances are synthesized offline (flite and espeak-ng voices at three speeds, 16 kHz mono,
-noise padded; see tests/support/speechgen.py). `--seeds N` repeats the corpus with N room-noise
-draws (seed 0 is the one the tests hear), to show how far a verdict rests on the noise;
-`--held-out` swaps in voices and distractors the tests never use. For command words "ok" is
-the share recognized as their command; for distractors and silence it is the share
-rejected. "false" counts utterances taken for a command they are not (for distractors: any
-command at all).
-Latency is from the end of speech to the event; the target is below 300 ms.
+Every trial is a real dialogue: the real `SpeechResponder` (its confirmation policy from the
+phrasebook) hears synthesized audio through the real recognizer. The simulated worker says
+the trial's text; asked "did you say finish?" they answer "yes" for a finish trial and "no"
+for a distractor; asked to say it again (or told what to say) they repeat the trial's text.
+Each answer is the same voice under the same condition with a fresh noise draw. Spoken
+orders are not rendered (the transcript is kept): what is measured is hearing.
+
+Sets:
+- `test`: the tuning corpus (tests/support/speechgen.py: the tests' and the issue's voices,
+  quiet and 50 Hz factory noise) - the numbers the thresholds were tuned on;
+- `held-out`: the frozen manifest tests/corpora/held_out.json (other voices, speeds, 60 Hz
+  hum, seeds), checked against HELD_OUT_SHA256 so a changed set cannot be reported;
+- `enrolment`: the held-out trials again, each voice first enrolled (`shopfloor enroll`'s
+  code) with three samples of each command under conditions of its own;
+  `enrolment-test` does the same on the tuning corpus (where its thresholds were set).
+
+Targets: "finish" accepted within two turns >= 95 %, within one >= 85 %, no distractor
+taken for finish, p95 end of speech -> event < 300 ms.
 """
 
 from __future__ import annotations
@@ -21,93 +32,230 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
-from hmi.asr import BACKENDS, PHRASES
-from hmi.asr.recognizer import make_recognizer
-from hmi.audio import PcmSource
-from tests.support import speechgen  # the test corpus generator, shared with the tests
+from agents.protocol import Outcome
+from hmi.asr.recognizer import Recognizer, make_recognizer
+from hmi.audio import read_wav
+from hmi.node import SpeechResponder
+from hmi.phrasing import Phrasebook
+from runtime.bus.messages import Command
+from tests.support import speechgen  # the corpus generator, shared with the tests
 
-LATENCY_TARGET_MS = 300.0
+HELD_OUT_SHA256 = "e5ac9b64749512bbd2d466f6a29f60153f54c109b25ff0a22297b15827aa9911"
+TARGETS = {"within_two": 0.95, "within_one": 0.85, "latency_p95_ms": 300.0}
+ENROL_SAMPLES = 3
+ENROL_SEED_OFFSET = 700000
+
+
+class TranscriptSpeaker:
+    """Keeps what the HMI says instead of rendering it: the benchmark measures hearing."""
+
+    def __init__(self) -> None:
+        self.said: list[str] = []
+
+    def say(self, text: str) -> Path:
+        self.said.append(text)
+        return Path("/dev/null")
+
+    def to_wav(self, text: str, path: str | Path) -> Path:
+        return Path(path)
+
+    def repeat(self) -> Path:
+        return self.say(self.said[-1])
+
+
+class FallbackCounter:
+    """The fallback HMI of a trial: counts hand-overs, answers nothing."""
+
+    def __init__(self) -> None:
+        self.orders = 0
+
+    def order(self, cmd: Command) -> Outcome:
+        self.orders += 1
+        return Outcome(False, "handed to the fallback HMI")
+
+
+class SimulatedWorker:
+    """An audio source that answers what the HMI last said, as the trial's worker would."""
+
+    def __init__(self, item: speechgen.Item, finish_trial: bool, speaker: TranscriptSpeaker,
+                 book: Phrasebook, audio: Path, offset: int, max_turns: int = 5) -> None:
+        self._item, self._finish = item, finish_trial
+        self._speaker, self._book, self._audio = speaker, book, audio
+        self._offset, self._max = offset, max_turns
+
+    def chunks(self) -> Iterator[bytes]:
+        step = 960  # 30 ms
+        for turn in range(self._max):
+            said = self._speaker.said[-1] if turn else ""
+            if turn and said in (self._book.reply("confirm.finish"),
+                                 self._book.reply("confirm.problem"),
+                                 self._book.reply("fallback"), self._book.reply("confirm.no")):
+                return
+            asked = said in (self._book.reply("ask.finish"), self._book.reply("unclear"))
+            text = ("yes" if self._finish else "no") if asked else self._item.text
+            utterance = self._item if turn == 0 else self._item.answer(text, self._offset * turn)
+            pcm = read_wav(utterance.render(self._audio))
+            for start in range(0, len(pcm), step):
+                yield pcm[start : start + step]
+
+    def close(self) -> None:
+        pass
+
+
+@dataclass
+class Trial:
+    text: str
+    finish_trial: bool
+    accepted: bool
+    turns: int
+    fallback: bool
+    asked: bool  # the HMI asked back ("did you say finish?")
+    latencies: list[float]
+
+
+def run_trial(recognizer: Recognizer, book: Phrasebook, item: speechgen.Item,
+              finish_trial: bool, audio: Path, offset: int) -> Trial:
+    speaker, fallback = TranscriptSpeaker(), FallbackCounter()
+    worker = SimulatedWorker(item, finish_trial, speaker, book, audio, offset)
+    node = SpeechResponder(speaker, recognizer, lambda: worker, book, silence_s=3.0,
+                           max_prompts=1, fallback=fallback)
+    cmd = Command(cell="bench", action_id="b1", plan_version=1, agent="worker",
+                  action="pick", args=["worker"],
+                  details={"kind": "ring", "location": "storage_1"})
+    outcome = node.order(cmd)
+    lines = [e for e in node.dialogue if e.speaker == "worker"]
+    asked = book.reply("ask.finish") in speaker.said
+    return Trial(item.text, finish_trial, outcome.succeeded, len(lines), fallback.orders > 0,
+                 asked, [e.latency_ms for e in lines if e.latency_ms is not None])
+
+
+def measure(recognizer: Recognizer, finish: list[speechgen.Item],
+            distractors: list[speechgen.Item], audio: Path, offset: int,
+            label: str) -> dict:
+    """Run every trial of a set; returns its summary row."""
+    book = Phrasebook()
+    trials = []
+    t0 = time.perf_counter()
+    items = [(i, True) for i in finish] + [(i, False) for i in distractors]
+    for n, (item, is_finish) in enumerate(items, 1):
+        recognizer.new_stream()
+        trials.append(run_trial(recognizer, book, item, is_finish, audio, offset))
+        if n % 40 == 0:
+            print(f"  {label}: {n}/{len(items)} trials ({time.perf_counter() - t0:.0f} s)",
+                  file=sys.stderr)
+    return summarize(label, trials)
+
+
+def summarize(label: str, trials: list[Trial]) -> dict:
+    finish = [t for t in trials if t.finish_trial]
+    other = [t for t in trials if not t.finish_trial]
+    accepted = [t for t in finish if t.accepted]
+    latencies = sorted(x for t in trials for x in t.latencies)
+    false = [t.text for t in other if t.accepted]
+    return {
+        "set": label, "finish_trials": len(finish), "distractor_trials": len(other),
+        "within_one": sum(t.turns == 1 for t in accepted) / max(1, len(finish)),
+        "within_two": sum(t.turns <= 2 for t in accepted) / max(1, len(finish)),
+        "accepted_any": len(accepted) / max(1, len(finish)),
+        "turns_per_finish": statistics.fmean(t.turns for t in accepted) if accepted else None,
+        "fallbacks": sum(t.fallback for t in finish),
+        "false_finish": len(false), "false_finish_texts": sorted(set(false)),
+        "distractors_asked_back": sum(t.asked for t in other),
+        "latency_p95_ms": latencies[int(0.95 * (len(latencies) - 1))] if latencies else None,
+        "latency_mean_ms": statistics.fmean(latencies) if latencies else None,
+    }
+
+
+def enrolled_rows(finish: list[speechgen.Item], distractors: list[speechgen.Item],
+                  audio: Path, offset: int, label: str) -> dict:
+    """A set's trials, each voice enrolled first with samples of its own."""
+    from hmi.asr.enrolment import enrol
+
+    trials = []
+    book = Phrasebook()
+    voices = sorted({i.voice for i in finish}, key=lambda v: v.label)
+    for n, voice in enumerate(voices, 1):
+        samples: dict[str, list[bytes]] = {}
+        for word in ("finish", "yes", "no", "repeat", "problem"):
+            for k in range(ENROL_SAMPLES):
+                condition = speechgen.Condition(None if k == 0 else 20 - 4 * k, 60.0, "none",
+                                                ENROL_SEED_OFFSET + 10 * k)
+                item = speechgen.Item(word, voice, condition)
+                samples.setdefault(word, []).append(read_wav(item.render(audio)))
+        recognizer = make_recognizer()
+        recognizer.profile = enrol(voice.label, samples)
+        for item in [i for i in finish if i.voice == voice]:
+            recognizer.new_stream()
+            trials.append(run_trial(recognizer, book, item, True, audio, offset))
+        for item in [i for i in distractors if i.voice == voice]:
+            recognizer.new_stream()
+            trials.append(run_trial(recognizer, book, item, False, audio, offset))
+        print(f"  {label}: {n}/{len(voices)} voices", file=sys.stderr)
+    return summarize(label, trials)
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--backend", default="pocketsphinx", choices=BACKENDS)
-    parser.add_argument("--vosk-model", default=None, help="vosk model dir (or env)")
-    parser.add_argument("--voices", type=int, default=24, help="voices per word (max 24)")
-    parser.add_argument("--held-out", action="store_true",
-                        help="use the held-out voices and extra distractors instead of the "
-                        "tests' corpus")
-    parser.add_argument("--seeds", type=int, default=1,
-                        help="room-noise draws per utterance (default 1: the tests' audio)")
+    parser.add_argument("--set", default="all",
+                        choices=("test", "held-out", "enrolment-test", "enrolment", "all"))
+    parser.add_argument("--limit", type=int, default=None,
+                        help="at most N trials of each kind per set (a quick look)")
     parser.add_argument("--audio-dir", default=None, help="keep/reuse generated audio here")
     parser.add_argument("--json", action="store_true", help="print rows as JSON")
     args = parser.parse_args()
 
-    voices = speechgen.held_out_voices() if args.held_out else speechgen.some_voices(args.voices)
-    words = list(speechgen.COMMAND_WORDS) + list(speechgen.DISTRACTORS)
-    if args.held_out:
-        words += speechgen.HELD_OUT_DISTRACTORS
+    held = speechgen.held_out_set()
+    if held.sha256 != HELD_OUT_SHA256:
+        print(f"held-out manifest changed after it was frozen (sha256 {held.sha256}); "
+              "refusing to report on it", file=sys.stderr)
+        return 2
+    cut = slice(args.limit)
+    rows = []
     with tempfile.TemporaryDirectory() as tmp:
         audio = Path(args.audio_dir or tmp)
-        print(f"synthesizing {len(words) * len(voices) * args.seeds} utterances ...",
-              file=sys.stderr)
-        items = []
-        for seed in range(args.seeds):
-            items += speechgen.corpus(words, voices, audio, seed=seed)
-            quiet = speechgen.silence(audio / f"silence__s{seed}.wav", seed=seed)
-            items.append(("<silence>", None, quiet))
-        recognizer = make_recognizer(args.backend, args.vosk_model)
-        rows = _measure(recognizer, items)
+        if args.set in ("test", "held-out", "all"):
+            recognizer = make_recognizer()
+        if args.set in ("test", "all"):
+            finish = speechgen.tuning_finish_items()[cut]
+            other = speechgen.tuning_items(speechgen.TUNING_DISTRACTORS)[cut]
+            rows.append(measure(recognizer, finish, other, audio, speechgen.ANSWER_SEED_OFFSET,
+                                "test (tuning corpus)"))
+        if args.set in ("held-out", "all"):
+            rows.append(measure(recognizer, held.finish[cut], held.distractors[cut], audio,
+                                held.answer_offset, "held-out (frozen)"))
+        if args.set in ("enrolment-test", "all"):
+            rows.append(enrolled_rows(speechgen.tuning_finish_items()[cut],
+                                      speechgen.tuning_items(speechgen.TUNING_DISTRACTORS)[cut],
+                                      audio, speechgen.ANSWER_SEED_OFFSET,
+                                      "enrolment (tuning voices)"))
+        if args.set in ("enrolment", "all"):
+            rows.append(enrolled_rows(held.finish[cut], held.distractors[cut], audio,
+                                      held.answer_offset, "enrolment (held-out voices)"))
     if args.json:
         print(json.dumps(rows, indent=2))
     else:
-        _table(rows, args.backend, args.seeds, "held-out" if args.held_out else "tests'")
+        table(rows)
     return 0
 
 
-def _measure(recognizer, items) -> list[dict]:
-    results: dict[str, list] = {}
-    t0 = time.perf_counter()
-    for i, (word, _voice, path) in enumerate(items, 1):
-        heard = recognizer.recognize(PcmSource.from_wav(path))
-        results.setdefault(word, []).append(heard)
-        if i % 25 == 0:
-            print(f"  {i}/{len(items)} recognized ({time.perf_counter() - t0:.0f} s)",
-                  file=sys.stderr)
-    rows = []
-    for word, heard in results.items():
-        expected = PHRASES.get(word)
-        ok = sum(h.command == expected for h in heard)
-        false = sum(h.command is not None and h.command != expected for h in heard)
-        lat = [h.latency_ms for h in heard if h.text]
-        rows.append({
-            "word": word, "kind": "command" if expected else "distractor", "n": len(heard),
-            "ok": ok / len(heard), "false": false,
-            "false_finish": sum(h.command == "finish" for h in heard) if not expected else 0,
-            "latency_mean_ms": statistics.fmean(lat) if lat else None,
-            "latency_p95_ms": sorted(lat)[int(0.95 * (len(lat) - 1))] if lat else None,
-        })
-    return rows
-
-
-def _table(rows: list[dict], backend: str, seeds: int, corpus: str) -> None:
-    print(f"\nbackend: {backend}   corpus: {corpus}   noise draws: {seeds}   "
-          f"latency target < {LATENCY_TARGET_MS:.0f} ms")
-    print(f"{'word':<36}{'kind':<12}{'n':>4}{'ok':>7}{'false':>7}{'finish':>7}"
-          f"{'mean ms':>9}{'p95 ms':>8}")
+def table(rows: list[dict]) -> None:
+    print(f"\n{'set':<30}{'finish':>7}{'1 turn':>8}{'<=2':>7}{'any':>7}{'turns':>7}"
+          f"{'fallbk':>7}{'distr':>7}{'false':>7}{'asked':>7}{'p95 ms':>8}")
     for r in rows:
-        mean = "-" if r["latency_mean_ms"] is None else f"{r['latency_mean_ms']:.0f}"
+        turns = "-" if r["turns_per_finish"] is None else f"{r['turns_per_finish']:.2f}"
         p95 = "-" if r["latency_p95_ms"] is None else f"{r['latency_p95_ms']:.0f}"
-        print(f"{r['word']:<36}{r['kind']:<12}{r['n']:>4}{r['ok']:>7.0%}{r['false']:>7}"
-              f"{r['false_finish']:>7}{mean:>9}{p95:>8}")
-    # The target is for commands: they are the events the cell waits for.
-    lat = [r["latency_p95_ms"] for r in rows
-           if r["kind"] == "command" and r["latency_p95_ms"] is not None]
-    verdict = "meets" if lat and max(lat) < LATENCY_TARGET_MS else "misses"
-    print(f"worst command p95 latency {max(lat):.1f} ms: {verdict} the "
-          f"{LATENCY_TARGET_MS:.0f} ms target ('finish' = distractors taken for finish)")
+        print(f"{r['set']:<30}{r['finish_trials']:>7}{r['within_one']:>8.0%}"
+              f"{r['within_two']:>7.0%}{r['accepted_any']:>7.0%}{turns:>7}{r['fallbacks']:>7}"
+              f"{r['distractor_trials']:>7}{r['false_finish']:>7}"
+              f"{r['distractors_asked_back']:>7}{p95:>8}")
+        if r["false_finish_texts"]:
+            print(f"    taken for finish: {', '.join(r['false_finish_texts'])}")
+    print(f"targets: 1 turn >= {TARGETS['within_one']:.0%}, <= 2 turns >= "
+          f"{TARGETS['within_two']:.0%}, false = 0, p95 < {TARGETS['latency_p95_ms']:.0f} ms")
 
 
 if __name__ == "__main__":

@@ -3,21 +3,25 @@ count, planner and objective.
 
     .venv/bin/python -m benchmarks.planning [--cycles 1,2,5,10,20,1000] [--limit 60]
 
-Rows: the paper cell at each cycle count with fd-opt (objectives cost and makespan), plain
-monolithic A* (fd-mono), LAMA and POPF where a popf binary is installed; then the cells of
-issue 13: a three-stage four-kind product (three_stage, and three_stage_taught where a robot
-must be taught first) at 10 cycles, and three robots with two workers (five_agents) at 100 and
-1000 cycles. `plan s` is solve(); `sched s` lifts the plan to the schedule the dispatcher
-starts from, so plan s + sched s is the time to the first dispatch. Each run is its own
-process, so peak memory (Python and the planner processes it starts) is per run. Plain A* and
-LAMA are not run again for larger cycle counts once they found nothing.
+Rows: the paper cell at each cycle count with fd-opt (objectives cost, balanced and
+makespan), plain monolithic A* (fd-mono), LAMA, and POPF 1 (a `popf` binary on PATH) and
+POPF2 (`popf2`) where installed, each with its cost and its makespan; then the cells of other
+shapes: a three-stage four-kind product (three_stage, and three_stage_taught where a robot
+must be taught first) at 10 cycles, and three robots with two workers (five_agents; heavy_line,
+where no arm lifts the casting and one worker cannot carry the pump) at 100 and 1000 cycles.
+`plan s` is solve(); `sched s` lifts the plan to the schedule the dispatcher starts from, so
+plan s + sched s is the time to the first dispatch. Each run is its own process, so peak memory
+(Python and the planner processes it starts) is per run. Plain A*, LAMA and POPF are not run
+again for larger cycle counts once they found nothing.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
+import shutil
 import subprocess
 import sys
 import time
@@ -25,7 +29,9 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
 NEW_CELLS = [("three_stage", 10), ("three_stage_taught", 10), ("five_agents", 100),
-             ("five_agents", 1000)]
+             ("five_agents", 1000), ("heavy_line", 100), ("heavy_line", 1000)]
+# label -> the binary the popf backend runs (SHOPFLOOR_POPF), if on PATH
+POPF_BINARIES = {"popf": "popf", "popf2": "popf2"}
 
 
 def one(cell_name: str, planner: str, objective: str, cycles: int, limit: float) -> None:
@@ -57,11 +63,13 @@ def one(cell_name: str, planner: str, objective: str, cycles: int, limit: float)
     print(json.dumps(rec))
 
 
-def run(cell: str, planner: str, objective: str, cycles: int, limit: float) -> dict:
+def run(cell: str, planner: str, objective: str, cycles: int, limit: float,
+        binary: str | None = None) -> dict:
     start = time.monotonic()
+    env = {**os.environ, "SHOPFLOOR_POPF": binary} if binary else None
     out = subprocess.run([sys.executable, "-m", "benchmarks.planning", "--one", cell, planner,
                           objective, str(cycles), str(limit)], cwd=REPO, capture_output=True,
-                         text=True, timeout=limit + 300)
+                         text=True, timeout=limit + 300, env=env)
     lines = out.stdout.strip().splitlines()
     if not lines:
         return {"status": f"crashed: {out.stderr.strip().splitlines()[-1:]}", "cost": None,
@@ -93,7 +101,8 @@ def main() -> int:
     ap.add_argument("--cycles", default="1,2,5,10,20,1000", help="paper cell cycle counts")
     ap.add_argument("--limit", type=float, default=60.0, help="time limit for fd-opt, s")
     ap.add_argument("--mono-limit", type=float, default=60.0, help="time limit for fd-mono, s")
-    ap.add_argument("--lama-limit", type=float, default=10.0, help="time limit for lama and popf, s")
+    ap.add_argument("--lama-limit", type=float, default=10.0, help="time limit for lama, s")
+    ap.add_argument("--popf-limit", type=float, default=60.0, help="time limit for POPF, s")
     ap.add_argument("--no-new-cells", action="store_true", help="the paper cell only")
     ap.add_argument("--one", nargs=5, help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -101,30 +110,30 @@ def main() -> int:
         cell, planner, objective, cycles, limit = args.one
         one(cell, planner, objective, int(cycles), float(limit))
         return 0
-    from runtime.planning.backends.popf import Popf
-
-    popf_missing = Popf.available()
-    configs = [("fd-opt", "cost", args.limit), ("fd-opt", "makespan", args.limit),
-               ("fd-mono", "cost", args.mono_limit), ("lama", "cost", args.lama_limit)]
-    if not popf_missing:
-        configs.append(("popf", "cost", args.lama_limit))
+    # (label, planner, objective, limit, popf binary)
+    configs = [(f"fd-opt/{o}", "fd-opt", o, args.limit, None)
+               for o in ("cost", "balanced", "makespan")]
+    configs += [("fd-mono", "fd-mono", "cost", args.mono_limit, None),
+                ("lama", "lama", "cost", args.lama_limit, None)]
+    missing = [label for label, exe in POPF_BINARIES.items() if not shutil.which(exe)]
+    configs += [(label, "popf", "cost", args.popf_limit, shutil.which(exe))
+                for label, exe in POPF_BINARIES.items() if label not in missing]
     print(HEADER, flush=True)
     gave_up: dict[str, int] = {}
     for n in (int(c) for c in args.cycles.split(",")):
-        for planner, objective, limit in configs:
-            label = planner if planner != "fd-opt" else f"fd-opt/{objective}"
-            if planner in gave_up:
+        for label, planner, objective, limit, binary in configs:
+            if label in gave_up:
                 print(f"{'paper_cell':<19} {n:>6} {label:<16} {'':>81}skipped: found nothing "
-                      f"at {gave_up[planner]} cycles", flush=True)
+                      f"at {gave_up[label]} cycles", flush=True)
                 continue
             print(f"[bench] paper_cell {label} {n} cycles ...", file=sys.stderr, flush=True)
-            r = run("paper_cell", planner, objective, n, limit)
+            r = run("paper_cell", planner, objective, n, limit, binary)
             print(row("paper_cell", n, label, r), flush=True)
             if r["cost"] is None and planner != "fd-opt":
-                gave_up[planner] = n
-        if popf_missing:
-            print(f"{'paper_cell':<19} {n:>6} {'popf':<16} {'':>81}not installed "
-                  f"({popf_missing})", flush=True)
+                gave_up[label] = n
+        for label in missing:
+            print(f"{'paper_cell':<19} {n:>6} {label:<16} {'':>81}not installed (no "
+                  f"{POPF_BINARIES[label]} binary on PATH)", flush=True)
     if not args.no_new_cells:
         for cell, n in NEW_CELLS:
             for objective in ("cost", "makespan"):

@@ -124,15 +124,17 @@ class WavDirectory:
             return PcmSource.from_wav(self._files.pop(0))
 
 
-def find_input_device() -> int | None:
-    """Index of the default input device, or None when there is none (or no PortAudio)."""
+def find_input_device(device: int | str | None = None) -> int | None:
+    """Index of the input device `device` (an index or a name; default: the system's
+    default input), or None when there is none (or no PortAudio). Through ALSA that may be
+    any PCM of the ALSA configuration, a plugin that reads a file included."""
     try:
         import sounddevice as sd
     except OSError:  # the PortAudio library itself is missing
         return None
     try:
-        info = sd.query_devices(kind="input")
-    except (sd.PortAudioError, ValueError):  # no default input device
+        info = sd.query_devices(kind="input") if device is None else sd.query_devices(device)
+    except (sd.PortAudioError, ValueError):  # no such (or no default) input device
         return None
     return int(info["index"]) if info and info.get("max_input_channels", 0) > 0 else None
 

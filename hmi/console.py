@@ -5,6 +5,10 @@ the current order and accepts `finish`, `repeat`, `problem <reason>`, `status` a
 Input is polled, so a stopping proxy can cancel a pending order without a keypress. Once
 its input is gone (end of file, no stdin at all as under systemd, a hung-up terminal)
 nobody can answer any more: that order and every later one fail at once, saying so.
+
+The dialogue is the worker's alone: when the console runs inside the daemon (`shopfloor run
+--human console`) it talks on the terminal of standard input (`WorkerTerminal`), and the
+daemon sends its log elsewhere when that terminal is also its standard error.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import select
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from typing import TextIO
 
 from agents.human import PROBLEM_REASON
@@ -23,6 +28,38 @@ from runtime.bus.messages import Command
 
 HELP = "commands: finish | repeat | problem <reason> | status | help"
 CLOSED = "console input closed"
+
+
+@dataclass
+class WorkerTerminal:
+    """The terminal the worker types at: read from standard input, written directly (not
+    through standard output or error, which may go elsewhere)."""
+
+    name: str  # its device, e.g. /dev/pts/3
+    stdin: TextIO
+    stdout: TextIO
+
+    @classmethod
+    def of_stdin(cls) -> WorkerTerminal | None:
+        """Standard input's terminal, or None when standard input is not a terminal (a
+        pipe, /dev/null, none at all)."""
+        try:
+            if not os.isatty(0):
+                return None
+            name = os.ttyname(0)
+            return cls(name, sys.stdin, open(name, "w", buffering=1))
+        except OSError:
+            return None
+
+    def shared_with(self, fd: int) -> bool:
+        """True if descriptor `fd` (2: standard error) writes to this same terminal."""
+        try:
+            return os.isatty(fd) and os.ttyname(fd) == self.name
+        except OSError:
+            return False
+
+    def close(self) -> None:
+        self.stdout.close()
 
 
 class ConsoleResponder:

@@ -3,7 +3,9 @@
 For each order it speaks the phrased order, listens, and answers the proxy: succeeded on
 "finish", failed on "problem"/"cannot", says the order again on "repeat", explains on
 "help", and re-prompts after a stretch of silence. It confirms what it heard ("Got it,
-finished.") so the worker knows the system moved on. Audio comes from a microphone or,
+finished.") so the worker knows the system moved on, asks back about an answer that only
+sounds like a command ("Did you say finish?"), and after a few unclear turns hands the
+order to a fallback HMI (the console or the worker screen). Audio comes from a microphone or,
 for headless runs and tests, from a directory of WAVs where each order consumes the next.
 """
 
@@ -14,7 +16,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from agents.human import PROBLEM_REASON
+from agents.human import PROBLEM_REASON, Responder
 from agents.protocol import Outcome
 from hmi.asr.recognizer import Recognizer
 from hmi.audio import (
@@ -22,6 +24,7 @@ from hmi.audio import (
     MicrophoneSource,
     WavDirectory,
 )
+from hmi.console import ConsoleResponder
 from hmi.phrasing import Phrasebook, order_request
 from hmi.tts import Speaker
 from runtime.bus.messages import Command
@@ -31,11 +34,20 @@ log = logging.getLogger(__name__)
 
 @dataclass
 class Exchange:
-    """One line of the dialogue, kept for tests and the journal: who said what."""
+    """One line of the dialogue, kept for tests and the journal: who said what. A worker's
+    line also keeps the command it only sounded like (`candidate`) and why that was not
+    taken (`doubt`), so a confirmation turn can be traced."""
 
     speaker: str  # "hmi" or "worker"
     text: str
     command: str | None = None
+    candidate: str | None = None
+    doubt: str = ""
+    latency_ms: float | None = None  # end of speech -> recognition, for a worker's line
+
+
+# The commands that settle an order, and what a confirmed one becomes.
+SETTLING = ("finish", "problem")
 
 
 class SpeechResponder:
@@ -45,12 +57,20 @@ class SpeechResponder:
     or the next WAV of a directory); None means there is no more input, and the order fails.
     `silence_s` is how long to wait (in audio time) before re-prompting; after
     `max_prompts` unanswered prompts the order fails, so nothing waits forever.
+
+    An answer that sounds like "finish" (or "problem") but is not verified is not ignored:
+    as the phrasebook's `dialogue` says for that command, the HMI asks "Did you say
+    finish? Say yes or no." (or asks for the word again). A verified "yes", or the command
+    itself verified, settles it; "no" drops it. After the configured number of questions
+    without a verified answer the order goes to `fallback`, another Responder (the console
+    or the worker screen), so a worker the recognizer cannot hear is never stuck.
     """
 
     def __init__(self, speaker: Speaker, recognizer: Recognizer,
                  next_audio: Callable[[], AudioSource | None],
                  phrasebook: Phrasebook | None = None, silence_s: float = 30.0,
-                 max_prompts: int = 3, addressee: str = "Worker") -> None:
+                 max_prompts: int = 3, addressee: str = "Worker",
+                 fallback: Responder | None = None) -> None:
         self.speaker = speaker
         self.recognizer = recognizer
         self.next_audio = next_audio
@@ -58,9 +78,11 @@ class SpeechResponder:
         self.silence_s = silence_s
         self.max_prompts = max_prompts
         self.addressee = addressee
+        self.fallback = fallback or ConsoleResponder(self.phrasebook, addressee=addressee)
         self.dialogue: list[Exchange] = []
         self._cancel = threading.Event()
         self._source: AudioSource | None = None
+        self._handed_over = False
 
     def order(self, cmd: Command) -> Outcome:
         """Give one order and block until it is answered, unanswered or cancelled."""
@@ -74,8 +96,11 @@ class SpeechResponder:
         self._source = source
         chunks = source.chunks()
         prompts = 0
+        pending: str | None = None  # the command being confirmed
+        questions = 0  # confirmation questions asked for it
         while not self._cancel.is_set():
-            heard = self.recognizer.listen(chunks, self.silence_s)
+            expect = frozenset({"yes", "no", pending}) if pending else frozenset()
+            heard = self.recognizer.listen(chunks, self.silence_s, expect)
             if self._cancel.is_set():
                 break
             if heard is None:  # silence until the timeout, or the input ended
@@ -84,25 +109,70 @@ class SpeechResponder:
                     return Outcome(False, f"no answer from the worker after {prompts} prompts")
                 self._say(self.phrasebook.reply("reprompt"))
                 continue
-            self.dialogue.append(Exchange("worker", heard.text, heard.command))
-            log.info("heard %r -> %s (%.0f ms)", heard.text, heard.command, heard.latency_ms)
-            if heard.command == "finish":
-                self._say(self.phrasebook.reply("confirm.finish"))
-                return Outcome(True)
-            if heard.command == "problem":
-                self._say(self.phrasebook.reply("confirm.problem"))
-                return Outcome(False, PROBLEM_REASON)
-            if heard.command == "repeat":
+            self.dialogue.append(Exchange("worker", heard.text, heard.command, heard.candidate,
+                                          heard.doubt, heard.latency_ms))
+            log.info("heard %r -> %s (candidate %s: %s; %.0f ms)", heard.text, heard.command,
+                     heard.candidate, heard.doubt or "-", heard.latency_ms)
+            command = heard.command
+            if pending is not None:
+                if command in ("yes", pending):
+                    return self._settle(pending)
+                if command == "no":
+                    pending, questions = None, 0
+                    self._say(self.phrasebook.reply("confirm.no"))
+                    continue
+                if command is None:  # still unclear: ask again, or hand over
+                    if questions >= self.phrasebook.confirmation(pending).turns:
+                        return self._hand_over(cmd)
+                    questions += 1
+                    self._ask(pending, again=heard.candidate != pending)
+                    continue
+                pending, questions = None, 0  # another command: the question is moot
+            if command in SETTLING:
+                return self._settle(command)
+            if command is None and heard.candidate in SETTLING:
+                policy = self.phrasebook.confirmation(heard.candidate)
+                if policy.mode != "off":
+                    pending, questions = heard.candidate, 1
+                    self._ask(pending)
+                    continue
+            if command == "repeat":
                 self._say(text)
-            else:  # "help", or speech that is not a command: explain what to say
+            else:  # "help", a stray yes/no, or speech that is not a command
                 self._say(self.phrasebook.reply("help"))
         return Outcome(False, "order cancelled")
 
+    def _ask(self, command: str, again: bool = False) -> None:
+        """Ask back about an unverified command, as its dialogue policy says."""
+        mode = self.phrasebook.confirmation(command).mode
+        key = f"again.{command}" if mode == "repeat" else f"ask.{command}"
+        self._say(self.phrasebook.reply("unclear") if again and mode == "yes-no"
+                  else self.phrasebook.reply(key))
+
+    def _settle(self, command: str) -> Outcome:
+        if command == "finish":
+            self._say(self.phrasebook.reply("confirm.finish"))
+            return Outcome(True)
+        self._say(self.phrasebook.reply("confirm.problem"))
+        return Outcome(False, PROBLEM_REASON)
+
+    def _hand_over(self, cmd: Command) -> Outcome:
+        """The voice did not get through: the fallback HMI takes this order."""
+        self._say(self.phrasebook.reply("fallback"))
+        self._handed_over = True
+        try:
+            return self.fallback.order(cmd)
+        finally:
+            self._handed_over = False
+
     def cancel(self) -> None:
-        """End a pending order at once (the proxy is stopping)."""
+        """End a pending order at once (the proxy is stopping), on the fallback too."""
         self._cancel.set()
         if self._source is not None:
             self._source.close()
+        cancel = getattr(self.fallback, "cancel", None)
+        if self._handed_over and callable(cancel):
+            cancel()
 
     def _say(self, text: str) -> None:
         self.dialogue.append(Exchange("hmi", text))

@@ -38,3 +38,23 @@ confirm.problem: "Got it, you reported a problem. Stopping this task."
 confirm.repeat: "I will repeat the order."
 reprompt: "I did not hear you. Say finish when you are done, or repeat to hear the order again."
 help: "Say finish when you are done, repeat to hear the order again, or problem if you cannot do it."
+
+# When the answer sounds like a command but is not verified (a sound after the word, a word
+# that sounds nearly the same), the HMI asks back instead of staying silent.
+ask.finish: "Did you say finish? Say yes or no."
+ask.problem: "Did you report a problem? Say yes or no."
+again.finish: "Please say finish again, on its own."
+again.problem: "Please say problem again, on its own."
+confirm.no: "All right. Say finish when you are done."
+unclear: "Sorry, I did not understand. Say yes or no."
+fallback: "I cannot hear you well. Please answer on the screen or the console."
+
+# Settings, not sentences. dialogue: per command, confirm is yes-no (ask "did you say"),
+# repeat (ask for the word again) or off (ignore unverified answers), and turns is how many
+# questions before the order goes to the worker screen or console.
+dialogue:
+  finish: {confirm: yes-no, turns: 2}
+  problem: {confirm: yes-no, turns: 2}
+speech:
+  backend: pocketsphinx
+  voice: gmw/en-us

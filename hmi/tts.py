@@ -21,6 +21,7 @@ from runtime.errors import ShopfloorError
 
 DEFAULT_VOICE = "gmw/en-us"  # espeak-ng voice identifier (see `espeak-ng --voices=en`)
 DEFAULT_RATE = 160  # words per minute: slower than espeak's 175, clearer on a shop floor
+RENDER_ATTEMPTS = 3
 
 
 class Speaker(Protocol):
@@ -74,8 +75,15 @@ class Pyttsx3Speaker:
         with self._lock, contextlib.redirect_stdout(io.StringIO()):
             if Pyttsx3Speaker._applied != (self.voice, self.rate):
                 self._apply()
-            self._engine.save_to_file(text, str(target))
-            self._engine.runAndWait()
+            # pyttsx3's espeak driver now and then writes the WAV before any audio reached
+            # its buffer (about one fresh process in three here): wait for espeak and render
+            # again, a bounded number of times.
+            for _ in range(RENDER_ATTEMPTS):
+                self._engine.save_to_file(text, str(target))
+                self._engine.runAndWait()
+                _espeak_sync()
+                if _frames(target) > 0:
+                    break
         _check_rendered(target)
         return target
 
@@ -136,6 +144,15 @@ def _espeak_sync() -> None:
     from pyttsx3.drivers import _espeak
 
     _espeak.Synchronize()
+
+
+def _frames(path: Path) -> int:
+    """Frames in a rendered WAV; 0 when it is missing or unreadable."""
+    try:
+        with wave.open(str(path), "rb") as w:
+            return w.getnframes()
+    except (FileNotFoundError, wave.Error, EOFError):
+        return 0
 
 
 def _check_rendered(path: Path) -> None:

@@ -13,9 +13,33 @@ import yaml
 from runtime.errors import ConfigError
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """The safe loader, refusing a key given twice in one mapping: plain YAML keeps the last
+    value silently, so a cell with two `payload:` lines would plan with one of them unseen.
+    Merge keys (`<<`) may still be overridden, as YAML means them to be."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        seen: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            if key_node.tag == "tag:yaml.org,2002:merge":
+                continue
+            key = self.construct_object(key_node, deep=True)
+            try:
+                first = seen.get(key)
+            except TypeError:  # an unhashable key: the base class reports it
+                continue
+            if first is not None:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {key!r} (first given at line {first})",
+                    key_node.start_mark)
+            seen[key] = key_node.start_mark.line + 1
+        return super().construct_mapping(node, deep)
+
+
 def load_yaml(path: str | Path, error: type[ConfigError] = ConfigError) -> Any:
-    """The parsed YAML document at `path`. A missing file, an unreadable one or bad YAML
-    raises `error(file, where, problem)`, with the line where YAML names one."""
+    """The parsed YAML document at `path`. A missing file, an unreadable one, bad YAML or a
+    key given twice in one mapping raises `error(file, where, problem)`, with the line where
+    YAML names one."""
     file = str(path)
     try:
         text = Path(path).read_text()
@@ -24,7 +48,7 @@ def load_yaml(path: str | Path, error: type[ConfigError] = ConfigError) -> Any:
     except OSError as err:
         raise error(file, "(file)", f"cannot read: {err.strerror}") from None
     try:
-        return yaml.safe_load(text)
+        return yaml.load(text, Loader=_UniqueKeyLoader)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark else "(file)"

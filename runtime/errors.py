@@ -40,3 +40,10 @@ class NoPlanError(PlanningError):
     """Proven: no plan reaches the goal from this state; `cause` says why where it is known."""
 
     exit_code = 3
+
+
+class NoDaemonError(ShopfloorError):
+    """No daemon of the cell answers: none runs, or the one followed stopped answering
+    (killed, hung, or cut off the bus) before it announced its end."""
+
+    exit_code = 7

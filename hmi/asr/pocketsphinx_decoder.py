@@ -9,29 +9,52 @@ from __future__ import annotations
 import json
 import math
 import os
+import zlib
 from pathlib import Path
 
 import numpy as np
 from pocketsphinx import Config, LogMath, NGramModel
 from pocketsphinx import Decoder as PsDecoder
 
-from hmi.asr import COMMAND_WORDS, PHRASES, command_for
+from hmi.asr import COMMAND_WORDS, NOISE_DOUBT, PHRASES, STRICT, Hypothesis, command_for
+from hmi.asr.frontend import voiced
 from hmi.audio import SAMPLE_RATE
 from runtime.errors import ShopfloorError
 
-# Commands whose false accept is unsafe get the strict verification (see PocketsphinxDecoder).
-STRICT = frozenset({"finish"})
+ANSWERS = frozenset({"yes", "no"})  # what a confirmation question expects
+# Other short answers, none of them a yes. "yet" is not among them: said alone it answers
+# nothing, and it took a third of the yeses in noise; "not yet" is two words, and a yes
+# must be all that pass 1 heard.
+ANSWER_RIVALS = ("not", "now", "nope")
+NEGATIVE_RIVALS = frozenset({"not", "nope"})  # mean no; a false no only drops a question
+STRICT_WORDS = frozenset(w for p, c in PHRASES.items() if c in STRICT for w in p.split())
+# A first pass of more words than this is a sentence ("I will finish it later"): no
+# candidate, whatever command word is in it.
+CANDIDATE_WORDS = 3
 FRAME_SAMPLES = SAMPLE_RATE // 100  # pocketsphinx decodes 10 ms frames
 # Noise floor feed() adds, in LSB (standard deviation; about -70 dBFS): a microphone's
 # floor is far above it, but a TTS file's digital silence would otherwise reach the
 # features, whose log energy breaks on exact zeros.
 DITHER = 10.0
 STOPS = frozenset({"B", "D", "G", "K", "P", "T"})  # phones with a closure and a release
-# Levels in dB above the utterance's noise floor for the "one stretch of sound" check,
-# measured on the synthetic corpus: speech is over 25 dB; once a true "finish" has fallen
-# under 15 dB it never rises past 13.4 dB again, while the release of "finished" after its
-# closure reaches 17-29 dB.
-ONSET_DB, GAP_DB, RESUME_DB = 25.0, 15.0, 16.0
+# Levels in dB under the utterance's loudest 10 ms frame, so that they hold at any noise
+# level once the front end has taken the steady noise out. A word of pass 1 that never comes
+# within FAINT_DB of the peak is noise the decoder named ("finish if"). After the command,
+# voiced sound within AFTER_DB of the peak for AFTER_FRAMES frames is more speech; a click
+# or a breath (no voice in either) is not.
+FAINT_DB, AFTER_DB, AFTER_FRAMES = 24.0, 18.0, 4
+# The "one stretch of sound" check for a word without stops: it went quiet (GAP_DB under
+# the peak) and sound came back, RISE_DB over the quietest point so far for RISE_FRAMES
+# frames, within CLOSURE_FRAMES, as a stop's closure and release do ("finished": the /t/
+# release rises 18 dB out of its closure, while a true "finish" only decays). Later sound
+# is another event, which pass 1 hears as a word if it is one.
+GAP_DB, RISE_DB, RISE_FRAMES, CLOSURE_FRAMES = 26.0, 8.0, 2, 15
+# A strict command is taken on its own only where the voice stands this far over the noise
+# left after the front end; in more noise the cohort check lost "punish", "banish" and
+# "finished" on the tuning corpus, so there the HMI asks back.
+CLEAR_DB = 36.0
+TRIM_FRAMES = 15  # verification hears 150 ms past pass 1's last word, enough for a /t/
+QUIET_FRAMES = 10  # the utterance's quietest 100 ms: the room without the worker
 
 
 class PocketsphinxDecoder:
@@ -62,9 +85,9 @@ class PocketsphinxDecoder:
     "repeat" or "problem" costs only a repetition or a replan.
     """
 
-    def __init__(self, background_words: int = 3000, command_prior: float = 0.1,
+    def __init__(self, background_words: int = 3000, command_prior: float = 0.07,
                  cohort_distance: int = 2, cohort_vocabulary: int = 30000,
-                 command_weight: float = 2.0, isolation_db: float = 6.0,
+                 command_weight: float = 2.0,
                  cache_dir: str | Path | None = None) -> None:
         # No built-in dither: its random stream runs on across utterances, so a verdict
         # would depend on what was heard before. feed() dithers with a per-utterance seed.
@@ -104,11 +127,20 @@ class PocketsphinxDecoder:
                                        *(f"/{r:.6f}/ {w}" for w, r in rivals)])
             self._decoder.add_jsgf_string(
                 f"verify_{word}", f"#JSGF V1.0;\ngrammar v;\npublic <w> = {alternatives};\n")
-        self._isolation_db = isolation_db
         self._continuous = {w for w in strict
                             if not STOPS & set((self._decoder.lookup_word(w) or "").split())}
+        # The answer to a yes/no question: its phrases against the other short answers.
+        answers = [p for p in PHRASES if PHRASES[p] in ANSWERS] + list(ANSWER_RIVALS)
+        self._decoder.add_jsgf_string(
+            "verify_answer", f"#JSGF V1.0;\ngrammar a;\npublic <w> = {' | '.join(answers)};\n")
+        self._answer_words = {w for p in answers for w in p.split()}
+        self._answer_words |= {w for w, target in self._trigger.items() if target in answers}
+        self._expect: frozenset[str] = frozenset()
         self._pcm = bytearray()
         self._dither = np.random.default_rng(1)
+
+    def expect(self, commands: frozenset[str]) -> None:
+        self._expect = commands
 
     def start(self) -> None:
         self._pcm.clear()
@@ -128,44 +160,120 @@ class PocketsphinxDecoder:
         self._pcm += pcm
         self._decoder.process_raw(pcm, False, False)
 
-    def finish(self) -> str:
-        text = self._end()
-        words = text.split()
-        word = self._trigger.get(words[-1]) if words else None
-        if word is None or (command_for(text) is None and len(words) > 1):
-            return text
-        self._decoder.activate_search(f"verify_{word}")
+    def finish(self) -> Hypothesis:
+        self._end()
+        words, end_frame = self._heard_words()
+        text = " ".join(words)
+        if ANSWERS <= self._expect and len(words) <= CANDIDATE_WORDS and any(
+                w in self._answer_words for w in words) and not any(
+                self._trigger.get(w) in STRICT_WORDS for w in words):
+            return self._answer(text, end_frame)
+        triggered = [self._trigger[w] for w in words if w in self._trigger]
+        if not triggered or len(words) > CANDIDATE_WORDS:
+            return Hypothesis(text)
+        # The command word pass 1 points at: the command itself if it was heard, else the
+        # first word that sounds like one ("punish", "finish if" -> finish).
+        word = next((w for w in words if w in COMMAND_WORDS and w in self._trigger), triggered[0])
+        target = next(PHRASES[p] for p in PHRASES if word in p.split())
+        verdict, span = self._verify(f"verify_{word}", end_frame)
+        if command_for(verdict) != target:
+            return Hypothesis(text, None, target, f"sounds like {verdict or 'nothing'!r}")
+        if command_for(text) != target:
+            return Hypothesis(text, None, target, f"first pass heard {text!r}")
+        if target in STRICT and not self._alone(word, span):
+            return Hypothesis(text, None, target, "a sound after the word")
+        if target in STRICT and _frame_levels(bytes(self._pcm)).max() < CLEAR_DB:
+            return Hypothesis(text, None, target, NOISE_DOUBT)
+        return Hypothesis(text, target)
+
+    def _verify(self, search: str, end_frame: int) -> tuple[str, list[tuple[int, int]]]:
+        """The words of `search` (a verification grammar) on this utterance, and the frame
+        spans of those words (not of fillers)."""
+        self._decoder.activate_search(search)
         try:
             self._fresh_utterance()
-            self._decoder.process_raw(bytes(self._pcm), False, True)
-            verdict = self._end()
-            span = [(s.start_frame, s.end_frame) for s in self._decoder.seg()
-                    if not s.word.startswith(("<", "[", "+"))]  # words, not fillers
+            self._decoder.process_raw(self._quieted_after(end_frame + TRIM_FRAMES), False, True)
+            words = self._end()
+            span = [(s.start_frame, s.end_frame) for s in self._decoder.seg() or ()
+                    if not s.word.startswith(("<", "[", "+"))]
+            return words, span
         finally:
             self._decoder.activate_search(self._search)
-        if command_for(verdict) is None:
-            return verdict or text + "?"
-        if command_for(verdict) in STRICT and not self._alone(word, span):
-            return verdict + " [unk]"  # something more was said
-        return verdict
+
+    def _answer(self, text: str, end_frame: int) -> Hypothesis:
+        """The answer to "did you say ...?": yes or no, against the other short answers
+        ("not", "now", "nope"). Two choices that share hardly a sound need no
+        wide cohort; a false "yes" would also need a false candidate before it."""
+        verdict, _ = self._verify("verify_answer", end_frame)
+        command = "no" if verdict in NEGATIVE_RIVALS else command_for(verdict)
+        if command == "yes" and command_for(text) != "yes":
+            # "not yet" came out of pass 1 as "got yep" or "felt yes": a yes must be alone.
+            return Hypothesis(text, None, None, f"more than a yes in {text!r}")
+        if command in ANSWERS:
+            return Hypothesis(text, command)
+        return Hypothesis(text, None, None, f"answer sounds like {verdict or 'nothing'!r}")
+
+    def _quieted_after(self, frame: int) -> bytes:
+        """The utterance with everything from `frame` on replaced by its own quietest
+        frames: a breath or click after the word must not pull the verification towards
+        "finished" or "fitted", and the decoder still hears the word end in silence."""
+        cut = frame * FRAME_SAMPLES * 2
+        pcm = bytes(self._pcm)
+        if cut >= len(pcm):
+            return pcm
+        step = FRAME_SAMPLES * 2
+        level = _frame_levels(pcm)
+        quietest = np.sort(np.argsort(level)[:QUIET_FRAMES])
+        quiet = b"".join(pcm[i * step : (i + 1) * step] for i in quietest) or b"\0\0"
+        rest = len(pcm) - cut
+        return pcm[:cut] + (quiet * (rest // len(quiet) + 1))[:rest]
+
+    def _heard_words(self) -> tuple[list[str], int]:
+        """Pass 1's words, less those that are no speech: too faint, or without a voiced
+        frame (in machine noise, or for a breath after the command, the decoder names the
+        sound: "finish if", "finish that"), and the frame where the last of them ends."""
+        level = _frame_levels(bytes(self._pcm))
+        if not level.size:
+            return [], 0
+        voice = voiced(bytes(self._pcm))
+        peak = level.max()
+        words, end = [], 0
+        for seg in self._decoder.seg() or ():
+            if seg.word.startswith(("<", "[", "+")):
+                continue  # fillers
+            frames = level[seg.start_frame : seg.end_frame + 1]
+            with_voice = voice[seg.start_frame : seg.end_frame + 1].any()
+            if frames.size and frames.max() >= peak - FAINT_DB and with_voice:
+                words.append(seg.word.split("(")[0])
+                end = seg.end_frame
+        return words, end
 
     def _alone(self, word: str, span: list[tuple[int, int]], guard: int = 3) -> bool:
         """Whether the strict command was all that was said. Two signs of more speech:
-        sound after the aligned phrase (`guard` frames of slack) more than `isolation_db`
-        above the noise floor, and, for a word without stop consonants ("finish" is one
-        stretch of sound), sound that starts again after it went quiet: the closure and
-        release of "finished", the /s/ and /p/ of "spanish". The aligner often stretches
-        the word over such a release, so the second check does not trust the alignment.
+        sound after the aligned phrase (`guard` frames of slack) close to the voice's level
+        for longer than a click, and, for a word without stop consonants ("finish" is one
+        stretch of sound), sound that comes back within a stop's closure after it went
+        quiet: the closure and release of "finished", the /s/ and /p/ of "spanish". The
+        aligner often stretches the word over such a release, so the second check does not
+        trust the alignment.
         """
         level = _frame_levels(bytes(self._pcm))
-        if span and level[span[-1][1] + 1 + guard :].max(initial=0.0) >= self._isolation_db:
+        if not level.size:
             return False
+        peak = level.max()
+        if span:
+            start = span[-1][1] + 1 + guard
+            after = (level[start:] >= peak - AFTER_DB) & voiced(bytes(self._pcm))[start:]
+            if np.count_nonzero(after) >= AFTER_FRAMES:
+                return False
         if word in self._continuous:
-            loud = np.flatnonzero(level > ONSET_DB)
-            if loud.size:
-                after = level[loud[0] :]
-                quiet = np.flatnonzero(after < GAP_DB)
-                if quiet.size and after[quiet[0] :].max() >= RESUME_DB:
+            loud = np.flatnonzero(level > peak - 10.0)
+            after = level[loud[0] :]
+            quiet = np.flatnonzero(after < peak - GAP_DB)
+            if quiet.size:
+                window = after[quiet[0] : quiet[0] + CLOSURE_FRAMES]
+                rise = window - np.minimum.accumulate(window)
+                if np.count_nonzero(rise >= RISE_DB) >= RISE_FRAMES:
                     return False
         return True
 
@@ -181,7 +289,8 @@ def _cohorts(dict_path: str, candidates: list[str], distance: int, rhymes: bool,
     `distance` phone edits (fewer for short words) or, with `rhymes`, sharing its last three
     phones with at most two phones more or less. Homophones are excluded: no recognizer can
     tell them apart. Cached as JSON."""
-    path = cache / f"cohorts-v3-{len(candidates)}-{distance}-{'r' if rhymes else 'e'}.json"
+    key = zlib.crc32(" ".join(sorted(COMMAND_WORDS)).encode())
+    path = cache / f"cohorts-v4-{key:08x}-{len(candidates)}-{distance}-{'r' if rhymes else 'e'}.json"
     if path.exists():
         return json.loads(path.read_text(encoding="utf-8"))
     wanted = set(candidates) | COMMAND_WORDS
@@ -239,7 +348,8 @@ def _unigrams(config: Config) -> dict[str, float]:
 def _command_lm(background: dict[str, float], command_prior: float, cache: Path) -> Path:
     """Write (once, cached) the ARPA unigram model for commands plus background words
     (word -> unigram probability)."""
-    path = cache / f"commands-{len(background)}-{command_prior:g}.arpa"
+    key = zlib.crc32(" ".join(sorted(COMMAND_WORDS)).encode())
+    path = cache / f"commands-{key:08x}-{len(background)}-{command_prior:g}.arpa"
     if path.exists():
         return path
     command_words = sorted(COMMAND_WORDS)

@@ -15,24 +15,31 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Protocol
 
-from hmi.asr import BACKENDS, command_for
+from hmi.asr import BACKENDS, NOISE_DOUBT, PHRASES, Hypothesis
+from hmi.asr.frontend import NoiseSuppressor, voiced
 from hmi.audio import CHUNK_SECONDS, SAMPLE_RATE, AudioSource
 from runtime.errors import ShopfloorError
+
+MIN_VOICED_FRAMES = 6  # 60 ms of voice: less is not a word
 
 
 @dataclass(frozen=True)
 class Recognition:
-    """What the worker said: the command (None if not a command), the words, and the delay
-    from the end of speech to this event in milliseconds."""
+    """What the worker said: the verified command (None if not a command), the words, the
+    delay from the end of speech to this event in milliseconds, and a command the words
+    sound like but that is not verified (`candidate`, with the `doubt`), which the HMI
+    asks back about."""
 
     command: str | None
     text: str
     latency_ms: float
+    candidate: str | None = None
+    doubt: str = ""
 
     def to_json(self) -> dict:
         """Plain dict for `--json` output and bus events."""
@@ -50,8 +57,13 @@ class Decoder(Protocol):
         """Add 16 kHz mono int16 speech."""
         ...
 
-    def finish(self) -> str:
-        """End the utterance and return the recognized words (may be empty)."""
+    def finish(self) -> Hypothesis:
+        """End the utterance and return the verdict on it."""
+        ...
+
+    def expect(self, commands: frozenset[str]) -> None:
+        """What the HMI just asked for (e.g. yes/no after "did you say finish?"); empty:
+        any command. A decoder may verify the expected answers against each other."""
         ...
 
 
@@ -63,8 +75,14 @@ class Recognizer:
     """
 
     def __init__(self, decoder: Decoder, vad_window: float = 0.2,
-                 preroll_s: float = 0.25) -> None:
+                 preroll_s: float = 0.25, frontend: NoiseSuppressor | None = None) -> None:
         self.decoder = decoder
+        self.frontend = frontend or NoiseSuppressor()
+        # An enrolled worker's voice (hmi.asr.enrolment.VoiceProfile): it may confirm a
+        # candidate that passed every check but was heard in too much noise, never create
+        # one or overrule a check.
+        self.profile = None
+        self._utterance = bytearray()
         self._vad_window = vad_window
         self._preroll = preroll_s
         self.new_stream()
@@ -85,17 +103,20 @@ class Recognizer:
             maxlen=int((self._vad_window + self._preroll) / self._frame_s) + 2)
         self._pending = b""
         self._position = 0.0  # seconds of audio consumed so far
+        self.frontend.reset()
 
-    def listen(self, chunks: Iterator[bytes], timeout_s: float | None = None
-               ) -> Recognition | None:
+    def listen(self, chunks: Iterator[bytes], timeout_s: float | None = None,
+               expect: frozenset[str] = frozenset()) -> Recognition | None:
         """The next utterance, or None if no speech starts within `timeout_s` of audio
         (or the stream ends). Timeouts count audio time, so file tests are deterministic.
 
         The decoder gets the raw audio from a little before the VAD's speech start to the
         moment it declares the end, not the VAD's trimmed speech: clipped word edges cost
         exactly the final consonants ("finish" / "finished") that tell commands apart.
+        `expect` says what was just asked for (yes/no after a confirmation question).
         """
         speaking = False
+        self.decoder.expect(expect)
         deadline = None if timeout_s is None else self._position + timeout_s
         for frame in self._frames(chunks):
             self._position += self._frame_s
@@ -103,60 +124,89 @@ class Recognizer:
             was_speaking = self._endpointer.in_speech
             speech = self._endpointer.process(frame)
             if speaking:
-                self.decoder.feed(frame)
+                self._feed(frame)
             elif speech is not None and not was_speaking:
                 speaking = True
                 self.decoder.start()
+                self._utterance.clear()
                 onset = self._endpointer.speech_start - self._preroll
                 for end, old in self._recent:
                     if end > onset:
-                        self.decoder.feed(old)
+                        self._feed(old)
             elif deadline is not None and self._position >= deadline:
                 return None
             if speaking and not self._endpointer.in_speech:
+                if voiced(bytes(self._utterance)).sum() < MIN_VOICED_FRAMES:
+                    # A breath, a click, a knock: no voice in it, so no answer. The
+                    # decoder's utterance is closed and the next sound is listened for.
+                    self.decoder.finish()
+                    speaking = False
+                    continue
                 return self._result(self._position - self._endpointer.speech_end)
         if speaking:  # stream ended mid-utterance: that is the end of speech
             self._endpointer.end_stream(self._pending)
             if self._pending:
-                self.decoder.feed(self._pending)
+                self._feed(self._pending)
             self._pending = b""
             return self._result(0.0)
         return None
 
-    def recognize(self, source: AudioSource, timeout_s: float | None = None) -> Recognition:
+    def recognize(self, source: AudioSource, timeout_s: float | None = None,
+                  expect: frozenset[str] = frozenset()) -> Recognition:
         """The first utterance of a source; an empty Recognition if there is no speech."""
         self.new_stream()
-        heard = self.listen(source.chunks(), timeout_s)
+        heard = self.listen(source.chunks(), timeout_s, expect)
         return heard or Recognition(None, "", 0.0)
+
+    @property
+    def last_utterance(self) -> bytes:
+        """The audio of the last utterance as the decoder heard it (for enrolment)."""
+        return bytes(self._utterance)
+
+    def _feed(self, frame: bytes) -> None:
+        self._utterance += frame
+        self.decoder.feed(frame)
 
     def _result(self, decision_delay_s: float) -> Recognition:
         t0 = time.perf_counter()
-        text = self.decoder.finish()
+        verdict = self.decoder.finish()
+        if (verdict.doubt == NOISE_DOUBT and self.profile is not None
+                and self.profile.confirms(verdict.candidate, bytes(self._utterance))):
+            verdict = Hypothesis(verdict.text, verdict.candidate, None,
+                                 f"{verdict.doubt}; matches {self.profile.worker}'s enrolled voice")
         search_ms = (time.perf_counter() - t0) * 1000
         # Audio after the last word that the endpointer needed, plus the final search.
         latency = max(0.0, decision_delay_s) * 1000 + search_ms
-        return Recognition(command_for(text), text, round(latency, 1))
+        return Recognition(verdict.command, verdict.text, round(latency, 1), verdict.candidate,
+                           verdict.doubt)
 
     def _frames(self, chunks: Iterator[bytes]) -> Iterator[bytes]:
         """Re-block arbitrary chunks into exact VAD frames; keeps the remainder for later."""
         for chunk in chunks:
-            self._pending += chunk
+            self._pending += self.frontend.process(chunk)
             while len(self._pending) >= self._frame_bytes:
                 frame = self._pending[: self._frame_bytes]
                 self._pending = self._pending[self._frame_bytes :]
                 yield frame
 
 
-def make_recognizer(backend: str = "pocketsphinx", vosk_model: str | Path | None = None
+def make_recognizer(backend: str = "pocketsphinx", vosk_model: str | Path | None = None,
+                    phrases: Mapping[str, str] | None = None, background: Sequence[str] = ()
                     ) -> Recognizer:
-    """The recognizer for a backend name, as chosen by config or `--backend`."""
+    """The recognizer for a backend name, as chosen by config or `--backend`. `phrases`
+    (spoken phrase -> command, from the phrasebook) and `background` (its words that are no
+    command) make the vosk grammar; pocketsphinx ships an en-us model only and hears the
+    English phrases against its own background vocabulary."""
     # Each backend module loads its engine and model tables: import only the one asked for.
     if backend == "pocketsphinx":
+        if phrases is not None and dict(phrases) != PHRASES:
+            raise ShopfloorError("pocketsphinx hears the English command phrases only; use "
+                                 "the vosk backend with a model of the phrasebook's language")
         from hmi.asr.pocketsphinx_decoder import PocketsphinxDecoder
 
         return Recognizer(PocketsphinxDecoder())
     if backend == "vosk":
         from hmi.asr.vosk_decoder import VoskDecoder
 
-        return Recognizer(VoskDecoder(vosk_model))
+        return Recognizer(VoskDecoder(vosk_model, phrases or PHRASES, background))
     raise ShopfloorError(f"unknown speech backend {backend!r}; choose {' or '.join(BACKENDS)}")

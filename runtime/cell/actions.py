@@ -9,6 +9,7 @@ never change; dynamic atoms form the state.
 
 from __future__ import annotations
 
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass
 
 Atom = tuple[str, ...]
@@ -127,7 +128,7 @@ class Ground:
     cost_key: Atom
     agents: tuple[str, ...]
 
-    def applicable(self, state: frozenset[Atom], static: frozenset[Atom]) -> list[Atom]:
+    def applicable(self, state: AbstractSet[Atom], static: AbstractSet[Atom]) -> list[Atom]:
         """The preconditions that do not hold (empty when applicable)."""
         return sorted(a for a in self.pre if a not in state and a not in static)
 

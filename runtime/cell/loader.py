@@ -93,7 +93,7 @@ def parse_cell(data: Any, file: str) -> Cell:
         parts[kind] = PartType(
             kind,
             r.number(r.get(spec, "weight", where), f"{where}.weight", minimum=0),
-            r.ref(r.get(spec, "at", where), f"{where}.at", locations, "location"),
+            _supply(r, r.get(spec, "at", where), f"{where}.at", locations),
             r.integer(spec.get("count", 1), f"{where}.count", minimum=1),
         )
 
@@ -149,6 +149,19 @@ def parse_cell(data: Any, file: str) -> Cell:
                 paths, parts, products, tuple(goal), agents, execution, pins, dict(templates))
 
 
+def _supply(r: FieldReader, value: Any, where: str, locations: dict) -> tuple[str, ...]:
+    """A part kind's supply: one location, or a list of distinct ones."""
+    if not isinstance(value, list):
+        return (r.ref(value, where, locations, "location"),)
+    if not value:
+        raise r.fail(where, "expected a location or a list of locations, got an empty list")
+    places = [r.ref(v, f"{where}[{i}]", locations, "location") for i, v in enumerate(value)]
+    for i, place in enumerate(places):
+        if place in places[:i]:
+            raise r.fail(f"{where}[{i}]", f"'{place}' is listed twice")
+    return tuple(places)
+
+
 def _risk_table(r: FieldReader, data: Any, where: str) -> dict[str, dict[str, float]]:
     table = {kind: dict.fromkeys(SOLO_ACTION_TYPES, 0.0) for kind in AGENT_KINDS}
     for kind, actions in r.mapping(data, where).items():
@@ -162,6 +175,21 @@ def _risk_table(r: FieldReader, data: Any, where: str) -> dict[str, dict[str, fl
     return table
 
 
+# The agent fields that only one kind has: a human has no payload, range, base, capability
+# map or information requirements (the cost model gives humans F_I = F_R = R_R = 0), a robot
+# no strength. Given for the other kind, they would be silently ignored.
+_KIND_FIELDS = {
+    **dict.fromkeys(("payload", "reach", "base", "reachability", "requires", "knows", "model",
+                     "urdf"), AgentKind.ROBOT),
+    "strength": AgentKind.HUMAN,
+}
+
+# The cost terms a kind does not have (docs/cost-model.md, Terms): a human's F_I, F_R and R_R
+# are 0 by definition, a robot has no intersection term. A pin of one would be a silent no-op
+# or would put into a total what the model says is not there.
+_TERMS_OF_OTHER_KIND = {AgentKind.HUMAN: {"F_I", "F_R", "R_R"}, AgentKind.ROBOT: {"C_I"}}
+
+
 def _agent(r: FieldReader, name: str, spec: dict, where: str, locations: dict,
            paths: dict) -> Agent:
     r.only(spec, {"kind", "payload", "strength", "reach", "base", "at", "knows", "requires",
@@ -170,6 +198,10 @@ def _agent(r: FieldReader, name: str, spec: dict, where: str, locations: dict,
     if kind not in AGENT_KINDS:
         raise r.fail(f"{where}.kind", f"unknown agent kind '{kind}' (allowed: robot, human)")
     kind = AgentKind(kind)
+    for key in sorted(set(spec) & _KIND_FIELDS.keys()):
+        if _KIND_FIELDS[key] is not kind:
+            raise r.fail(f"{where}.{key}", f"applies to {_KIND_FIELDS[key]}s only "
+                         f"('{name}' is a {kind})")
     limit_key = "payload" if kind == "robot" else "strength"
     limit = r.number(r.get(spec, limit_key, where), f"{where}.{limit_key}", positive=True)
     at = r.ref(r.get(spec, "at", where), f"{where}.at", locations, "location")
@@ -180,9 +212,6 @@ def _agent(r: FieldReader, name: str, spec: dict, where: str, locations: dict,
                          f"unknown action type (allowed: {', '.join(SOLO_ACTION_TYPES)})")
         risk[action] = r.number(gain, f"{where}.risk.{action}", minimum=0)
     if kind == "human":
-        for key in ("reach", "base", "reachability", "requires", "knows", "model", "urdf"):
-            if key in spec:
-                raise r.fail(f"{where}.{key}", "applies to robots only")
         return Agent(name, kind, limit, at, risk=risk)
 
     reach = r.number(r.get(spec, "reach", where), f"{where}.reach", positive=True)
@@ -280,9 +309,10 @@ def _check_goal_supply(r: FieldReader, goal: list[Goal], parts: dict, products: 
         for kind in (product.host, *product.add[: stage + 1]):
             need[kind] = need.get(kind, 0) + g.count
     for kind, count in need.items():
-        if parts[kind].count < count:
+        supplied = parts[kind].count * len(parts[kind].supply)
+        if supplied < count:
             raise r.fail(f"parts.{kind}.count",
-                         f"the goal needs {count} {kind} per cycle, only {parts[kind].count} supplied")
+                         f"the goal needs {count} {kind} per cycle, only {supplied} supplied")
 
 
 def _execution(r: FieldReader, data: Any) -> Execution:
@@ -345,4 +375,9 @@ def _pin(r: FieldReader, data: Any, where: str, agents: dict, locations: dict, p
             raise r.fail(f"{where}.terms.{term}", f"unknown term (allowed: {', '.join(TERMS)})")
         terms[term] = math.inf if value in ("inf", "infinity") else r.number(
             value, f"{where}.terms.{term}", minimum=0)
+        for agent in names:
+            kind = agents[agent].kind
+            if term in _TERMS_OF_OTHER_KIND[kind]:
+                raise r.fail(f"{where}.terms.{term}", f"is not a term of a {kind}'s cost "
+                             f"('{agent}' is a {kind}; see docs/cost-model.md, Terms)")
     return Pin(frozenset(names), frozenset(actions), frozenset(places), terms)

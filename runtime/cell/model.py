@@ -39,10 +39,13 @@ class CellPath:
 
 @dataclass(frozen=True)
 class PartType:
+    """A raw part kind. It may be supplied at several places (`at: [shelf_a, shelf_b]` in the
+    cell), `count` per cycle at each; the planner takes each part from the cheapest source."""
+
     name: str
     weight: float
-    at: str
-    count: int  # per cycle
+    supply: tuple[str, ...]  # supply locations, at least one, each listed once
+    count: int  # per cycle, at each supply location
 
 
 @dataclass(frozen=True)

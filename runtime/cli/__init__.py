@@ -3,15 +3,22 @@
 Subcommand modules are found by listing this package, so a new command is one new file
 (modules named `_…` hold what several commands share).
 Every handler returns an exit code; a `ShopfloorError` becomes a one-line message.
+Every command takes `--log-format text|json` and `--log-level`; its log goes to standard
+error (runtime/logs.py), its answer to standard output.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import logging
+import os
 import pkgutil
+import signal
 import sys
 
+from runtime import logs
+from runtime.cli._common import log_options
 from runtime.errors import ShopfloorError
 
 
@@ -25,20 +32,51 @@ def build_parser() -> argparse.ArgumentParser:
         if info.name.startswith("_"):
             continue
         importlib.import_module(f"{__name__}.{info.name}").register(sub)
+    _add_log_options(parser)
     return parser
+
+
+def _add_log_options(parser: argparse.ArgumentParser) -> None:
+    """--log-format and --log-level on every command that runs (the leaves of the tree),
+    so they go after the command like its other options."""
+    subs = [a for a in parser._actions if isinstance(a, argparse._SubParsersAction)]
+    if subs:
+        for child in {id(p): p for p in subs[0].choices.values()}.values():
+            _add_log_options(child)
+        return
+    log_options(parser)
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        logs.setup(*logs.choose(args.log_format, args.log_level))
         return int(args.handler(args) or 0)
     except ShopfloorError as err:
-        print(f"shopfloor: error: {err}", file=sys.stderr)
+        report_error(str(err), err.exit_code)
         return err.exit_code
     except KeyboardInterrupt:
-        print("shopfloor: interrupted", file=sys.stderr)
+        report_error("interrupted", 130)
         return 130
+    except BrokenPipeError:  # the reader left (`| head`): no error of ours, and no traceback
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 128 + signal.SIGPIPE
+
+
+def report_error(message: str, exit_code: int) -> None:
+    """The one line a failing command ends with: `shopfloor: error: ...` (scripts match
+    it), a JSON record with `--log-format json`, with its syslog priority in the journal."""
+    text = message if exit_code == 130 else f"error: {message}"
+    match logs.current_format():
+        case "json":
+            record = logging.LogRecord("shopfloor", logging.ERROR, "", 0, message, None, None)
+            record.exit_code = exit_code
+            print(logs.JsonFormatter().format(record), file=sys.stderr, flush=True)
+        case "journal":
+            print(f"<{logs.SYSLOG[logging.ERROR]}>shopfloor: {text}", file=sys.stderr, flush=True)
+        case _:
+            print(f"shopfloor: {text}", file=sys.stderr, flush=True)
 
 
 if __name__ == "__main__":

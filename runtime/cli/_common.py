@@ -14,14 +14,26 @@ import argparse
 import dataclasses
 from pathlib import Path
 
+from runtime import logs
 from runtime.bus.config import BusConfig, Security
 from runtime.bus.interface import Bus
 from runtime.bus.per_agent import PerAgentBus
 from runtime.bus.session import ZenohBus
 from runtime.cell.loader import load_cell
 from runtime.cell.model import Cell
+from runtime.errors import ShopfloorError
 
 DAEMON_ENDPOINT = "tcp/127.0.0.1:7448"
+
+
+def log_options(p: argparse.ArgumentParser) -> None:
+    """--log-format and --log-level (runtime/logs.py), which every command takes."""
+    group = p.add_argument_group("logging")
+    group.add_argument("--log-format", choices=logs.FORMATS, default=None,
+                       help=f"log lines on stderr: text (timestamp, level, source, message) "
+                       f"or json (one object per line); default ${logs.FORMAT_ENV} or text")
+    group.add_argument("--log-level", choices=logs.LEVELS, default=None,
+                       help=f"the least severe level logged (default ${logs.LEVEL_ENV} or info)")
 
 
 def open_cell(path: str | Path) -> Cell:
@@ -115,3 +127,17 @@ def team_bus(args: argparse.Namespace, config: BusConfig, cell: Cell) -> Bus:
             bus.close()
         raise
     return PerAgentBus(cell.name, buses)
+
+
+def http_address(text: str) -> tuple[str, int]:
+    """An `--http` option's HOST:PORT or PORT (host 127.0.0.1), for argparse's `type=`: a bad
+    value exits 2 with the usage line. The dashboard module (starlette, uvicorn) loads only
+    when the option is given."""
+    try:
+        from runtime.dashboard.web import parse_address
+
+        return parse_address(text if ":" in text else f":{text}")
+    except ImportError as err:
+        raise argparse.ArgumentTypeError(f"the dashboard is not available: {err}") from err
+    except ShopfloorError as err:  # argparse names the option already
+        raise argparse.ArgumentTypeError(str(err).removeprefix("--http ")) from err

@@ -5,7 +5,8 @@ from __future__ import annotations
 import argparse
 import importlib
 
-from runtime.cli._common import security, security_options
+from runtime import logs
+from runtime.cli._common import log_options, security, security_options
 from runtime.errors import ShopfloorError
 
 KINDS = {
@@ -43,13 +44,17 @@ def cmd_agent(args: argparse.Namespace) -> int:
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--config")
     security_options(pre, "")
+    log_options(pre)
     found, rest = pre.parse_known_args(args.rest)
     config = args.config or found.config
     if not config:
         raise ShopfloorError("agent: --config FILE is required")
-    for name in ("secure", "identity", "insecure"):
+    for name in ("secure", "identity", "insecure", "log_format", "log_level"):
         setattr(args, name, getattr(args, name) or getattr(found, name))
+    logs.setup(*logs.choose(args.log_format, args.log_level))
     AgentConfig.security = security(args)  # the kind's main loads the config itself
+    known = AgentConfig.load(config)  # (a bad file fails here as it would there)
+    logs.bind(cell=known.cell, agent=known.agent)  # named on each of its JSON log lines
     # Import only the requested kind: franka pulls in hardware bindings the others avoid.
     try:
         module = importlib.import_module(MODULES[args.kind])

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
-import sys
 from pathlib import Path
 
 from runtime.cell.model import Cell
@@ -82,7 +82,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
         "cell": cell.name, "file": cell.source, "valid": True,
         "agents": {a.name: a.kind for a in cell.agents.values()},
         "locations": list(cell.locations), "paths": list(cell.paths),
-        "parts": {k: p.weight for k, p in cell.parts.items()}, "products": list(cell.products),
+        "parts": {k: p.weight for k, p in cell.parts.items()},
+        "supply": {k: list(p.supply) for k, p in cell.parts.items()},
+        "products": list(cell.products),
         "goal_per_cycle": [{"kind": g.kind, "at": g.at, "count": g.count} for g in cell.goal],
         "pinned": len(cell.pins),
     }
@@ -95,7 +97,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
     print(f"  agents     {len(cell.agents)} ({robots} robots, {len(cell.agents) - robots} humans): "
           f"{', '.join(cell.agents)}")
     print(f"  places     {len(cell.locations)} locations, {len(cell.paths)} paths")
-    print(f"  parts      {', '.join(f'{k} {p.weight:g} kg' for k, p in cell.parts.items())}")
+    parts = [f"{k} {p.weight:g} kg at {' or '.join(p.supply)}" for k, p in cell.parts.items()]
+    print(f"  parts      {', '.join(parts)}")
     print(f"  products   {', '.join(cell.products) or 'none'}")
     print(f"  goal       {goal} per cycle")
     print(f"  pinned     {len(cell.pins)} term overrides")
@@ -134,11 +137,12 @@ def cmd_costs(args: argparse.Namespace) -> int:
         "with the cell's pinned terms"
     print(f"{cell.name}: costs {mode}")
     others = [k for k in doc["kinds"] if k != doc["kind"]]
+    origin = f"from {' or '.join(doc['from'])}"
     if doc["kind_chosen_as"] == "heaviest":
-        print(f"for part kind {doc['kind']}, the heaviest"
+        print(f"for part kind {doc['kind']} ({origin}), the heaviest"
               + (f" (--kind for another: {', '.join(others)})" if others else ""))
     else:
-        print(f"for part kind {doc['kind']}")
+        print(f"for part kind {doc['kind']} ({origin})")
     for title, action, places in (("PICK/PLACE (Table II)", "pick", list(cell.locations)),
                                   ("MOVE (Table III)", "move", list(cell.paths))):
         print(f"\n{title}")
@@ -220,9 +224,11 @@ def cmd_plan(args: argparse.Namespace) -> int:
     cell = open_cell(args.cell)
     cycles = _cycles(args)
 
+    log = logging.getLogger("plan")
+
     def progress(msg: str) -> None:
         if not args.quiet:
-            print(f"[plan] {msg}", file=sys.stderr, flush=True)
+            log.info("%s", msg)
 
     plan = solve(cell, initial_state(cell, cycles), goal_units(cell, cycles), planner=args.planner,
                  time_limit=args.time_limit, computed=args.computed, progress=progress,

@@ -13,6 +13,7 @@ from runtime.bus.session import open_session
 from runtime.cli._common import security, security_options, tls_default
 from runtime.errors import ShopfloorError
 from runtime.signals import Shutdown
+from runtime.systemd import Notifier
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -48,13 +49,17 @@ def cmd_router(args: argparse.Namespace) -> int:
     elif args.listen:
         config = dataclasses.replace(config, listen=args.listen)
     config = sec.apply(config, "router")
+    notifier = Notifier.from_env()
     with Shutdown() as shutdown:
         session = open_session(config)
         try:
             _announce(session, config, args.json)
-            shutdown.wait()
+            notifier.ready(f"listening on {', '.join(config.listen)}")
+            shutdown.wait(until=notifier.pinging())
         finally:
+            notifier.stopping()
             session.close()
+            notifier.close()
     return 0
 
 

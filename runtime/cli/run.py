@@ -1,29 +1,47 @@
-"""`shopfloor run | status | watch | order | sim-agents`: the factory-floor daemon and its tools."""
+"""`shopfloor run | status | watch | sim-agents`: the factory-floor daemon and its tools."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import faulthandler
 import json
+import logging
+import os
+import re
 import sys
-import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from runtime.bus.messages import Event, Order
+from runtime import logs
 from runtime.bus.session import ZenohBus
 from runtime.cell.model import Cell
 from runtime.cli._common import bus_config as _bus_config
 from runtime.cli._common import bus_options as _bus_options
-from runtime.cli._common import open_bus, open_cell
+from runtime.cli._common import http_address, open_cell
 from runtime.cli._common import team_bus as _team_bus
-from runtime.errors import ShopfloorError
+from runtime.cli._monitor import (
+    STALE_S,
+    LineView,
+    PanelView,
+    follow,
+    status_lines,
+    terminal_width,
+)
+from runtime.errors import NoDaemonError, ShopfloorError
 from runtime.planning.solve import PLANNERS
 from runtime.signals import Shutdown
+from runtime.systemd import Notifier
 
 if TYPE_CHECKING:
     from agents.human import Responder
+    from hmi.console import WorkerTerminal
+    from runtime.exec.daemon import Daemon, RunOptions
+
+STATUS_EVERY_S = 5.0  # between the progress lines systemd shows in `systemctl status`
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -46,10 +64,14 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="with --sim-agents: drive ROBOT through libfranka with this adapter "
                    "config (e.g. robot1=deploy/franka_robot1.yaml@127.0.0.2); repeatable. "
                    "Use --time-scale 1: real arms take real time")
-    p.add_argument("--human", choices=("scripted", "console", "speech"), default="scripted",
+    p.add_argument("--human", choices=("scripted", "console", "speech", "screen"),
+                   default="scripted",
                    help="with --sim-agents: how the worker gets orders and answers: a script "
-                   "(default), the text console, or speech (falls back to the console when "
-                   "no audio device is found)")
+                   "(default), the text console, speech (falls back to the console when "
+                   "no audio device is found), or the worker screen in a browser (--screen)")
+    p.add_argument("--screen", metavar="HOST:PORT", type=http_address, default=("127.0.0.1", 8090),
+                   help="with --human screen: where the worker screen is served (default "
+                   "127.0.0.1:8090; port 0 picks a free one, logged at start)")
     p.add_argument("--audio-in", metavar="DIR",
                    help="with --human speech: the worker's answers, one WAV per order")
     p.add_argument("--audio-out", metavar="DIR",
@@ -60,41 +82,57 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "it is unfinished (no end record), else start a new run (for services)")
     _bus_options(p, listen=True)
     p.add_argument("--planner", default="fd-opt", choices=PLANNERS)
-    p.add_argument("--time-limit", type=float, default=60.0, help="planning budget per plan, s")
+    p.add_argument("--time-limit", type=float, default=60.0,
+                   help="planning budget per plan, s (wall clock; default 60)")
+    p.add_argument("--quick-limit", type=float, default=None,
+                   help="the budget of the plan adopted at once, s (default 1): a plan "
+                   "not proven optimal by then is adopted and its proof, or a better plan, is "
+                   "sought in the background")
     p.add_argument("--computed", action="store_true", help="costs without pinned terms")
     p.add_argument("--keep-running", action="store_true",
                    help="stay up after the goal is reached, waiting for orders (until SIGTERM)")
     p.add_argument("--max-seconds", type=float, help="give up after this long (default: generous)")
     p.add_argument("--json", action="store_true", help="end with one JSON report on stdout")
-    p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
+    p.add_argument("--quiet", action="store_true",
+                   help="log only warnings and errors (no progress lines)")
+    p.add_argument("--log-file", metavar="FILE",
+                   help="append the log to FILE instead of stderr; with --human console on the "
+                   "terminal that is also stderr, the log goes to <journal>.log by default, so "
+                   "that the worker's dialogue stays alone on the terminal")
+    p.add_argument("--http", metavar="HOST:PORT", type=http_address,
+                   help="serve the dashboard (and /metrics) on HOST:PORT from this daemon; "
+                   "a bare :PORT or PORT binds 127.0.0.1 (port 0: any free one)")
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("status", help="ask a running daemon for its state",
-                       description="Query the daemon's state over the bus.")
+                       description="Query the daemon's state over the bus: the run, the plan "
+                       "version (proven optimal, or its lower bound), paused or not, one row "
+                       "per agent (state, current action, progress, heartbeat age, in or out "
+                       "of service), open orders, and what it waits for or refused.")
     p.add_argument("cell")
     _bus_options(p)
-    p.add_argument("--timeout", type=float, default=3.0)
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--timeout", type=float, default=3.0, help="wait this long for an answer, s")
+    p.add_argument("--json", action="store_true", help="the daemon's state snapshot as JSON")
     p.set_defaults(handler=cmd_status)
 
-    p = sub.add_parser("watch", help="follow a running daemon's events",
-                       description="Print the daemon's events with a progress line: actions "
-                       "done/total, plan version, cost so far. Ends when the run finishes.")
+    p = sub.add_parser(
+        "watch", help="follow a running daemon until it ends",
+        description="Follow the daemon's events. On a terminal: a panel redrawn in place "
+        "(progress, agents, the last events); otherwise (or --lines) one line per event on "
+        "stdout and a progress line on stderr when progress changes. Ends with the run "
+        "(exit 0); a daemon that stops answering (killed, hung, cut off the bus) ends it "
+        "with exit 7, saying so; no daemon within --timeout: exit 7 too.")
     p.add_argument("cell")
     _bus_options(p)
     p.add_argument("--seconds", type=float, default=3600.0, help="stop after this long")
+    p.add_argument("--timeout", type=float, default=10.0,
+                   help="how long to look for the daemon at the start, s (default 10)")
+    p.add_argument("--stale", type=float, default=STALE_S, metavar="S",
+                   help="a daemon whose state query goes unanswered this long stopped "
+                   f"answering (default {STALE_S:g} s)")
+    p.add_argument("--lines", action="store_true", help="one line per event even on a terminal")
+    p.add_argument("--json", action="store_true", help="one JSON object per event on stdout")
     p.set_defaults(handler=cmd_watch)
-
-    p = sub.add_parser("order", help="add goals to a running daemon",
-                       description="Send new goals to the daemon, which replans for them.")
-    osub = p.add_subparsers(dest="verb", required=True)
-    add = osub.add_parser("add", help="add COUNT parts of KIND at location AT")
-    add.add_argument("cell")
-    add.add_argument("kind")
-    add.add_argument("at")
-    add.add_argument("--count", type=int, default=1)
-    _bus_options(add)
-    add.set_defaults(handler=cmd_order)
 
     p = sub.add_parser("sim-agents", help="run simulated arms and scripted workers for a cell",
                        description="The --sim-agents team of `shopfloor run` as its own "
@@ -123,21 +161,140 @@ def _faults(specs: list[str]) -> dict:
     return faults
 
 
-def _responder(args: argparse.Namespace, cell: Cell) -> Callable[[], Responder] | None:
-    """How the in-process worker is addressed: None for the script, else console or speech."""
+def _responder(args: argparse.Namespace, cell: Cell,
+               terminal: WorkerTerminal | None) -> Callable[[], Responder] | None:
+    """How the in-process worker is addressed: None for the script, else the console (on
+    the worker's terminal) or speech."""
     if args.human == "scripted":
         return None
     from hmi.phrasing import Phrasebook
+
+    phrasebook = Phrasebook(cell.hmi_templates)
+    if args.human == "console":
+        from hmi.console import ConsoleResponder
+
+        return lambda: ConsoleResponder(phrasebook, stdin=terminal.stdin, stdout=terminal.stdout)
+    if args.human == "screen":
+        from hmi.screen import ScreenResponder
+
+        def screen() -> Responder:
+            responder = ScreenResponder(phrasebook, host=args.screen[0], port=args.screen[1])
+            logging.getLogger("run").info("the worker screen: %s", responder.url)
+            return responder
+
+        return screen
     from hmi.responders import build_responder  # the speech stack loads only when asked for
 
-    return lambda: build_responder(Phrasebook(cell.hmi_templates), console=args.human == "console",
-                                   audio_in=args.audio_in, audio_out=args.audio_out,
-                                   console_out=sys.stderr)
+    return lambda: build_responder(phrasebook, audio_in=args.audio_in, audio_out=args.audio_out,
+                                   console_out=terminal.stdout if terminal else sys.stderr)
+
+
+class DaemonLog:
+    """The daemon's `say`: its lines as records of the `run` logger at the given level,
+    with the run's action ids as a structured field (`action_id`) for the JSON log."""
+
+    def __init__(self) -> None:
+        self.log = logging.getLogger("run")
+        self._action: re.Pattern[str] | None = None
+
+    def bind(self, cell: str, run_id: str) -> None:
+        """From now on every JSON line names the cell and the run."""
+        logs.bind(cell=cell, run_id=run_id)
+        self._action = re.compile(rf"\b{re.escape(run_id)}-v\d+s\d+\b")
+
+    def __call__(self, message: str, level: str = "info") -> None:
+        found = self._action.search(message) if self._action else None
+        self.log.log(logging.getLevelNamesMapping().get(level.upper(), logging.INFO), "%s",
+                     message, extra={"action_id": found.group()} if found else None)
+
+
+class Liveness:
+    """The daemon's `on_tick`, called by its dispatcher loop: systemd hears READY=1 on the
+    first tick (the loop runs: the daemon plans and dispatches), WATCHDOG=1 at half the
+    watchdog period while ticks come, and now and then a STATUS line, `status()`. Ticks
+    that stop (a hung loop) stop the pings, and systemd restarts the daemon."""
+
+    def __init__(self, notifier: Notifier, status: Callable[[], str]) -> None:
+        self.notifier, self.status = notifier, status
+        self.ready = False
+        self._next_status = 0.0
+
+    def __call__(self) -> None:
+        if not self.notifier.active:
+            return
+        if not self.ready:
+            self.ready = True
+            self.notifier.ready()
+        self.notifier.watchdog()
+        now = time.monotonic()
+        if now >= self._next_status:
+            self._next_status = now + STATUS_EVERY_S
+            self.notifier.status(self.status())
+
+
+def _progress(daemon: Daemon) -> str:
+    """The daemon's progress in one line, for `systemctl status`."""
+    state = daemon.dispatcher.snapshot()
+    return (f"run {state['run_id']}: {state['done']}/{state['total']} actions, plan "
+            f"v{state['plan_version']}, cost so far {state['cost_so_far']:.3f}")
+
+
+@contextlib.contextmanager
+def _stderr_to(path: Path | None) -> Iterator[None]:
+    """Standard error (the descriptor, so that every writer follows: the log, stray
+    prints, native libraries) appended to `path` until the block ends; as is for None."""
+    if path is None:
+        yield
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+    except OSError as err:
+        raise ShopfloorError(f"--log-file {path}: cannot open: {err.strerror}") from err
+    sys.stderr.flush()
+    saved = os.dup(2)
+    os.dup2(fd, 2)
+    os.close(fd)
+    try:
+        yield
+    finally:
+        sys.stderr.flush()
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def _worker_terminal(args: argparse.Namespace, journal: Path) -> tuple[WorkerTerminal | None,
+                                                                       Path | None]:
+    """With --human console (or speech that will fall back to the console: no --audio-in,
+    no input device): the worker's terminal (standard input's), and where the log goes:
+    --log-file, else `<journal>.log` when standard error is that same terminal, so that no
+    log line lands in the worker's dialogue. The console is refused without a terminal:
+    nobody could answer."""
+    log_file = Path(args.log_file) if args.log_file else None
+    if args.human not in ("console", "speech"):
+        return None, log_file
+    from hmi.console import WorkerTerminal
+
+    terminal = WorkerTerminal.of_stdin()
+    if args.human == "speech":
+        from hmi.audio import find_input_device
+
+        if args.audio_in or find_input_device() is not None or terminal is None:
+            return terminal, log_file  # speech, or a console without a terminal to keep clean
+    elif terminal is None:
+        raise ShopfloorError("--human console: standard input is not a terminal, so no worker "
+                             "can answer here; run `shopfloor console --config WORKER.yaml` on "
+                             "the worker's terminal instead (it joins this bus as the worker), "
+                             "or use --human scripted")
+    if log_file is None and terminal.shared_with(2):
+        log_file = journal.with_name(journal.stem + ".log")
+        print(f"shopfloor run: this terminal is the worker's console; the daemon logs to "
+              f"{log_file}", file=terminal.stdout)
+    return terminal, log_file
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from agents.team import start_team, stop_team
-    from runtime.exec.daemon import Daemon, RunOptions
+    from runtime.exec.daemon import RunOptions, default_journal
 
     cell = open_cell(args.cell)
     if args.cycles < 1:
@@ -160,23 +317,55 @@ def cmd_run(args: argparse.Namespace) -> int:
             raise ShopfloorError(f"--franka {spec!r}: expected ROBOT=CONFIG[@HOST] for a robot "
                                  "of the cell")
         franka[robot] = (config, host or None)
-
-    def say(msg: str) -> None:
-        if not args.quiet:
-            print(f"[run] {msg}", file=sys.stderr, flush=True)
-
+    if args.quiet:
+        logging.getLogger("run").setLevel(logging.WARNING)
     options = RunOptions(cycles=args.cycles, computed=args.computed, planner=args.planner,
                          time_limit=args.time_limit, time_scale=args.time_scale,
                          keep_running=args.keep_running, max_seconds=args.max_seconds,
                          journal=Path(args.journal) if args.journal else None,
-                         resume=args.resume)
+                         resume=args.resume,
+                         **({} if args.quick_limit is None else {"quick_limit": args.quick_limit}))
+    terminal, log_file = _worker_terminal(args, options.journal or default_journal(cell))
+    try:
+        with _stderr_to(log_file):
+            report = _run_daemon(args, cell, options, terminal, franka, faults)
+    finally:
+        if terminal is not None:
+            terminal.close()
+    if args.json:
+        print(json.dumps(report, indent=2))
+    else:
+        _print_report(report)
+    return 0 if report["goal_reached"] else 4
+
+
+def _run_daemon(args: argparse.Namespace, cell: Cell, options: RunOptions,
+                terminal: WorkerTerminal | None, franka: dict, faults: dict) -> dict:
+    """The daemon's life: lock, bus, dashboard, team, run; its report as JSON."""
+    from agents.team import start_team, stop_team
+    from runtime.exec.daemon import Daemon
+
+    # A watchdog abort (SIGABRT) or a crash writes every thread's Python stack to the log
+    # first: what a hung daemon was stuck in.
+    if sys.__stderr__ is not None:
+        faulthandler.enable(file=sys.__stderr__, all_threads=True)
+    notifier = Notifier.from_env()
+    say = DaemonLog()
     config = _bus_config(args, daemon=True)
-    daemon = Daemon(cell, options, say=say)  # the lock first: a second daemon stops here
-    team, team_bus = [], None
+    daemon = Daemon(cell, options, say=say,  # the lock first: a second daemon stops here
+                    on_tick=Liveness(notifier, lambda: _progress(daemon)))
+    say.bind(cell.name, daemon.run_id)
+    team, team_bus, server, report = [], None, None, None
     try:
         with Shutdown() as stop, ZenohBus.open(config, cell.name) as bus:
             try:
+                if args.http:  # bound before the journal is touched: a busy port changes nothing
+                    from runtime.dashboard import serve
+
+                    server = serve(bus, cell, *args.http)
                 daemon.attach(bus)
+                if server is not None:
+                    say(f"dashboard on {server.url}/ (metrics on {server.url}/metrics)")
                 if args.sim_agents:
                     team_bus = _team_bus(args, config, cell)
                     # No time scale here: each command carries its duration, scaled once
@@ -184,22 +373,23 @@ def cmd_run(args: argparse.Namespace) -> int:
                     # journals sit beside the daemon's, so a resumed run asks agents that
                     # remember what they did.
                     team = start_team(cell, team_bus, faults=faults, franka=franka,
-                                      responder=_responder(args, cell),
+                                      responder=_responder(args, cell, terminal),
                                       journal_dir=daemon.journal_path.parent / "agents")
                 say(f"bus: {config.describe()}; waiting for {len(cell.agents)} agents")
                 report = daemon.run_until(stop).to_json()
             finally:
+                notifier.stopping(f"run {daemon.run_id} ended: {report['reason']}" if report
+                                  else None)
                 stop_team(team)
                 if team_bus is not None:
                     team_bus.close()
+                if server is not None:
+                    server.close()
                 daemon.close()
     finally:
         daemon.close()
-    if args.json:
-        print(json.dumps(report, indent=2))
-    else:
-        _print_report(report)
-    return 0 if report["goal_reached"] else 4
+        notifier.close()
+    return report
 
 
 def _print_report(report: dict) -> None:
@@ -210,6 +400,10 @@ def _print_report(report: dict) -> None:
               + (f"  ({e['reason']})" if e["reason"] else ""))
     for r in report["replans"]:
         print(f"replan -> v{r['plan_version']}: {r['trigger']}: {r['detail']}")
+    for v in report["plan_history"]:
+        proof = "proven optimal" if v.get("proven") else (
+            "not proven" if v.get("lower_bound") is None else f"lower bound {v['lower_bound']:.3f}")
+        print(f"plan v{v['version']} ({v['trigger']}): cost {v['cost']:.3f}, {proof}")
     stored = [a for a in report["final_state"] if a[0] == "at"]
     print(f"{'goal reached' if report['goal_reached'] else 'goal NOT reached'}: "
           f"{report['reason']}; cost {report['cost']:.3f}; {report['plan_versions']} plan version(s)")
@@ -222,116 +416,31 @@ def cmd_status(args: argparse.Namespace) -> int:
     with ZenohBus.open(_bus_config(args, daemon=False), cell.name) as bus:
         state = bus.query_state(timeout=args.timeout)
     if state is None:
-        raise ShopfloorError(f"no daemon answered for cell {cell.name} within {args.timeout:g} s")
+        raise NoDaemonError(f"no daemon answered for cell {cell.name} within {args.timeout:g} s")
     if args.json:
         print(json.dumps(state, indent=2))
-        return 0
-    who = state.get("daemon") or {}
-    print(f"{state['cell']}: run {state.get('run_id')}, plan v{state['plan_version']}, "
-          f"{state['done']}/{state['total']} actions done, cost so far "
-          f"{state['cost_so_far']:.3f} (daemon on {who.get('host')}, pid {who.get('pid')}, "
-          f"since {who.get('started')})")
-    for r in state["running"]:
-        print(f"  running {r['action_id']}: {r['what']}")
-    for agent, why in sorted((state.get("missing") or {}).items()):
-        print(f"  waiting for {agent}: {why}")
-    if state["no_plan"]:
-        print(f"  NO PLAN: {state['no_plan']}")
-    if state.get("held"):
-        print(f"  HOLD: journal cannot be written: {state['held']}")
-    rejected = state.get("rejected") or {}
-    if rejected.get("count"):
-        print(f"  refused {rejected['count']} message(s), {rejected['security']} of them "
-              "security events; the last:")
-        for r in rejected["last"]:
-            tag = "SECURITY " if r["security"] else ""
-            print(f"    {tag}{r['type'] or 'message'} {r['key'] or r['agent'] or ''}: "
-                  f"{r['reason']}")
+    else:
+        print("\n".join(status_lines(state)))
     return 0
-
-
-def _event_line(msg: Event) -> str:
-    """One line of `shopfloor watch` for a daemon event."""
-    data = msg.data
-    match msg.kind:
-        case "dispatch":
-            return f"-> {data['action_id']} {data['what']}"
-        case "done":
-            return f"<- {data['action_id']} {data['result']} {data['what']}"
-        case "late":
-            applied = "applied" if data["applied"] else f"NOT applied: {data['reason']}"
-            return f"<- {data['action_id']} succeeded after its timeout ({applied}) {data['what']}"
-        case "replan":
-            return f"replan ({data['trigger']}): {data['outcome']} {data['reason']}"
-        case "rejected" | "order_rejected":
-            tag = "SECURITY " if data.get("security") else ""
-            what = data.get("type") or "message"
-            where = data.get("key") or data.get("agent") or ""
-            return f"{tag}refused {what} {where}: {data['reason']}".replace("  ", " ")
-        case "unreachable" | "lost":
-            return f"{data['agent']} {msg.kind}: no heartbeat for {data['silent_s']} s"
-        case "back" | "reachable" | "restarted":
-            return f"{data['agent']} {msg.kind}"
-        case "failing":
-            return f"{data['agent']} keeps failing: {data['cause']}"
-        case "holding":
-            who = ", ".join(f"{a} ({why})" for a, why in sorted(data["missing"].items()))
-            return f"holding: no plan without {who}"
-        case "journal_held":
-            return f"HOLD: journal cannot be written: {data['error']}"
-        case "journal_ok":
-            return f"journal writable again after {data['held_s']} s"
-        case "finished":
-            return f"finished: {data['reason']}"
-    return f"{msg.kind}: {json.dumps(data)}"
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
     cell = open_cell(args.cell)
-    finished = threading.Event()
-    progress = {"done": 0, "total": 0, "version": 0, "cost": 0.0}
-
-    def on_event(msg) -> None:
-        if not isinstance(msg, Event):
-            return
-        if msg.kind == "finished":
-            finished.set()
-        try:
-            line = _event_line(msg)
-        except (KeyError, TypeError, AttributeError):  # an event not as the daemon sends them
-            line = f"{msg.kind}: {json.dumps(msg.data)}"
-        print(f"[v{msg.plan_version}] {line}", flush=True)
-
-    with ZenohBus.open(_bus_config(args, daemon=False), cell.name) as bus:
-        bus.subscribe(bus.keys.events(), on_event)
-        end = time.monotonic() + args.seconds
-        while not finished.is_set() and time.monotonic() < end:
-            state = bus.query_state(timeout=1.0)
-            if state:
-                progress.update(done=state["done"], total=state["total"],
-                                version=state["plan_version"], cost=state["cost_so_far"])
-                print(f"[progress] {progress['done']}/{progress['total']} actions, plan "
-                      f"v{progress['version']}, cost {progress['cost']:.3f}", file=sys.stderr,
-                      flush=True)
-            finished.wait(1.0)
-    return 0
-
-
-def cmd_order(args: argparse.Namespace) -> int:
-    cell = open_cell(args.cell)
-    if args.kind not in cell.kinds():
-        raise ShopfloorError(f"unknown kind '{args.kind}' (known: {', '.join(cell.kinds())})")
-    if args.at not in cell.locations:
-        raise ShopfloorError(f"unknown location '{args.at}' (known: {', '.join(cell.locations)})")
-    if args.count < 1:
-        raise ShopfloorError(f"--count must be at least 1, got {args.count}")
-    with open_bus(args, cell) as bus:
-        if not bus.wait_for_subscriber(bus.keys.order(), timeout=5.0):
-            raise ShopfloorError(f"no daemon for cell {cell.name} is listening for orders")
-        bus.publish(bus.keys.order(), Order(cell=cell.name, goal=[
-            {"kind": args.kind, "at": args.at, "count": args.count}]))
-        time.sleep(0.2)  # let the put leave before the session closes
-    print(f"ordered {args.count} {args.kind} at {args.at}")
+    if not args.stale > 0:
+        raise ShopfloorError(f"--stale must be > 0, got {args.stale:g}")
+    panel = sys.stdout.isatty() and not (args.lines or args.json)
+    view = PanelView(sys.stdout, cell.name, terminal_width) if panel else \
+        LineView(sys.stdout, sys.stderr, as_json=args.json)
+    try:
+        with ZenohBus.open(_bus_config(args, daemon=False), cell.name) as bus, \
+                logs.diverted(view.log_handler()) if panel else contextlib.nullcontext():
+            events = bus.queue_subscribe([bus.keys.events()])
+            ended = follow(bus, events, view, seconds=args.seconds, timeout=args.timeout,
+                           stale=args.stale)
+    finally:
+        view.close()
+    if not args.json:
+        print(f"watch: {ended}", file=sys.stderr, flush=True)
     return 0
 
 
@@ -340,19 +449,25 @@ def cmd_sim_agents(args: argparse.Namespace) -> int:
 
     cell = open_cell(args.cell)
     if args.time_scale is not None:
-        print("shopfloor sim-agents: --time-scale is ignored: the daemon's --time-scale already "
-              "scales every command's duration", file=sys.stderr, flush=True)
+        logging.getLogger("sim-agents").warning(
+            "--time-scale is ignored: the daemon's --time-scale already scales every "
+            "command's duration")
     if args.identity:
         raise ShopfloorError("sim-agents: each agent speaks as itself; --as does not apply")
     config = _bus_config(args, daemon=False)
+    notifier = Notifier.from_env()
+    logs.bind(cell=cell.name)
     with Shutdown() as stop, _team_bus(args, config, cell) as bus:
         team = start_team(cell, bus, faults=_faults(args.inject), journal_dir=args.journal_dir)
         print(f"shopfloor sim-agents {cell.name}: {', '.join(cell.agents)} ready", flush=True)
+        notifier.ready(f"{', '.join(cell.agents)} on cell {cell.name}")
         try:
-            if not stop.wait(until=lambda: all(a.dead for a in team)):
+            if not stop.wait(until=notifier.pinging(lambda: all(a.dead for a in team))):
                 return 1
         finally:
+            notifier.stopping()
             stop_team(team)
+            notifier.close()
     return 0
 
 

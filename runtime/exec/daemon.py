@@ -3,7 +3,7 @@
 `shopfloor run` parses its flags, opens the bus, starts an in-process team when asked, and
 drives this API:
 
-    daemon = Daemon(cell, RunOptions(...), say=say)  # the lock; the journal read, not touched
+    daemon = Daemon(cell, RunOptions(...), say=say, on_tick=ping)  # the lock; the journal read
     daemon.attach(bus)                                # the only daemon of the cell? then the journal
     report = daemon.run_until(stop)                   # agents, plan, run: until done or a signal
     daemon.close()
@@ -29,7 +29,7 @@ from runtime.bus.messages import ActionState
 from runtime.cell.model import Cell
 from runtime.errors import ShopfloorError
 from runtime.exec import journal as J
-from runtime.exec.dispatcher import Dispatcher, Executed, History, new_run_id
+from runtime.exec.dispatcher import QUICK_LIMIT, Dispatcher, Executed, History, Say, new_run_id
 from runtime.exec.knowledge import KnowledgeBase
 from runtime.exec.lock import DaemonLock, describe, holder, lock_path
 from runtime.exec.recovery import restore
@@ -48,7 +48,8 @@ class RunOptions:
     cycles: int = 1  # production cycles; a resumed run takes its cycles from the journal
     computed: bool = False  # costs without pinned terms; a resumed run takes it from the journal
     planner: str = "fd-opt"
-    time_limit: float = 60.0  # planning budget per plan, s
+    time_limit: float = 60.0  # planning budget per plan, s (the background search's)
+    quick_limit: float = QUICK_LIMIT  # s: the budget of the plan adopted at once
     time_scale: float = 1.0  # multiplies the cell's action durations
     keep_running: bool = False  # stay up after the goal is reached, waiting for orders
     max_seconds: float | None = None  # give up after this long (None: generous; none at all
@@ -70,6 +71,7 @@ class RunReport:
     reason: str
     plan_versions: int
     replans: list[dict[str, Any]]
+    plan_history: list[dict[str, Any]]  # every version: trigger, cost_before, cost, proven, bound
     executed: list[Executed]
     final_state: list[list[str]]
     journal: Path
@@ -86,6 +88,7 @@ class RunReport:
         return {
             "goal_reached": self.goal_reached, "reason": self.reason,
             "plan_versions": self.plan_versions, "replans": self.replans,
+            "plan_history": self.plan_history,
             "executed": [e.to_json() for e in self.executed], "cost": round(self.cost, 6),
             "final_state": self.final_state, "journal": str(self.journal),
             "run_id": self.run_id,
@@ -97,10 +100,18 @@ class RunReport:
 class Daemon:
     """One run of a cell: its lock, journal, knowledge base and dispatcher."""
 
-    def __init__(self, cell: Cell, options: RunOptions, *,
-                 say: Callable[[str], None] | None = None) -> None:
+    def __init__(self, cell: Cell, options: RunOptions, *, say: Say | None = None,
+                 on_tick: Callable[[], None] | None = None) -> None:
+        """`say(message, level="info")` gets the daemon's progress lines, level "info",
+        "warning" (a failure, a lost agent, a held journal, a refusal) or "error";
+        `on_tick()` is called from the dispatcher's loop at least every 0.5 s while it is
+        sound, planning included (a hung loop stops calling it: a watchdog's ping)."""
         self.cell, self.options = cell, options
-        self._say = say or (lambda _m: None)
+        if not options.quick_limit > 0:
+            raise ShopfloorError(f"the quick planning budget must be > 0 s, got "
+                                 f"{options.quick_limit}")
+        self._say: Say = say if say is not None else (lambda _m, _level="info": None)
+        self._on_tick = on_tick
         self.journal_path = options.journal or default_journal(cell)
         self.journal_path.parent.mkdir(parents=True, exist_ok=True)
         self.identity = holder()
@@ -159,8 +170,9 @@ class Daemon:
         o = self.options
         self._dispatcher = Dispatcher(self.kb, bus, self._journal, run_id=self.run_id,
                                       planner=o.planner, time_limit=o.time_limit,
-                                      time_scale=o.time_scale, keep_running=o.keep_running,
-                                      say=self._say, identity=dict(self.identity))
+                                      quick_limit=o.quick_limit, time_scale=o.time_scale,
+                                      keep_running=o.keep_running, say=self._say,
+                                      identity=dict(self.identity), on_tick=self._on_tick)
         if self.resuming:
             self._dispatcher.resume(self._history)
 
@@ -210,7 +222,8 @@ class Daemon:
         began = outcome.get("began", time.monotonic())
         loop_s = time.monotonic() - began - (d.planning_seconds - outcome.get("planned", 0.0))
         return RunReport(goal_reached=self.kb.goal_reached(), reason=reason,
-                         plan_versions=d.version, replans=d.replans, executed=d.executed,
+                         plan_versions=d.version, replans=d.replans,
+                         plan_history=d.plan_versions, executed=d.executed,
                          final_state=self.kb.atoms(), journal=self.journal_path,
                          planning_seconds=d.planning_seconds,
                          execution_seconds=max(0.0, loop_s), run_id=self.run_id)
@@ -230,6 +243,7 @@ class Daemon:
             outcome["reason"] = d.run(time.monotonic() + budget)
         except Exception as err:  # reported in the run's reason, not as a traceback
             outcome["reason"] = f"dispatcher failed: {type(err).__name__}: {err}"
+            self._say(outcome["reason"], "error")
 
     def _begin(self) -> None:
         """A new run is journaled and planned; a resumed one asks the agents about the

@@ -1,9 +1,11 @@
 """The dispatcher: runs a plan as events on the bus and replans when the world departs from it.
 
 One thread owns all execution state and consumes one event queue (statuses, heartbeats,
-knowledge, orders, and the messages the bus refused), so there is no locking beyond the
-queue. A step is dispatched as soon as the steps it waits for in the schedule have succeeded
-and its agents are ready, so agents work in parallel. Each step is tracked by its action id,
+knowledge, orders, operators' controls, and the messages the bus refused), so there is no
+locking beyond the queue; planners run beside it (`runtime.exec.anytime`) and hand back
+their plans, which it takes up between events. A step is dispatched as soon as the steps it
+waits for in the schedule have succeeded and its agents are ready, so agents work in
+parallel. Each step is tracked by its action id,
 `<run id>-v<plan version>s<step index>`, unique across runs; a status for an action that is
 not in flight (a duplicate, a late one, one of an abandoned plan or another run) is journaled
 and otherwise ignored, so no effect is ever applied twice.
@@ -11,7 +13,8 @@ and otherwise ignored, so no effect is ever applied twice.
 Events that arrive together are handled together: the queue is drained (bounded in count and
 time), every event is checked against the cell and applied, and the plan is redone once for
 all of them. A message that fails a check, or whose handling raises, is journaled as refused
-and the loop goes on.
+and the loop goes on. A control (`runtime.exec.controls`) is answered with a `control` event
+whether it is honoured or not, and journaled before it takes effect.
 
 The journal is written ahead: a command leaves only once its dispatch record is on disk.
 Statuses and results are synced with the next dispatch (group commit); after a crash the
@@ -22,12 +25,14 @@ retries with a bounded backoff and goes on where it stood.
 
 from __future__ import annotations
 
+import dataclasses
 import errno
 import logging
 import queue
 import secrets
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -36,6 +41,8 @@ from runtime.bus.interface import Bus
 from runtime.bus.messages import (
     ActionState,
     Command,
+    Control,
+    ControlCommand,
     Event,
     Heartbeat,
     Knowledge,
@@ -48,13 +55,17 @@ from runtime.bus.messages import (
     Status,
 )
 from runtime.cell.actions import BY_NAME, NO_INFO, bindings, ground
+from runtime.errors import PlanningError
 from runtime.exec import journal as J
+from runtime.exec.anytime import Background, Problem, QuickJob
+from runtime.exec.controls import Controls, without
 from runtime.exec.health import Change, Health
 from runtime.exec.knowledge import KnowledgeBase
-from runtime.exec.replan import ReplanOutcome, replan
+from runtime.exec.replan import ReplanOutcome, improvement, valid_from
 from runtime.exec.screening import Noise, order_problem, short
 from runtime.planning.plan import PlanStep, describe
 from runtime.planning.schedule import precedence
+from runtime.planning.solve import gap_closed
 from runtime.planning.task import State, Unit, with_supply
 
 log = logging.getLogger(__name__)
@@ -64,6 +75,15 @@ BATCH_SECONDS = 0.25  # and for at most this long
 MAX_TIMED_OUT = 100  # timed-out actions remembered, for their late statuses
 RETRY_FIRST, RETRY_LONGEST = 0.25, 5.0  # waits between attempts to write a held journal, s
 HOLDING_EVERY = 10.0  # s between the lines that say who the daemon is waiting for
+QUICK_LIMIT = 1.0  # s: the budget of the plan adopted at once (anytime replanning)
+PROOF_MARGIN = 1.5  # the quick budget is at least this many times the last proof's time
+ANSWERS_KEPT = 20  # answers to controls the state keeps, for senders that missed the event
+TICK_EVERY = 0.25  # s: the longest wait of the loop between two calls of `on_tick`
+Say = Callable[..., None]  # say(message, level="info"), level "info", "warning" or "error"
+
+
+def _num(value: float | None) -> str:
+    return "none" if value is None else f"{value:.3f}"
 
 
 def new_run_id() -> str:
@@ -87,6 +107,7 @@ class Flight:
     deadline: float
     states: dict[str, ActionState | None]  # agent -> last state, None until it reports
     learned: list[dict[str, Any]] = field(default_factory=list)
+    progress: float | None = None  # the last fraction done its lead reported
     asked: bool = False  # its agents were asked about it once its deadline passed
     requery: str = ""  # when its agents were last asked about it ("after restart", ...)
 
@@ -119,11 +140,14 @@ class History:
     """What a dispatcher did before a restart, rebuilt from its journal
     (`runtime.exec.recovery`): the run id, the last plan version, the replans, the steps that
     ended, those still in flight, those that timed out (a late status may still come), which
-    agents each action was sent to, and how many messages were refused."""
+    agents each action was sent to, how many messages were refused, every plan version's
+    status, and what the operator asked (paused, cancelled, agents out of service, orders)."""
 
     run_id: str | None = None
     version: int = 0
     replans: list[dict[str, Any]] = field(default_factory=list)
+    plan_versions: list[dict[str, Any]] = field(default_factory=list)
+    controls: Controls = field(default_factory=Controls)
     executed: list[Executed] = field(default_factory=list)
     in_flight: list[Flight] = field(default_factory=list)
     timed_out: list[Flight] = field(default_factory=list)
@@ -167,20 +191,32 @@ def command_details(kb: KnowledgeBase, step: PlanStep) -> dict[str, Any]:
 
 class Dispatcher:
     """Executes plans for one cell. `run()` returns when the goal is reached or no plan is
-    left while no agent is missing (unless `keep_running`), at `deadline`, or on `stop()`.
+    left while no agent is missing (unless `keep_running`), when an operator's cancel has let
+    the actions in flight finish, at `deadline`, or on `stop()`.
+
+    Planning is anytime: a plan found within `quick_limit` seconds is adopted at once and, if
+    it is not proven optimal, a background search with the full `time_limit` from the same
+    start state proves it or replaces it at a safe point (`runtime.exec.anytime`). The loop
+    never waits for a planner: it goes on hearing agents and operators, and calls `on_tick`
+    at least every 0.5 s while it is sound (a watchdog's ping: no wait of its own is longer
+    than TICK_EVERY, and a batch of events is handled within BATCH_SECONDS).
 
     One thread drives it; only `snapshot` (state queries) and `stop` are called from others.
     """
 
     def __init__(self, kb: KnowledgeBase, bus: Bus, journal: J.Journal, *, run_id: str,
-                 planner: str = "fd-opt", time_limit: float = 60.0, time_scale: float = 1.0,
-                 keep_running: bool = False, say: Callable[[str], None] | None = None,
-                 identity: dict[str, Any] | None = None) -> None:
+                 planner: str = "fd-opt", time_limit: float = 60.0,
+                 quick_limit: float = QUICK_LIMIT, time_scale: float = 1.0,
+                 keep_running: bool = False, say: Say | None = None,
+                 identity: dict[str, Any] | None = None,
+                 on_tick: Callable[[], None] | None = None) -> None:
         self._kb, self._bus, self._journal = kb, bus, journal
         self._run_id, self._identity = run_id, identity or {}
         self._planner, self._time_limit, self._time_scale = planner, time_limit, time_scale
+        self._quick_limit = min(quick_limit, time_limit)
         self._keep_running = keep_running
-        self._say = say or (lambda _m: None)
+        self._say: Say = say if say is not None else (lambda _m, _level="info": None)
+        self._on_tick = on_tick or (lambda: None)
         self._hb_timeout = kb.cell.execution.heartbeat_timeout
         self._items = kb.items()
         self._version = 0
@@ -196,6 +232,14 @@ class Dispatcher:
         self._wanted: list[tuple[str, str, bool]] = []  # replan triggers not acted on yet
         self._executed: list[Executed] = []
         self._replans: list[dict[str, Any]] = []
+        self._versions: list[dict[str, Any]] = []  # every plan version's status, in order
+        self._controls = Controls()
+        self._answers: deque[dict[str, Any]] = deque(maxlen=ANSWERS_KEPT)  # to controls
+        self._job: QuickJob | None = None  # a plan being made; nothing new leaves meanwhile
+        self._job_for: dict[str, Any] = {}  # what that plan answers: trigger, detail, ...
+        self._proof_s = 0.0  # what the last plan proven at once took the planner, s
+        self._background: Background | None = None  # proving or bettering the current plan
+        self._bg_for: dict[str, Any] = {}  # its failed places, what had left before it, ...
         self._no_plan: str | None = None
         self._held: str | None = None  # why the journal cannot be written, while it cannot
         self._said_holding = 0.0
@@ -205,7 +249,7 @@ class Dispatcher:
         self._noise = Noise(journal, self._emit, self._say)
         self._events: queue.Queue[Message | Rejected] = bus.queue_subscribe(
             [bus.keys.all_status(), bus.keys.all_heartbeats(), bus.keys.all_knowledge(),
-             bus.keys.order()])
+             bus.keys.order(), bus.keys.control()])
         self._state_queryable = bus.declare_state_queryable(self.snapshot)
 
     # -- what the daemon reads -----------------------------------------------------
@@ -241,6 +285,17 @@ class Dispatcher:
         return list(self._flights)
 
     @property
+    def plan_versions(self) -> list[dict[str, Any]]:
+        """Every plan version's status: {version, trigger, detail, cost_before, cost, proven,
+        lower_bound}; a later proof or bound updates its version's entry."""
+        return [dict(v) for v in self._versions]
+
+    @property
+    def controls(self) -> Controls:
+        """What the operator has asked of the run."""
+        return self._controls
+
+    @property
     def planning_seconds(self) -> float:
         """Time spent planning so far."""
         return self._planning_seconds
@@ -253,62 +308,216 @@ class Dispatcher:
     # -- planning ------------------------------------------------------------------
 
     def first_plan(self) -> None:
-        """Plan a new run. Unlike `replan`, nothing is journaled as a replan: there is no
-        plan to replace."""
+        """Plan a new run, hearing agents and operators until the quick plan is adopted (or
+        there is none). Unlike `replan`, nothing is journaled as a replan: there is no plan
+        to replace."""
         self._wanted = []
-        first = replan(self._kb, self._kb.state, None, planner=self._planner,
-                       time_limit=self._time_limit, unavailable=self._health.held_out())
-        self._planning_seconds += first.seconds
-        if first.plan is None:
-            self._no_plan = first.reason
-            self._say(f"NO PLAN: {first.reason}")
-        else:
-            self._adopt(first.plan.steps, "start", "", first.plan.total_cost)
+        self._start_planning("start", "", keep_if_no_worse=False, events=0)
+        self.await_plan()
 
     def replan(self, trigger: str, detail: str, *, keep_if_no_worse: bool = False,
                events: int = 1) -> None:
         """Plan the rest from the state the actions in flight will leave, and adopt the new
         plan, or keep the current one when `keep_if_no_worse` and it is no dearer. `events`
-        counts the triggers it answers (they arrived together)."""
+        counts the triggers it answers (they arrived together). Returns once decided."""
         self._wanted = []  # this plan accounts for every event so far
-        remaining = [self._steps[i] for i in self._pending]
-        decision = replan(self._kb, self._projected(), remaining, planner=self._planner,
-                          time_limit=self._time_limit, unavailable=self._health.held_out(),
-                          keep_if_no_worse=keep_if_no_worse)
-        self._planning_seconds += decision.seconds
-        detail = short(detail)
-        self._journal.append(J.REPLAN, {"trigger": trigger, "detail": detail, "events": events,
-                                        "outcome": decision.outcome, "reason": decision.reason,
-                                        "seconds": round(decision.seconds, 4)})
-        self._emit("replan", trigger=trigger, detail=detail, events=events,
-                   outcome=decision.outcome, reason=decision.reason,
-                   seconds=round(decision.seconds, 4))
-        if decision.outcome == ReplanOutcome.KEPT:
-            self._say(f"replan ({trigger}: {detail}): kept plan v{self._version}, "
-                      f"{decision.reason}")
-            return
-        if decision.outcome == ReplanOutcome.NO_PLAN:
-            self._no_plan = decision.reason
-            self._pending, self._steps, self._after = [], {}, {}
-            self._say(f"replan ({trigger}: {detail}): NO PLAN: {decision.reason}; holding")
-            return
-        self._no_plan = None
-        self._adopt(decision.plan.steps, trigger, detail, decision.plan.total_cost)
+        self._start_planning(trigger, detail, keep_if_no_worse=keep_if_no_worse, events=events)
+        self.await_plan()
+
+    def await_plan(self) -> None:
+        """Go on hearing agents and operators until the plan being made is decided."""
+        while self._job is not None and not self._stop.is_set():
+            self._cycle()
+
+    def _start_planning(self, trigger: str, detail: str, *, keep_if_no_worse: bool,
+                        events: int) -> None:
+        """Start the quick plan for a trigger; a better plan being sought for the current
+        version is moot now."""
+        self._cancel_background()
+        remaining = [self._steps[i] for i in self._pending] if trigger != "start" else None
+        problem = Problem.of(self._kb, self._projected(), self._unavailable())
+        # A budget the last proven plan would have fitted in: a planner that proves it
+        # returns at once, and a first attempt cut short would be time lost.
+        quick = max(self._quick_limit, min(self._time_limit, PROOF_MARGIN * self._proof_s))
+        self._job = QuickJob(problem, remaining, planner=self._planner, quick=quick,
+                             full=self._time_limit, keep_if_no_worse=keep_if_no_worse)
+        self._job_for = {"trigger": trigger, "detail": short(detail), "events": events,
+                         "cost_before": round(sum(s.cost for s in remaining), 6)
+                         if remaining and self._steps else None}
 
     def _want(self, trigger: str, detail: str, keep_if_no_worse: bool = False) -> None:
         """Ask for a replan once the events that arrived together are all applied."""
         self._wanted.append((trigger, detail, keep_if_no_worse))
 
     def _replan_if_wanted(self) -> None:
-        if not self._wanted:
+        if not self._wanted or self._job is not None:  # a plan being made: its turn first
             return
         wanted = self._wanted
+        self._wanted = []
         trigger, detail, _ = wanted[0]
         if len(wanted) > 1:
             others = sorted({t for t, _, _ in wanted[1:]})
             detail = f"{detail} (and {len(wanted) - 1} more: {', '.join(others)})"
-        self.replan(trigger, detail, keep_if_no_worse=all(keep for *_, keep in wanted),
-                    events=len(wanted))
+        self._start_planning(trigger, detail, keep_if_no_worse=all(k for *_, k in wanted),
+                             events=len(wanted))
+
+    def _poll_planning(self) -> None:
+        """Take up what the planners have found: the quick plan, or the background's for
+        the current version."""
+        job = self._job
+        if job is not None and job.done:
+            self._job = None
+            self._decided(job)
+        background = self._background
+        if background is not None and background.done and not self._wanted:
+            self._background = None
+            self._judge(background)
+
+    def _decided(self, job: QuickJob) -> None:
+        """Journal and apply the quick plan's decision. A plan that no longer holds (the
+        world changed while it was made) is superseded: the replan that follows accounts for
+        the change."""
+        d, meta = job.decision, self._job_for
+        self._planning_seconds += d.seconds
+        trigger, detail, outcome, reason = meta["trigger"], meta["detail"], d.outcome, d.reason
+        steps: list[PlanStep] = []
+        if outcome == ReplanOutcome.ADOPTED:
+            try:
+                steps = valid_from(self._kb, self._projected(), d.plan.steps,
+                                   self._unavailable(), d.banned)
+            except PlanningError as err:
+                outcome, reason = ReplanOutcome.SUPERSEDED, f"the world changed meanwhile: {err}"
+                if not self._wanted:
+                    self._want("failure", "the plan made no longer holds")
+        cost = round(sum(s.cost for s in steps), 6) if outcome == ReplanOutcome.ADOPTED else None
+        proven = bool(d.plan and d.plan.optimal and outcome == ReplanOutcome.ADOPTED)
+        bound = d.plan.lower_bound if d.plan and outcome == ReplanOutcome.ADOPTED else None
+        if trigger != "start":
+            status = {"cost_before": meta["cost_before"],
+                      "cost_after": meta["cost_before"] if outcome == ReplanOutcome.KEPT else cost,
+                      "proven": proven, "lower_bound": bound}
+            self._journal.append(J.REPLAN, {"trigger": trigger, "detail": detail,
+                                            "events": meta["events"], "outcome": outcome,
+                                            "reason": reason, "seconds": round(d.seconds, 4),
+                                            **status})
+            self._emit("replan", trigger=trigger, detail=detail, events=meta["events"],
+                       outcome=outcome, reason=reason, seconds=round(d.seconds, 4), **status)
+        if outcome == ReplanOutcome.KEPT:
+            self._say(f"replan ({trigger}: {detail}): kept plan v{self._version}, {reason}")
+            return
+        if outcome == ReplanOutcome.SUPERSEDED:
+            self._say(f"replan ({trigger}: {detail}): plan dropped, {reason}", "warning")
+            return
+        if outcome == ReplanOutcome.NO_PLAN:
+            self._no_plan = reason
+            self._pending, self._steps, self._after = [], {}, {}
+            self._say(f"{'' if trigger == 'start' else f'replan ({trigger}: {detail}): '}"
+                      f"NO PLAN: {reason}; holding", "warning")
+            return
+        self._no_plan = None
+        if proven:
+            self._proof_s = d.plan.seconds
+        self._adopt(steps, trigger, detail, cost, proven=proven, lower_bound=bound,
+                    cost_before=meta["cost_before"])
+        if not proven and job.budget < self._time_limit:
+            self._start_background(dataclasses.replace(job.problem, banned=d.banned))
+            self._say(f"plan v{self._version} not proven optimal (bound {_num(bound)}): "
+                      f"searching on in the background for up to {self._time_limit:g} s")
+
+    def _start_background(self, problem: Problem, restart: bool = False) -> None:
+        """Search from `problem.state` with the full budget for the current version.
+        `restart`: from the state now projected, after a better plan from the version's own
+        start could not be used."""
+        self._cancel_background()
+        self._background = Background(problem, planner=self._planner,
+                                      time_limit=self._time_limit, plan_version=self._version)
+        self._bg_for = {"banned": problem.banned, "restart": restart,
+                        "before": self._dispatched_ids()}
+
+    def _dispatched_ids(self) -> set[str]:
+        """The action ids dispatched so far (a background search's start state has them)."""
+        return set(self._flights) | {e.action_id for e in self._executed}
+
+    def _judge(self, background: Background) -> None:
+        """The background search from S0 is back: record what it proves about the current
+        plan version, or adopt its better plan's remainder as a new version ("improved")."""
+        out, version = background.outcome, background.plan_version
+        if version != self._version or not self._versions:
+            return  # a later plan replaced the one it worked for
+        entry, restart, before = self._versions[-1], self._bg_for["restart"], self._bg_for["before"]
+        if out.plan is None:
+            self._record_proof(entry, "failed", out.seconds, reason=short(out.error),
+                               restart=restart)
+            return
+        better = out.plan
+        pending = [self._steps[i] for i in self._pending]
+        if not restart:  # a plan from the version's own start: its bound bounds the version
+            bounds = [b for b in (entry["lower_bound"], better.lower_bound) if b is not None]
+            entry["lower_bound"] = round(min(max(bounds), entry["cost"]), 6) if bounds else None
+            if better.total_cost >= entry["cost"] - 1e-6:
+                entry["proven"] = gap_closed(entry["cost"], entry["lower_bound"])
+                self._record_proof(entry, "proven" if entry["proven"] else "bound",
+                                   out.seconds, better_cost=round(better.total_cost, 6))
+                return
+        dispatched = [f.step for a, f in self._flights.items()
+                      if f.plan_version == version and a not in before] + [
+            e.step for e in self._executed if e.plan_version == version
+            and e.status == ActionState.SUCCEEDED and e.action_id not in before]
+        found = improvement(self._kb, self._projected(), better, dispatched, pending,
+                            self._unavailable(), self._bg_for["banned"])
+        if isinstance(found, str):
+            self._record_proof(entry, "discarded", out.seconds, reason=found,
+                               better_cost=round(better.total_cost, 6), restart=restart)
+            if not restart and pending:  # once: search on from where the run stands now
+                now = Problem.of(self._kb, self._projected(), self._unavailable())
+                self._start_background(dataclasses.replace(now, banned=self._bg_for["banned"]),
+                                       restart=True)
+                self._say(f"plan v{version}: searching on from the state the run is in now")
+            return
+        self._record_proof(entry, "improved", out.seconds, better_cost=round(better.total_cost, 6),
+                           restart=restart)
+        left = round(sum(s.cost for s in pending), 6)
+        detail = (f"the background search found a plan of {better.total_cost:.3f} from the "
+                  f"{'state of its restart' if restart else 'same start'} (this one "
+                  f"{entry['cost']:.3f})")
+        status = {"cost_before": left, "cost_after": round(found.cost, 6),
+                  "proven": better.optimal, "lower_bound": found.lower_bound}
+        self._journal.append(J.REPLAN, {"trigger": "improved", "detail": detail, "events": 0,
+                                        "outcome": ReplanOutcome.ADOPTED, "reason": "",
+                                        "seconds": round(out.seconds, 4), **status})
+        self._emit("replan", trigger="improved", detail=detail, events=0,
+                   outcome=ReplanOutcome.ADOPTED, reason="", seconds=round(out.seconds, 4),
+                   **status)
+        self._adopt(found.steps, "improved", detail, round(found.cost, 6), proven=better.optimal,
+                    lower_bound=found.lower_bound, cost_before=left)
+
+    def _record_proof(self, entry: dict[str, Any], outcome: str, seconds: float, *,
+                      reason: str = "", better_cost: float | None = None,
+                      restart: bool = False) -> None:
+        """Journal and announce what a background search found about a plan version
+        (`restart`: a search from a later state, which proves nothing of the version)."""
+        data = {"plan_version": entry["version"], "outcome": outcome, "proven": entry["proven"],
+                "lower_bound": entry["lower_bound"], "cost": entry["cost"],
+                "better_cost": better_cost, "reason": reason, "seconds": round(seconds, 4),
+                "restart": restart}
+        self._journal.append(J.PROOF, data)
+        self._emit("proof", **data)
+        what = {"proven": "proven optimal", "bound": f"not proven, lower bound "
+                f"{_num(entry['lower_bound'])}", "improved": f"a cheaper plan ({better_cost})",
+                "discarded": f"a cheaper plan ({better_cost}) not adoptable: {reason}",
+                "failed": f"no answer: {reason}"}[outcome]
+        self._say(f"plan v{entry['version']} (cost {entry['cost']:.3f}): background search "
+                  f"after {seconds:.1f} s: {what}")
+
+    def _cancel_background(self) -> None:
+        if self._background is not None:
+            self._background.cancel()
+            self._background = None
+        self._bg_for = {}
+
+    def _unavailable(self) -> frozenset[str]:
+        """Agents planning must do without besides the lost: held out or out of service."""
+        return self._health.held_out() | frozenset(self._controls.out_of_service)
 
     def _projected(self) -> State:
         """The state once every action in flight has succeeded."""
@@ -317,7 +526,9 @@ class Dispatcher:
             state = ground(f.step.action, f.step.args).apply(state)
         return state
 
-    def _adopt(self, steps: list[PlanStep], trigger: str, detail: str, cost: float) -> None:
+    def _adopt(self, steps: list[PlanStep], trigger: str, detail: str, cost: float, *,
+               proven: bool = False, lower_bound: float | None = None,
+               cost_before: float | None = None) -> None:
         self._version += 1
         self._steps = {s.index: s for s in steps}
         self._after = {i: set(p) for i, p in precedence(steps).items()}
@@ -336,15 +547,22 @@ class Dispatcher:
         if trigger != "start":
             self._replans.append({"plan_version": self._version, "trigger": trigger,
                                   "detail": detail})
+        status = {"cost_before": cost_before, "cost": cost, "proven": proven,
+                  "lower_bound": None if lower_bound is None else round(lower_bound, 6)}
+        self._versions.append({"version": self._version, "trigger": trigger, "detail": detail,
+                               **status})
         doc = [{"index": s.index, "action": s.action, "agents": list(s.agents),
                 "args": list(s.args), "cost": s.cost, "after": sorted(self._after[s.index])}
                for s in steps]
         self._journal.append(J.PLAN, {"plan_version": self._version, "trigger": trigger,
-                                      "detail": detail, "cost": cost, "steps": doc})
+                                      "detail": detail, **status, "steps": doc})
         self._bus.publish(self._bus.keys.plan(), PlanUpdate(
             cell=self._bus.cell, plan_version=self._version, steps=doc, cost=cost))
+        self._emit("plan", plan_version=self._version, trigger=trigger, steps=len(steps),
+                   **status)
+        proof = "proven optimal" if proven else f"not proven (bound {_num(lower_bound)})"
         self._say(f"plan v{self._version} ({trigger}{': ' + detail if detail else ''}): "
-                  f"{len(steps)} steps, cost {cost:.3f}")
+                  f"{len(steps)} steps, cost {cost:.3f}, {proof}")
 
     # -- dispatch ------------------------------------------------------------------
 
@@ -353,9 +571,12 @@ class Dispatcher:
 
     def _dispatch_ready(self) -> None:
         """Send every step that may start now. Their dispatch records are made durable
-        together, before any command leaves (write-ahead)."""
-        if self._journal.fault is not None or self._outbox:
+        together, before any command leaves (write-ahead). Nothing leaves while paused,
+        cancelling, or while a plan is being made (the current one is about to go)."""
+        if self._journal.fault is not None or self._outbox or self._job is not None \
+                or self._controls.paused or self._controls.cancelled:
             return
+        out = self._controls.out_of_service
         now = time.monotonic()
         busy = self._busy()
         ready = []
@@ -364,7 +585,7 @@ class Dispatcher:
             if not self._after[index] <= self._done_steps or self._waits.get(index, set()) & set(
                     self._flights):
                 continue
-            if set(step.agents) & busy or not all(self._health.ready(a, now)
+            if set(step.agents) & busy or not all(self._health.ready(a, now) and a not in out
                                                   for a in step.agents):
                 continue
             ready.append(step)
@@ -449,9 +670,11 @@ class Dispatcher:
                     self._on_knowledge(msg)
                 case Order():
                     self._on_order(msg)
+                case Control():
+                    self._on_control(msg)
                 case _:
                     self._noise.refuse(f"a {msg.type} message where the daemon listens for "
-                                       "statuses, heartbeats, knowledge and orders",
+                                       "statuses, heartbeats, knowledge, orders and controls",
                                        security=False, msg_type=msg.type)
         except J.JournalError:
             raise
@@ -488,6 +711,8 @@ class Dispatcher:
         self._journal.append(J.STATUS, {**record, "ignored": False}, sync=False)
         flight.states[st.agent] = st.state
         flight.learned += st.learned
+        if st.progress is not None:
+            flight.progress = st.progress
         if st.state == ActionState.FAILED:
             self._failed(flight, st.agent, st.reason or "failed")
         elif st.state == ActionState.UNKNOWN:  # the command never reached it: not its failure
@@ -512,7 +737,7 @@ class Dispatcher:
         if self._health.failed(agent, reason, time.monotonic()) is None:
             cause = self._health.failing()[agent]
             self._say(f"{agent} keeps failing: {short(cause, 120)}; held out until it succeeds, "
-                      "restarts or an order comes")
+                      "restarts or an order comes", "warning")
             self._emit("failing", agent=agent, cause=short(cause))
 
     def _on_late(self, flight: Flight, st: Status) -> None:
@@ -528,7 +753,7 @@ class Dispatcher:
         if st.state == ActionState.FAILED:
             del self._timed_out[aid]
             self._backoff(st.agent, st.reason or "failed")
-            self._say(f"{st.agent} answered {aid} after its timeout: failed")
+            self._say(f"{st.agent} answered {aid} after its timeout: failed", "warning")
             self._want("late_status", f"{st.agent} failed {aid} after its timeout")
             return
         if not all(s == ActionState.SUCCEEDED for s in flight.states.values()):
@@ -547,7 +772,7 @@ class Dispatcher:
         self._emit("late", action_id=aid, what=describe(step), applied=problem is None,
                    reason=problem)
         if problem is not None:
-            self._say(f"<- {aid} succeeded after its timeout, NOT applied: {problem}")
+            self._say(f"<- {aid} succeeded after its timeout, NOT applied: {problem}", "warning")
             self._want("late_status", f"{describe(step)} succeeded after its timeout")
             return
         self._kb.apply(step)
@@ -593,7 +818,8 @@ class Dispatcher:
         self._emit("done", action_id=flight.action_id, result=result, reason=reason,
                    what=describe(flight.step), agents=list(flight.step.agents),
                    action_version=flight.plan_version)
-        self._say(f"<- {flight.action_id} {result}{': ' + reason if reason else ''}")
+        self._say(f"<- {flight.action_id} {result}{': ' + reason if reason else ''}",
+                  "warning" if result == ActionState.FAILED else "info")
 
     def _on_heartbeat(self, hb: Heartbeat) -> None:
         agent = hb.agent
@@ -614,7 +840,8 @@ class Dispatcher:
             self._emit("reachable", agent=agent, silent_s=round(outage, 1))
             self._requery(agent, "after it came back")
         elif change == Change.RESTARTED:
-            self._say(f"{agent} restarted (heartbeat {hb.seq}): asking about its actions")
+            self._say(f"{agent} restarted (heartbeat {hb.seq}): asking about its actions",
+                      "warning")
             self._emit("restarted", agent=agent)
             self._requery(agent, "after its restart")
             self._want("agent_back", f"{agent} restarted", self._no_plan is None)
@@ -642,19 +869,128 @@ class Dispatcher:
             self._want("knowledge", f"{k.agent} {verb} {k.item} ({data['source']})", True)
 
     def _on_order(self, o: Order) -> None:
+        """An order on the `order` key: an `order_add` control by its older name."""
         problem = order_problem(self._kb, o)
+        if problem is None and self._controls.cancelled:
+            problem = "the run is being cancelled"
         if problem is not None:
             self._noise.refuse(problem, security=False, msg_type=o.type, event="order_rejected")
+            self._answer(ControlCommand.ORDER_ADD, None, False, problem, "", o.stamp)
             return
-        units = [Unit(g["kind"], g["at"]) for g in o.goal for _ in range(g["count"])]
+        self._add_order(o.goal, "", o.stamp)
+
+    def _add_order(self, goal: list[dict[str, Any]], by: str, stamp: float) -> None:
+        units = [Unit(g["kind"], g["at"]) for g in goal for _ in range(g["count"])]
+        order_id = self._controls.next_order_id()
+        self._journal.append(J.GOAL, {"units": [[u.kind, u.at] for u in units],
+                                      "order": order_id, "goal": goal, "by": short(by, 60)})
         self._kb.add_goal(units)
         self._kb.state = with_supply(self._kb.cell, self._kb.state, units)
-        self._journal.append(J.GOAL, {"units": [[u.kind, u.at] for u in units]})
+        self._controls.add_order(order_id, goal, units, by)
         cleared = self._health.clear_failing()
         if cleared:
             self._say(f"the order gives {', '.join(cleared)} another chance")
-        self._want("order", f"{len(units)} more: " + ", ".join(
-            f"{g['count']} {g['kind']} at {g['at']}" for g in o.goal if g["count"]))
+        what = ", ".join(f"{g['count']} {g['kind']} at {g['at']}" for g in goal if g["count"])
+        self._answer(ControlCommand.ORDER_ADD, order_id, True, "", by, stamp,
+                     f"order {order_id}: {what}")
+        self._want("order", f"order {order_id}, {len(units)} more: {what}")
+
+    def _answer(self, command: str, target: str | None, applied: bool, reason: str, by: str,
+                stamp: float, detail: str = "") -> None:
+        """The `control` event that answers a control (`stamp`: the control's own, so its
+        sender can tell its answer from others')."""
+        answer = {"command": str(command), "target": target, "applied": applied,
+                  "reason": short(reason), "by": short(by, 60), "stamp": stamp,
+                  "detail": short(detail)}
+        self._answers.append(answer)
+        self._emit("control", **answer)
+
+    def _on_control(self, c: Control) -> None:
+        """An operator's control: refused with a reason, or journaled, then applied."""
+        problem = self._control_problem(c)
+        who = short(c.by, 60) or "an operator"
+        if problem is not None:
+            self._say(f"refused {c.command}{' ' + c.target if c.target else ''} from {who}: "
+                      f"{problem}", "warning")
+            self._answer(c.command, c.target, False, problem, c.by, c.stamp)
+            return
+        if c.command == ControlCommand.ORDER_ADD:
+            return self._add_order(c.goal, c.by, c.stamp)
+        record = {"command": str(c.command), "target": c.target, "reason": short(c.reason),
+                  "by": short(c.by, 60)}
+        why = f" ({short(c.reason, 120)})" if c.reason else ""
+        match c.command:
+            case ControlCommand.PAUSE:
+                self._journal.append(J.CONTROL, record)
+                self._controls.pause()
+                detail = f"paused: nothing new is dispatched; {len(self._flights)} in flight finish"
+                self._emit("paused", reason=record["reason"], by=record["by"],
+                           in_flight=len(self._flights))
+            case ControlCommand.RESUME:
+                self._journal.append(J.CONTROL, record)
+                self._controls.resume()
+                detail = "resumed"
+                self._emit("resumed", reason=record["reason"], by=record["by"])
+            case ControlCommand.CANCEL:
+                self._journal.append(J.CONTROL, record)
+                self._controls.cancelled = True
+                self._cancel_background()
+                detail = f"cancelling: the run ends once {len(self._flights)} in flight finish"
+            case ControlCommand.ORDER_REMOVE:
+                units, left = self._controls.removable(self._kb, self._projected(), c.target)
+                self._journal.append(J.CONTROL, {**record,
+                                                 "units": [[u.kind, u.at] for u in units]})
+                self._kb.goal[:] = without(self._kb.goal, units)
+                self._controls.remove(c.target, units)
+                detail = f"order {c.target}: {len(units)} unit(s) removed" + (
+                    f"; {left}" if left else "")
+                self._want("order_removed", detail + why)
+            case ControlCommand.AGENT_OUT:
+                self._journal.append(J.CONTROL, record)
+                self._controls.out_of_service[c.target] = record["reason"]
+                busy = [f.action_id for f in self._flights.values() if c.target in f.step.agents]
+                detail = f"{c.target} out of service" + (
+                    f"; {', '.join(busy)} in flight finishes" if busy else "")
+                self._emit("agent_out", agent=c.target, reason=record["reason"], by=record["by"])
+                self._want("agent_out", f"{c.target} out of service{why}")
+            case ControlCommand.AGENT_IN:
+                self._journal.append(J.CONTROL, record)
+                del self._controls.out_of_service[c.target]
+                detail = f"{c.target} back in service"
+                self._emit("agent_in", agent=c.target, reason=record["reason"], by=record["by"])
+                self._want("agent_in", f"{c.target} back in service{why}", self._no_plan is None)
+        self._say(f"{who}: {detail}{why}", "warning" if c.command in (
+            ControlCommand.CANCEL, ControlCommand.AGENT_OUT) else "info")
+        self._answer(c.command, c.target, True, c.reason, c.by, c.stamp, detail)
+
+    def _control_problem(self, c: Control) -> str | None:
+        """Why a control cannot be honoured now, or None."""
+        controls, agents = self._controls, self._kb.cell.agents
+        if controls.cancelled and c.command != ControlCommand.AGENT_IN:
+            return "the run is being cancelled" if c.command != ControlCommand.CANCEL else \
+                "already cancelling"
+        match c.command:
+            case ControlCommand.PAUSE:
+                return "already paused" if controls.paused else None
+            case ControlCommand.RESUME:
+                return None if controls.paused else "not paused"
+            case ControlCommand.ORDER_ADD:
+                return order_problem(self._kb, Order(cell=c.cell, goal=c.goal))
+            case ControlCommand.ORDER_REMOVE:
+                if c.target not in controls.orders:
+                    known = ", ".join(controls.orders) or "none yet"
+                    return f"unknown order {short(c.target, 60)!r} (orders: {known})"
+                units, why = controls.removable(self._kb, self._projected(), c.target)
+                return None if units else why
+            case ControlCommand.AGENT_OUT | ControlCommand.AGENT_IN:
+                if c.target not in agents:
+                    return f"unknown agent {short(c.target, 60)!r} (agents: {', '.join(agents)})"
+                out = c.target in controls.out_of_service
+                if c.command == ControlCommand.AGENT_OUT and out:
+                    return f"{c.target} is already out of service"
+                if c.command == ControlCommand.AGENT_IN and not out:
+                    return f"{c.target} is not out of service"
+        return None
 
     def _check_time(self, now: float) -> None:
         unreachable = set(self._health.unreachable())
@@ -672,10 +1008,10 @@ class Dispatcher:
             if change == Change.UNREACHABLE:
                 self._say(f"{agent} unreachable: no heartbeat for {silent:.1f} s; its "
                           f"{len(mine)} action(s) stay in flight for up to "
-                          f"{self._health.grace:g} s")
+                          f"{self._health.grace:g} s", "warning")
                 self._emit("unreachable", agent=agent, silent_s=round(silent, 1))
                 continue
-            self._say(f"{agent} lost: no heartbeat for {silent:.1f} s")
+            self._say(f"{agent} lost: no heartbeat for {silent:.1f} s", "warning")
             self._emit("lost", agent=agent, silent_s=round(silent, 1))
             for flight in mine:
                 self._finish(flight, ActionState.FAILED, f"{agent} lost")
@@ -703,13 +1039,20 @@ class Dispatcher:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline and not self._stop.is_set() and not all(
                 self._health.heard(a) for a in agents):
+            self._on_tick()
             self._drain(timeout=0.05)
         for agent in agents:
             if not self._health.heard(agent):
                 self._health.mark_lost(agent)
-                self._say(f"{agent} sent no heartbeat: treated as lost")
-        for agent in set(agents) - self._kb.lost:
-            self._bus.wait_for_subscriber(self._bus.keys.cmd(agent), timeout=2.0)
+                self._say(f"{agent} sent no heartbeat: treated as lost", "warning")
+        for agent in sorted(set(agents) - self._kb.lost):
+            until = time.monotonic() + 2.0
+            while not self._stop.is_set():  # in slices: the ticks go on meanwhile
+                self._on_tick()
+                left = until - time.monotonic()
+                if left <= 0 or self._bus.wait_for_subscriber(self._bus.keys.cmd(agent),
+                                                              timeout=min(TICK_EVERY, left)):
+                    break
 
     def _drain(self, timeout: float) -> None:
         """Handle what is queued: the first event waits up to `timeout`, then up to
@@ -730,19 +1073,31 @@ class Dispatcher:
             self._handle(msg)
 
     def _idle(self) -> bool:
-        return not self._flights and not self._pending
+        return not self._flights and not self._pending and self._job is None
+
+    def _cycle(self) -> None:
+        """One turn of the loop after dispatching: hear what came, watch the clock, take up
+        what the planners found, and replan for what happened."""
+        self._on_tick()
+        self._drain(timeout=0.02)
+        self._check_time(time.monotonic())
+        self._poll_planning()
+        self._replan_if_wanted()
 
     def run(self, deadline: float) -> str:
-        """Dispatch and react until done; returns the reason it stopped."""
+        """Dispatch and react until done; returns the reason it stopped. Time paused does
+        not count against `deadline`."""
         while not self._stop.is_set():
             if self._journal.fault is not None:
                 ended = self._hold_journal(deadline)
                 if ended:
                     return ended
             self._dispatch_ready()
+            if self._controls.cancelled and not self._flights:
+                return "cancelled"
             if self._idle():
                 if self._no_plan is not None:
-                    missing = self._health.missing(time.monotonic())
+                    missing = self._missing(time.monotonic())
                     if missing:  # they may come back: hold rather than end
                         self._holding(missing, deadline)
                     elif not self._keep_running:
@@ -752,16 +1107,18 @@ class Dispatcher:
                         return "goal reached"
                     if not self._wanted:
                         self._want("failure", "plan finished but the goal is not reached")
-            if time.monotonic() > deadline:
+            if time.monotonic() > deadline + self._controls.paused_seconds():
                 return "deadline reached"
-            self._drain(timeout=0.02)
-            self._check_time(time.monotonic())
-            self._replan_if_wanted()
+            self._cycle()
         return "stopped"
 
     def stop(self) -> None:
-        """End `run()` (and a held journal's wait) at its next step; from any thread."""
+        """End `run()` (and a held journal's wait) at its next step, and any background
+        search at once; from any thread."""
         self._stop.set()
+        for planning in (self._job, self._background):
+            if planning is not None:
+                planning.cancel()
 
     def _holding(self, missing: dict[str, str], deadline: float) -> None:
         """Say now and then who the cell waits for while there is no plan without them."""
@@ -772,7 +1129,7 @@ class Dispatcher:
         who = "; ".join(f"{a} ({why})" for a, why in sorted(missing.items()))
         left = f"until the deadline in {deadline - now:.0f} s" if deadline < float("inf") \
             else "until it is stopped"
-        self._say(f"holding: no plan without {who}; waiting for them {left}")
+        self._say(f"holding: no plan without {who}; waiting for them {left}", "warning")
         self._emit("holding", missing=missing, reason=short(self._no_plan or ""))
 
     def _hold_journal(self, deadline: float) -> str | None:
@@ -783,14 +1140,19 @@ class Dispatcher:
         code = errno.errorcode.get(err.errno or 0, "error")
         self._held = f"{self._journal.path}: {code} ({err.strerror or err})"
         self._say(f"HOLD: cannot write the journal {self._held}; nothing new is dispatched "
-                  "until it can be written (retrying)")
+                  "until it can be written (retrying)", "warning")
         self._emit("journal_held", journal=str(self._journal.path), error=self._held)
         began, wait = time.monotonic(), RETRY_FIRST
         while not self._journal.retry():
             if time.monotonic() + wait > deadline:
                 return "deadline reached"
-            if self._stop.wait(wait):
-                return "stopped"
+            # Still sound, only waiting: a watchdog restart would lose the records waiting
+            # in memory, so the ticks go on.
+            until = time.monotonic() + wait
+            while time.monotonic() < until:
+                self._on_tick()
+                if self._stop.wait(min(TICK_EVERY, until - time.monotonic())):
+                    return "stopped"
             wait = min(wait * 2, RETRY_LONGEST)
         held = time.monotonic() - began
         for flight in self._flights.values():
@@ -808,6 +1170,8 @@ class Dispatcher:
         in flight are in flight again, to be asked about (`query_in_flight`)."""
         self._version = max(self._version, history.version)
         self._replans += history.replans
+        self._versions += [dict(v) for v in history.plan_versions]
+        self._controls = history.controls
         self._executed += history.executed
         self._flights.update((f.action_id, f) for f in history.in_flight)
         self._timed_out.update((f.action_id, f) for f in history.timed_out)
@@ -826,6 +1190,7 @@ class Dispatcher:
         deadline = time.monotonic() + timeout
         while self._flights and time.monotonic() < deadline and not self._stop.is_set() and any(
                 s is None for f in self._flights.values() for s in f.states.values()):
+            self._on_tick()
             self._drain(timeout=0.05)
         for flight in list(self._flights.values()):
             if None in flight.states.values():
@@ -870,13 +1235,63 @@ class Dispatcher:
                             for f in flights],
                 "lost": sorted(self._kb.lost), "unreachable": sorted(self._health.unreachable()),
                 "stuck": self._health.stuck(), "failing": self._health.failing(),
-                "missing": self._health.missing(now), "no_plan": self._no_plan,
+                "missing": self._missing(now), "no_plan": self._no_plan,
                 "held": self._held, "rejected": self._noise.snapshot(),
-                "goal": [[u.kind, u.at] for u in list(self._kb.goal)], "state": self._kb.atoms()}
+                "goal": [[u.kind, u.at] for u in list(self._kb.goal)], "state": self._kb.atoms(),
+                "agents": self._agents_snapshot(flights, now),
+                "paused": self._controls.paused, "cancelling": self._controls.cancelled,
+                "planning": self._planning_snapshot(now),
+                "plan_versions": [dict(v) for v in list(self._versions)],
+                "orders": self._controls.order_states(self._kb),
+                "controls": list(self._answers)}
+
+    def _agents_snapshot(self, flights: list[Flight], now: float) -> dict[str, Any]:
+        """Each agent: state (idle, busy, lost, unreachable, held_out, out_of_service), its
+        action in flight, what it is, how far along (as its lead reported), how old its
+        last heartbeat is, and whether it is out of service."""
+        lost, unreachable = self._kb.lost, set(self._health.unreachable())
+        held, out = self._health.held_out(), self._controls.out_of_service
+        doing = {a: f for f in flights for a in f.step.agents}
+        agents = {}
+        for name in self._kb.cell.agents:
+            flight = doing.get(name)
+            state = "lost" if name in lost else "unreachable" if name in unreachable else \
+                "busy" if flight else "out_of_service" if name in out else \
+                "held_out" if name in held else "idle"
+            age = self._health.heartbeat_age(name, now)
+            agents[name] = {"state": state, "action": flight and flight.action_id,
+                            "step": flight and describe(flight.step),
+                            "progress": flight and flight.progress,
+                            "heartbeat_age": None if age is None else round(age, 3),
+                            "out_of_service": name in out,
+                            "out_of_service_reason": out.get(name)}
+        return agents
+
+    def _planning_snapshot(self, now: float) -> dict[str, Any]:
+        """What the planners are doing: a plan being made (nothing new leaves meanwhile),
+        and a background search for the current version."""
+        job, background = self._job, self._background
+        return {"planning": job is not None, "trigger": self._job_for.get("trigger") if job
+                else None,
+                "background": None if background is None else {
+                    "plan_version": background.plan_version,
+                    "seconds": round(now - background.started, 1)}}
+
+    def _missing(self, now: float) -> dict[str, str]:
+        """Every agent the cell waits for, and why: the health's, and those out of service."""
+        missing = self._health.missing(now)
+        for agent, reason in self._controls.out_of_service.items():
+            missing.setdefault(agent, "out of service" + (f": {reason}" if reason else ""))
+        return missing
 
     def close(self) -> None:
-        """Stop answering state queries, journal the count of what was left out, and close
-        the journal."""
+        """End any background search, stop answering state queries, journal the count of
+        what was left out, and close the journal."""
+        if self._job is not None:
+            self._job.cancel()
+        if self._background is not None:
+            self._background.cancel(wait=2.0)
+            self._background = None
         self._bus.undeclare(self._state_queryable)
         self._noise.close()
         self._journal.close()

@@ -100,6 +100,11 @@ class Health:
     def unreachable(self) -> list[str]:
         return [n for n, a in self._agents.items() if a.silent_since is not None]
 
+    def heartbeat_age(self, agent: str, now: float) -> float | None:
+        """Seconds since the agent's last heartbeat (None before the first)."""
+        seen = self._agents[agent].seen
+        return None if seen is None else now - seen
+
     def outage(self, agent: str, now: float) -> float:
         """How long an agent has been unreachable (0 when it is not)."""
         since = self._agents[agent].silent_since

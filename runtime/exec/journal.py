@@ -42,8 +42,10 @@ GOAL = "goal"  # the goal changed (an order arrived)
 DONE = "done"  # an action ended (succeeded or failed) and its effects were applied
 LATE = "late"  # a timed-out action's late success: its effects applied (or why not)
 REJECTED = "rejected"  # a message refused, or a count of those not journaled
+CONTROL = "control"  # an operator's control honoured: pause, resume, cancel, order removed, ...
+PROOF = "proof"  # what a background search found about a plan version: proof, bound, better
 KINDS = (START, RESUME, END, DISPATCH, STATUS, KNOWLEDGE, PLAN, REPLAN, GOAL, DONE, LATE,
-         REJECTED)
+         REJECTED, CONTROL, PROOF)
 
 _FIELDS = {"seq", "stamp", "kind", "data", "crc"}
 # Unsynced records are made durable at the latest after this many (group commit's bound).

@@ -1,7 +1,9 @@
 """Recovery after a restart: what the journal proves about a run, as a dispatcher's history.
 
 The knowledge base is rebuilt from the journal's records in order: effects of the actions
-that succeeded (late ones included), knowledge updates and added goals. Actions dispatched
+that succeeded (late ones included), knowledge updates, orders added and removed. So are the
+operator's controls (paused, cancelling, agents out of service) and every plan version's
+status, a later proof or bound included. Actions dispatched
 without a `done` record were in flight when the daemon stopped; they go back into flight so
 that the dispatcher asks their agents about them rather than redoing or forgetting them.
 
@@ -15,8 +17,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from runtime.bus.messages import ActionState
+from runtime.bus.messages import ActionState, ControlCommand
 from runtime.exec import journal as J
+from runtime.exec.controls import without
 from runtime.exec.dispatcher import Executed, Flight, History
 from runtime.exec.knowledge import KnowledgeBase
 from runtime.planning.plan import PlanStep, describe
@@ -76,6 +79,21 @@ def _apply(kb: KnowledgeBase, rec: dict[str, Any], history: History,
         if data["trigger"] != "start":
             history.replans.append({"plan_version": data["plan_version"],
                                     "trigger": data["trigger"], "detail": data["detail"]})
+        # plans journaled before anytime replanning carry no proof status: not proven
+        history.plan_versions.append({
+            "version": data["plan_version"], "trigger": data["trigger"],
+            "detail": data["detail"], "cost_before": data.get("cost_before"),
+            "cost": data["cost"], "proven": bool(data.get("proven", False)),
+            "lower_bound": data.get("lower_bound")})
+    elif kind == J.PROOF:
+        entry = next((v for v in history.plan_versions
+                      if v["version"] == data["plan_version"]), None)
+        if entry is None:
+            raise J.JournalError(f"a proof for plan version {data['plan_version']}, which was "
+                                 "never adopted")
+        entry["proven"], entry["lower_bound"] = bool(data["proven"]), data["lower_bound"]
+    elif kind == J.CONTROL:
+        _control(kb, data, history)
     elif kind == J.DISPATCH:
         action_id = data["action_id"]
         if action_id in history.dispatched:
@@ -118,9 +136,50 @@ def _apply(kb: KnowledgeBase, rec: dict[str, Any], history: History,
         units = [Unit(k, at) for k, at in data["units"]]
         kb.add_goal(units)
         kb.state = with_supply(kb.cell, kb.state, units)
+        controls = history.controls
+        # journals from before order ids: the order gets the id it would have had
+        order_id = data.get("order") or controls.next_order_id()
+        if order_id in controls.orders:
+            raise J.JournalError(f"order {order_id} added twice")
+        goal = data.get("goal") or [{"kind": u.kind, "at": u.at, "count": 1} for u in units]
+        controls.add_order(order_id, goal, units, data.get("by", ""))
     elif kind == J.REJECTED and "left_out" not in data:
         history.refused += 1
         history.security += bool(data["security"])
+
+
+def _control(kb: KnowledgeBase, data: dict[str, Any], history: History) -> None:
+    """An operator's control, honoured before the restart, honoured again."""
+    controls, target = history.controls, data["target"]
+    command = ControlCommand(data["command"])
+    if command in (ControlCommand.AGENT_OUT, ControlCommand.AGENT_IN) and \
+            target not in kb.cell.agents:
+        raise J.JournalError(f"{command} of {target!r}, not an agent of the cell")
+    match command:
+        case ControlCommand.PAUSE:
+            controls.pause()
+        case ControlCommand.RESUME:
+            controls.resume()
+        case ControlCommand.CANCEL:
+            controls.cancelled = True
+        case ControlCommand.AGENT_OUT:
+            controls.out_of_service[target] = data["reason"]
+        case ControlCommand.AGENT_IN:
+            controls.out_of_service.pop(target, None)
+        case ControlCommand.ORDER_REMOVE:
+            if target not in controls.orders:
+                raise J.JournalError(f"order {target!r} removed, but never added")
+            units = [Unit(k, at) for k, at in data["units"]]
+            kept = controls.orders[target].kept()
+            if any(kept[u] < units.count(u) for u in set(units)):
+                raise J.JournalError(f"order {target} loses units it does not have")
+            try:
+                kb.goal[:] = without(kb.goal, units)
+            except ValueError as err:
+                raise J.JournalError(f"order {target} removed: {err}") from None
+            controls.remove(target, units)
+        case _:
+            raise J.JournalError(f"a control record for {command}, which is journaled as a goal")
 
 
 def _succeed(kb: KnowledgeBase, step: PlanStep, action_id: str) -> None:

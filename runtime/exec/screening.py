@@ -63,7 +63,7 @@ class Noise:
     """The refused and ignored messages of one run: journaled within the budget, counted
     beyond it."""
 
-    def __init__(self, journal: J.Journal, emit: Callable[..., None], say: Callable[[str], None],
+    def __init__(self, journal: J.Journal, emit: Callable[..., None], say: Callable[..., None],
                  *, per_minute: int = PER_MINUTE) -> None:
         self._journal, self._emit, self._say = journal, emit, say
         self._per_minute = per_minute
@@ -98,7 +98,8 @@ class Noise:
             tag = "SECURITY: " if security else ""
             self._say(f"{tag}refused {msg_type or 'message'}"
                       f"{' from ' + agent if agent else ''}"
-                      f"{' on ' + entry['key'] if key else ''}: {entry['reason']}")
+                      f"{' on ' + entry['key'] if key else ''}: {entry['reason']}",
+                      "error" if security else "warning")
 
     def ignored(self, kind: str, data: dict[str, Any]) -> None:
         """A record of a message that changes nothing (a duplicate, late or foreign status,
@@ -117,7 +118,7 @@ class Noise:
                        "left_out": self._left_out, "left_out_security": self._left_out_security}
             self._journal.append(J.REJECTED, summary, sync=False)
             self._emit("rejected", **summary)
-            self._say(summary["reason"])
+            self._say(summary["reason"], "warning")
         self._window, self._journaled, self._said = now, 0, 0
         self._left_out = self._left_out_security = 0
 

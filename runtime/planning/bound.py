@@ -30,11 +30,15 @@ from scipy.sparse import coo_matrix, vstack
 
 from runtime.cell.actions import NO_INFO, NOTHING
 from runtime.errors import PlanningError
-from runtime.planning.task import State, Task, Unit, parts_in
+from runtime.planning.task import State, Task, Unit, locations, parts_in
 
 
 @dataclass
-class _Edge:
+class Edge:
+    """One kind of action of one agent, as an arc of its walk: from node `tail` to `head`
+    ((location, kind in hand)), what it does to part counts and what it needs, teaches or
+    mounts."""
+
     agent: str
     tail: tuple[str, str]
     head: tuple[str, str]
@@ -44,9 +48,21 @@ class _Edge:
     teaches: tuple[str, str] | None = None
     guide: tuple[str, tuple[str, str]] | None = None  # (guide, the node it must reach)
     stage: tuple[str, str, str, str] | None = None  # (host kind, added, result, place) mounted
+    path: str | None = None  # the path a move takes
 
 
-def _edges(task: Task) -> list[_Edge]:
+@dataclass(frozen=True)
+class FlowBound:
+    """The flow bound and, where the least case was solved with integrality, its solution:
+    how often each agent does each kind of action (`walks`: edge, count) and where its walk
+    ends. `runtime.planning.walks` turns such a solution into a plan when it can."""
+
+    value: float | None
+    walks: tuple[tuple[Edge, int], ...] = ()
+    ends: dict[str, tuple[str, str]] = field(default_factory=dict)  # agent -> its last node
+
+
+def _edges(task: Task) -> list[Edge]:
     static, costs = task.static, task.costs
     needs = {(a[0], a[1], a[2]): a[3] for a in static if a[0] in ("needs-pick", "needs-place")}
     stages = [a[1:] for a in static if a[0] == "stage"]
@@ -56,26 +72,26 @@ def _edges(task: Task) -> list[_Edge]:
         item = needs.get((pred, agent, loc), NO_INFO)
         return None if item == NO_INFO or (agent, item) in known else (agent, item)
 
-    out: list[_Edge] = []
-    for fact in static:
+    out: list[Edge] = []
+    for fact in sorted(static):  # one order of columns, so one solution, run after run
         match fact:
             case ("can-pick", a, k, loc):
-                out.append(_Edge(a, (loc, NOTHING), (loc, k), costs[("pick-cost", a, k, loc)],
+                out.append(Edge(a, (loc, NOTHING), (loc, k), costs[("pick-cost", a, k, loc)],
                                  {(k, loc): -1}, need("needs-pick", a, loc)))
             case ("can-place", a, k, loc):
                 cost = costs[("place-cost", a, k, loc)]
                 info = need("needs-place", a, loc)
-                out.append(_Edge(a, (loc, k), (loc, NOTHING), cost, {(k, loc): 1}, info))
+                out.append(Edge(a, (loc, k), (loc, NOTHING), cost, {(k, loc): 1}, info))
                 for hk, added, result, at in stages:
                     if added == k and at == loc:
-                        out.append(_Edge(a, (loc, k), (loc, NOTHING), cost,
+                        out.append(Edge(a, (loc, k), (loc, NOTHING), cost,
                                          {(hk, loc): -1, (result, loc): 1}, info,
                                          stage=(hk, added, result, at)))
             case ("can-guide", g, a, k, loc):
                 item = needs.get(("needs-place", a, loc), NO_INFO)
                 for hk, added, result, at in stages:
                     if added == k and at == loc:
-                        out.append(_Edge(a, (loc, k), (loc, NOTHING),
+                        out.append(Edge(a, (loc, k), (loc, NOTHING),
                                          costs[("guide-cost", g, a, k, loc)],
                                          {(hk, loc): -1, (result, loc): 1},
                                          teaches=None if item == NO_INFO else (a, item),
@@ -84,7 +100,8 @@ def _edges(task: Task) -> list[_Edge]:
             case ("can-move", a, w, k):
                 for c in static:
                     if c[0] == "connects" and c[1] == w:
-                        out.append(_Edge(a, (c[2], k), (c[3], k), costs[("move-cost", a, w, k)]))
+                        out.append(Edge(a, (c[2], k), (c[3], k), costs[("move-cost", a, w, k)],
+                                         path=w))
     return out
 
 
@@ -92,7 +109,13 @@ def lower_bound(task: Task, state: State, units: list[Unit], upper: float | None
                 deadline: float | None = None) -> float | None:
     """The bound for reaching `units` from `state`: `math.inf` when even the relaxation is
     infeasible (then no plan exists), None when none could be proven by `deadline`
-    (time.monotonic()).
+    (time.monotonic()). See `flow_bound`."""
+    return flow_bound(task, state, units, upper, deadline).value
+
+
+def flow_bound(task: Task, state: State, units: list[Unit], upper: float | None = None,
+               deadline: float | None = None, openings: bool = True) -> FlowBound:
+    """The flow bound (`lower_bound`) with the least case's integral solution, if any.
 
     Learning is handled by cases rather than a big-M constraint, which would make the linear
     relaxation weak: for each set S of learnable items, the items in S are taught at least once
@@ -100,6 +123,13 @@ def lower_bound(task: Task, state: State, units: list[Unit], upper: float | None
     product stage at which it is taught first (see `_FlowProblem.solve`). The bound is the
     least case. Each case is first solved as a linear program (milliseconds); only when that
     does not reach `upper` (a known plan cost) is it solved with integrality.
+
+    Each learning case is split once more by how agents open their walks (`_openings`): an
+    agent that starts beside parts it could pick up either picks one first, and then holds it
+    until it puts it down or mounts it on a host someone else provided, or does something else
+    first, or nothing at all. The counts alone would let it mount a part on a host that only
+    its own later work provides. `openings=False` leaves that split out: a weaker bound, in
+    fewer programs.
     """
     problem = _flow_problem(task, state, units, upper)
     cases = []
@@ -110,41 +140,119 @@ def lower_bound(task: Task, state: State, units: list[Unit], upper: float | None
             if len(cases) > _MAX_CASES:
                 raise PlanningError("no lower bound", f"{len(problem.learn)} learnable items "
                                     f"are too many for the case split (at most {_MAX_CASES} cases)")
-    best = math.inf
-    for taught, first in cases:
-        value = problem.solve(taught, first, False, deadline)
+    ways = list(product(*_openings(problem, state))) if openings else [()]
+    if len(cases) * len(ways) > _MAX_CASES:  # a stronger bound is not worth that many
+        ways = [()]
+    best, walks = math.inf, None
+    for (taught, first), opening in product(cases, ways):
+        value, x = problem.solve(taught, first, False, deadline, opening)
         if value is not None and upper is not None and value < upper - _TOL:
-            value = problem.solve(taught, first, True, deadline)
+            value, x = problem.solve(taught, first, True, deadline, opening)
         if value is None:  # this case is unbounded by what we know: so is the least case
-            return None
-        best = min(best, value)
-    return best
+            return FlowBound(None)
+        if value < best:
+            best, walks = value, x
+    if walks is None:
+        return FlowBound(best)
+    counts = np.rint(walks[: len(problem.edges)]).astype(int)
+    ends = {a: n for (a, n), i in problem.node_ix.items() if walks[len(problem.edges) + i] > 0.5}
+    return FlowBound(best, tuple((e, int(c)) for e, c in zip(problem.edges, counts) if c > 0),
+                     ends)
 
 
 _MAX_CASES = 64
 _TOL = 1e-7
 
 
+@dataclass(frozen=True)
+class _Opening:
+    """One way an agent's walk may open, as constraints: each of `at_least_one` is a set of
+    edge columns whose sum is at least 1; the `never` columns are 0."""
+
+    at_least_one: tuple[tuple[int, ...], ...] = ()
+    never: tuple[int, ...] = ()
+
+
+def _openings(problem: _FlowProblem, state: State) -> list[list[_Opening]]:
+    """Per agent that starts empty-handed where parts to be mounted lie: the ways its walk may
+    open, exhaustively. For each kind k there, "picks k first": then it holds k until its
+    first place of k, so either it places k plainly somewhere, or it mounts k on a host that
+    lay at the assembly place at the start or that another agent provided there; and that
+    first place of k needs nothing it does not know at the start (it can learn nothing with
+    its hands full). Else "does something else first" (another action from its start), or
+    "does nothing" at all."""
+    edges = problem.edges
+    kinds, where = parts_in(state), locations(state)
+    lying: dict[tuple[str, str], int] = defaultdict(int)
+    for part, place in where.items():
+        lying[(kinds[part], place)] += 1
+    mounts: dict[str, set[tuple[str, str]]] = defaultdict(set)  # added kind -> (host, place)
+    for e in edges:
+        if e.stage:
+            mounts[e.stage[1]].add((e.stage[0], e.stage[3]))
+    out = []
+    for agent, node in sorted(problem.starts):
+        loc, held = node
+        if held != NOTHING:
+            continue
+        mine = [j for j, e in enumerate(edges) if e.agent == agent]
+        leaving = [j for j in mine if edges[j].tail == node]
+        picks: dict[str, list[int]] = defaultdict(list)
+        for j in leaving:
+            k = edges[j].head[1]
+            if edges[j].path is None and k in mounts and lying[(k, loc)]:
+                picks[k].append(j)
+        if not picks:
+            continue
+        ways = [_Opening(never=tuple(mine))]  # does nothing
+        others = tuple(j for j in leaving if not any(j in c for c in picks.values()))
+        ways.append(_Opening(at_least_one=(others,)))  # something else first
+        for k, first in sorted(picks.items()):
+            if any(lying[host] for host in mounts[k]):
+                continue  # a host is there already: no constraint to add, no case to split
+            plain = [j for j in mine if edges[j].tail[1] == k and edges[j].head[1] == NOTHING
+                     and edges[j].stage is None]
+            provided = [j for j, e in enumerate(edges) if e.agent != agent
+                        and any(e.delta.get(host, 0) > 0 for host in mounts[k])]
+            # nor can it learn anything before it lets go: a mount that needs what it does
+            # not know yet cannot be its first
+            informed = [j for j in mine if edges[j].tail[1] == k and edges[j].stage is not None
+                        and edges[j].needs is None]
+            ways.append(_Opening(at_least_one=(tuple(first), tuple(plain + provided),
+                                               tuple(plain + informed))))
+        if len(ways) == 2 + len(picks):  # every pick of the kinds there is constrained
+            out.append(ways)
+        else:  # "picks k first" is unconstrained for some k: fold it into "something else"
+            unconstrained = tuple(j for k, c in picks.items() if any(lying[h] for h in mounts[k])
+                                  for j in c)
+            ways[1] = _Opening(at_least_one=(others + unconstrained,))
+            out.append(ways)
+    return out
+
+
 @dataclass
 class _FlowProblem:
-    edges: list[_Edge]
+    edges: list[Edge]
     A: Any  # constraint matrix without the learning rows
     lo: np.ndarray
     hi: np.ndarray
     ub: np.ndarray  # variable upper bounds
     learn: list[tuple[str, str]]
     starts: set[tuple[str, tuple[str, str]]]  # (agent, its start node)
+    node_ix: dict[tuple[str, tuple[str, str]], int]  # (agent, node) -> its "ends here" column
 
     def solve(self, taught: set[tuple[str, str]], first: dict[tuple[str, str], tuple],
-              integral: bool, deadline: float | None = None) -> float | None:
-        """This case's bound: inf when infeasible, None when not proven by `deadline`.
+              integral: bool, deadline: float | None = None,
+              opening: tuple[_Opening, ...] = ()) -> tuple[float | None, Any]:
+        """This case's bound (inf when infeasible, None when not proven by `deadline`) and,
+        solved with integrality, the integral solution found (None without one).
 
         `first[t]` is the stage at which item t is taught first. That teaching mounts a part
         on a host whose earlier stages were mounted before anyone knew t: so each earlier
         stage is mounted at least once by an action that neither needs t nor teaches it."""
         left = 3600.0 if deadline is None else deadline - time.monotonic()
         if left <= 0:
-            return None
+            return None, None
         n_vars = len(self.ub)
         ub = self.ub.copy()
         for j, e in enumerate(self.edges):
@@ -161,6 +269,10 @@ class _FlowProblem:
             lo.append(np.array([1.0]))
             hi.append(np.array([np.inf]))
 
+        for way in opening:
+            ub[list(way.never)] = 0.0
+            for columns in way.at_least_one:
+                at_least_one(list(columns))
         for item in sorted(taught):
             teachers = [e for e in self.edges if e.teaches == item and e.stage == first[item]]
             at_least_one([j for j, e in enumerate(self.edges)
@@ -180,13 +292,13 @@ class _FlowProblem:
                                                 np.concatenate(hi)),
                    options={"mip_rel_gap": 0.0, "time_limit": left})
         if res.status == 2:  # infeasible
-            return math.inf
+            return math.inf, None
         if integral:  # the dual bound holds even when the search was stopped early
             bound = getattr(res, "mip_dual_bound", None)
             if bound is not None and np.isfinite(bound):
-                return float(bound)
+                return float(bound), res.x
         # An LP stopped early has no bound: its objective is that of a non-optimal basis.
-        return float(res.fun) if res.status == 0 and res.fun is not None else None
+        return (float(res.fun) if res.status == 0 and res.fun is not None else None), None
 
 
     def _before(self, stage: tuple[str, str, str, str]) -> list[tuple[str, str, str, str]]:
@@ -242,10 +354,10 @@ def _flow_problem(task: Task, state: State, units: list[Unit],
                    int(upper / min(costs)) + 1)
     learn = sorted({e.needs for e in edges if e.needs})
     A, lo, hi = m.matrix(len(ub))
-    return _FlowProblem(edges, A, lo, hi, np.array(ub), learn, set(start.items()))
+    return _FlowProblem(edges, A, lo, hi, np.array(ub), learn, set(start.items()), node_ix)
 
 
-def _connected(m: _Rows, ub: list[float], edges: list[_Edge], home: dict[str, str],
+def _connected(m: _Rows, ub: list[float], edges: list[Edge], home: dict[str, str],
                most: int) -> None:
     """Connectivity of each agent's walk (else an agent's work could form a loop away from
     where it stands, as if it could get there for free): a binary per (agent, location) says

@@ -283,7 +283,16 @@ def cost_table(model: CostModel, kind: str | None = None) -> dict:
         })
     return {"cell": cell.name, "computed": model.computed, "kind": chosen,
             "kind_chosen_as": "given" if kind else "heaviest", "kinds": cell.kinds(),
+            "from": sources(cell, chosen),
             "entries": entries, "cooperative": cooperative}
+
+
+def sources(cell: Cell, kind: str) -> list[str]:
+    """Where parts of `kind` come from: a raw kind's supply locations (the planner takes each
+    part from the cheapest), a product stage's assembly location."""
+    if kind in cell.parts:
+        return list(cell.parts[kind].supply)
+    return [p.at for p in cell.products.values() if kind in (s[2] for s in p.stages())]
 
 
 def guided_placements(model: CostModel) -> Iterator[tuple[tuple[str, str, str], TeamCost]]:

@@ -59,7 +59,7 @@ def validate(task: Task, steps: Iterable[Step]) -> tuple[list[PlanStep], State]:
     Raises PlanningError naming the first step that is unknown, inapplicable or not offered,
     or the goal atoms left unsatisfied.
     """
-    state, out = task.init, []
+    state, out = set(task.init), []  # changed in place: linear in the plan's length
     for i, step in enumerate(steps, 1):
         try:
             g = ground(step.action, step.args)
@@ -73,12 +73,13 @@ def validate(task: Task, steps: Iterable[Step]) -> tuple[list[PlanStep], State]:
         if g.cost_key not in task.costs:
             raise PlanningError(f"invalid plan: step {i}", f"no cost for {g.cost_key}")
         out.append(PlanStep(i, step.action, step.args, g.agents, task.costs[g.cost_key]))
-        state = g.apply(state)
+        state -= g.delete
+        state |= g.add
     unmet = sorted(task.goal - state)
     if unmet:
         shown = ", ".join("(" + " ".join(a) + ")" for a in unmet[:3])
         raise PlanningError("invalid plan", f"goal not reached: {shown}")
-    return out, state
+    return out, frozenset(state)
 
 
 def describe(step: PlanStep) -> str:

@@ -119,6 +119,7 @@ class Timeline:
         self.cell = cell
         self._order = _Order()
         self._end: dict[int, float] = {}
+        self._free: dict[str, float] = {}  # agent -> when its last step ends
         self.makespan = 0.0
 
     def add(self, steps: list[PlanStep]) -> float:
@@ -127,18 +128,26 @@ class Timeline:
             start = max((self._end[i] for i in self._order.add(s)), default=0.0)
             self._end[s.index] = start + self.cell.duration(s.action)
             self.makespan = max(self.makespan, self._end[s.index])
+            for a in s.agents:
+                self._free[a] = self._end[s.index]
         return self.makespan
 
     def finish(self, steps: list[PlanStep]) -> float:
         """The makespan the plan would have with `steps` appended; nothing is kept."""
-        makespan, self._order.undo = self.makespan, []
+        return self.trial(steps)[0]
+
+    def trial(self, steps: list[PlanStep]) -> tuple[float, float]:
+        """The makespan the plan would have with `steps` appended, and the sum over agents of
+        when each would be done with its work (how soon the next work could start); nothing
+        is kept."""
+        makespan, free, self._order.undo = self.makespan, dict(self._free), []
         try:
-            return self.add(steps)
+            return self.add(steps), sum(self._free.values())
         finally:
             self._order.rollback()
             for s in steps:
                 self._end.pop(s.index, None)
-            self.makespan = makespan
+            self.makespan, self._free = makespan, free
 
 
 def schedule(cell: Cell, steps: Iterable[PlanStep]) -> Schedule:

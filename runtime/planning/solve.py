@@ -34,6 +34,7 @@ import time
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import replace
+from typing import TYPE_CHECKING
 
 from runtime.cell.actions import BY_NAME, PREDICATES, Atom, ground
 from runtime.cell.model import Cell
@@ -44,7 +45,7 @@ from runtime.planning.backends.popf import Popf
 from runtime.planning.costs import CostModel
 from runtime.planning.diagnose import blocked, explain_unreachable
 from runtime.planning.plan import Plan, PlanStep, Step, validate
-from runtime.planning.schedule import Timeline
+from runtime.planning.schedule import Timeline, schedule
 from runtime.planning.task import (
     Frontier,
     State,
@@ -53,14 +54,20 @@ from runtime.planning.task import (
     achieved,
     bind_units,
     build_task,
+    kind_chain,
     knowledge_of,
+    locations,
     part_index,
+    parts_in,
 )
+
+if TYPE_CHECKING:
+    from runtime.planning.bound import FlowBound
 
 PLANNERS = ("fd-opt", "fd-mono", "lama", "popf")
 OBJECTIVES = ("cost", "makespan", "balanced")
 _CACHE_SIZE = 512
-_SOLVED: OrderedDict[tuple, BackendResult] = OrderedDict()  # unit task -> A*'s result
+_SOLVED: OrderedDict[tuple, BackendResult] = OrderedDict()  # unit task -> A*'s plan or proof
 # A gap this small is float noise (sums of costs, the MILP solver's own 1e-6 gap), not a cost
 # difference; relative to the cost for long plans, whose sums carry more of it.
 PROOF_TOLERANCE = 1e-6
@@ -97,8 +104,9 @@ def solve(cell: Cell, state: State, units: list[Unit], *, planner: str = "fd-opt
     if cause:
         raise NoPlanError("no plan", cause)
     full = build_task(cell, model, state, [(u, bindings[i]) for i, u in enumerate(units)])
-    if planner == "fd-opt":
-        plan = _by_unit(cell, model, state, units, bindings, deadline, time_limit, say, objective)
+    if planner == "fd-opt":  # it binds each unit to the part from the source it chose
+        plan = _by_unit(cell, model, state, units, dict(bindings), deadline, time_limit, say,
+                        objective)
     else:
         backend = Popf(cell.execution.durations) if planner == "popf" else FastDownward()
         reason = backend.available()
@@ -107,28 +115,57 @@ def solve(cell: Cell, state: State, units: list[Unit], *, planner: str = "fd-opt
         say(f"{planner}: searching the whole task ({len(units)} units)")
         result = backend.solve(full, deadline - time.monotonic(), optimal=planner == "fd-mono")
         plan = _result_plan(full, result, planner, cell, model, state, units, time_limit)
-    plan.bindings, plan.objective = bindings, objective
-    if time.monotonic() < deadline:
-        say("bound: solving the flow relaxation")
-        _settle(plan, _lower_bound(full, state, units, plan.total_cost, deadline, say),
-                "the flow lower bound")
+        plan.bindings = bindings
+    plan.objective = objective
+    # The plain relaxation first: where its own solution can be carried out, that plan meets
+    # it and the case split of the openings (more programs) is not needed. A plan chosen for
+    # time is dearer by design: the stronger bound would not make it optimal.
+    for openings in (False, True) if objective == "cost" else (False,):
+        if plan.optimal or time.monotonic() >= deadline:
+            break
+        say(f"bound: solving the flow relaxation{' by openings' if openings else ''}")
+        flow = _flow_bound(full, state, units, plan.total_cost, deadline, say, openings)
+        _settle(plan, flow.value, "the flow lower bound")
+        if not plan.optimal and planner == "fd-opt" and flow.walks:
+            walked = _walked(cell, model, full, state, units, flow)
+            if walked is not None and _better(walked, plan, objective, cell):
+                say(f"bound: the relaxation's own solution is a plan, cost "
+                    f"{walked.total_cost:.6f} (was {plan.total_cost:.6f})")
+                walked.lower_bound = plan.lower_bound
+                _settle(walked, flow.value, "the flow lower bound")
+                plan = walked
     left = deadline - time.monotonic()
-    if not plan.optimal and planner == "fd-opt" and left > 1 and len(units) <= _MONO_UNITS:
+    # A cost-optimal whole-task search can settle a cost plan; a plan chosen for time is
+    # dearer by design, and the search would only spend the rest of the time (and memory).
+    if not plan.optimal and planner == "fd-opt" and objective == "cost" and left > 1 and \
+            len(units) <= _MONO_UNITS:
         say(f"fd-opt: gap {plan.total_cost - (plan.lower_bound or 0.0):.6f}; "
             f"monolithic A* for the remaining {left:.0f} s")
         mono = FastDownward().solve(full, left, optimal=True)
         if mono.status is BackendStatus.SOLVED:
-            other = _result_plan(full, mono, planner, cell, model, state, units, time_limit)
+            other = _result_plan(full, mono, planner, cell, model, state, units, time_limit,
+                                 bound_holds=_interchangeable(cell, state, units))
             if other.total_cost < plan.total_cost:  # exact costs decide, not A*'s integers
                 other.bindings = bindings
                 _settle(other, plan.lower_bound, "the flow lower bound")
                 plan = other
-        _settle(plan, mono.lower_bound, "the monolithic A* bound")
+        if _interchangeable(cell, state, units):  # else it bounds only plans of `bindings`
+            _settle(plan, mono.lower_bound, "the monolithic A* bound")
     if not plan.optimal:
         bound = "none" if plan.lower_bound is None else f"{plan.lower_bound:.6f}"
         plan.detail = f"not proven optimal: cost {plan.total_cost:.6f}, lower bound {bound}"
     plan.seconds = time.monotonic() - start
     return plan
+
+
+def _better(plan: Plan, than: Plan, objective: str, cell: Cell) -> bool:
+    """Whether `plan` is preferable to `than` as a whole: cheaper for `cost`; for the time
+    objectives no longer and cheaper (a cost-optimal plan that is also as short)."""
+    cheaper = plan.total_cost < than.total_cost and not gap_closed(than.total_cost,
+                                                                    plan.total_cost)
+    if objective == "cost" or not cheaper:
+        return cheaper
+    return schedule(cell, plan.steps).makespan <= schedule(cell, than.steps).makespan
 
 
 def gap_closed(cost: float, bound: float | None) -> bool:
@@ -148,15 +185,36 @@ def _settle(plan: Plan, bound: float | None, source: str) -> None:
         plan.optimal, plan.detail = True, f"proven optimal: cost equals {source}"
 
 
-def _lower_bound(full: Task, state: State, units: list[Unit], upper: float, deadline: float,
-                 say: Progress) -> float | None:
-    from runtime.planning.bound import lower_bound  # scipy's MILP loads only when a bound is asked for
+def _flow_bound(full: Task, state: State, units: list[Unit], upper: float, deadline: float,
+                say: Progress, openings: bool) -> FlowBound:
+    # scipy's MILP loads only when a bound is asked for
+    from runtime.planning.bound import FlowBound, flow_bound
 
     try:
-        return lower_bound(full, state, units, upper, deadline)
+        return flow_bound(full, state, units, upper, deadline, openings)
     except PlanningError as err:  # no bound is no reason to withhold the plan
         say(f"bound: {err}")
+        return FlowBound(None)
+
+
+def _walked(cell: Cell, model: CostModel, full: Task, state: State, units: list[Unit],
+            flow: FlowBound) -> Plan | None:
+    """The flow relaxation's solution carried out as a plan (`walks.plan_from_walks`),
+    validated, with each unit bound to a part that reaches it; None when it cannot be."""
+    from runtime.planning.walks import plan_from_walks
+
+    found = plan_from_walks(full, state, flow, cell.execution.durations)
+    if found is None:
         return None
+    try:
+        steps, final = validate(build_task(cell, model, state, []), found)
+    except PlanningError:
+        return None
+    bindings = bind_units(cell, final, units)
+    if len(bindings) < len(units) or not all(achieved(final, u, bindings[i])
+                                            for i, u in enumerate(units)):
+        return None
+    return Plan(steps, "fd-opt", False, None, 0.0, final, bindings=bindings)
 
 
 def _by_unit(cell: Cell, model: CostModel, state: State, units: list[Unit],
@@ -168,19 +226,26 @@ def _by_unit(cell: Cell, model: CostModel, state: State, units: list[Unit],
     repeat up to part names; a repeated task reuses its plan instead of searching again (also
     across calls: replanning at run time meets the same tasks again).
 
-    Each unit has candidate plans: A*'s, and A*'s with each agent it used left out of this
-    unit (other allocations, each optimal for its task). The objective picks among them by
-    their exact cost and by when they would finish on the schedule so far (`_choose`).
+    Each unit has candidate plans: A*'s for its bound part and, where that part's kind is
+    supplied at several places, for an untouched part at each other place (the sources); then,
+    for the cheapest source, A*'s with each agent it used left out of this unit (other
+    allocations, each optimal for its task). The objective picks among them by their exact
+    cost and by when they would finish on the schedule so far (`_choose`); the unit is bound
+    to the chosen part (`bindings` is updated).
+
+    For the time objectives a unit whose product is made away from its goal is planned in two
+    legs, made and delivered, and each delivery comes after the next unit is made (`_legs`):
+    an agent can then fetch the next cycle's parts before it carries this cycle's product
+    away, and a delivery may go to whichever agent is free.
     """
     start, steps = time.monotonic(), []
     frontier, timeline = Frontier(cell, state), Timeline(cell)
     without: dict[str, CostModel] = {}  # agent -> the model with that agent left out
     bound: float | None = None
 
-    def unit_plan(m: CostModel, j: int, parts: set[str],
+    def unit_plan(m: CostModel, j: int, leg: Unit, host: str, parts: set[str],
                   cap: float = math.inf) -> tuple[Task, dict, BackendResult]:
-        sub, names = _canonical(build_task(cell, m, frontier.substate(parts),
-                                           [(units[j], bindings[j])]))
+        sub, names = _canonical(build_task(cell, m, frontier.substate(parts), [(leg, host)]))
         key = _key(sub)
         result = _SOLVED.get(key)
         if result is not None:
@@ -189,54 +254,104 @@ def _by_unit(cell: Cell, model: CostModel, state: State, units: list[Unit],
         left = min(deadline - time.monotonic(), cap)
         result = FastDownward().solve(sub, left, optimal=True) if left > 0 else \
             BackendResult(BackendStatus.TIMEOUT)
-        say(f"fd-opt: unit {j + 1}/{len(units)} ({units[j].kind} at {units[j].at}"
+        say(f"fd-opt: unit {j + 1}/{len(units)} ({leg.kind} at {leg.at}"
             f"{'' if m is model else ', another allocation'}) {result.status} in "
             f"{result.seconds:.2f} s")
-        if result.status is BackendStatus.SOLVED:
+        if result.status in (BackendStatus.SOLVED, BackendStatus.UNSOLVABLE):  # both final
             _SOLVED[key] = result
             if len(_SOLVED) > _CACHE_SIZE:
                 _SOLVED.popitem(last=False)
         return sub, names, result
 
-    for j, unit in enumerate(units):
-        if j:  # every earlier unit is achieved now, and its part stays out of later tasks
-            frontier.retire(bindings[j - 1])
-        if frontier.achieved(unit, bindings[j]):
+    legs = _legs(cell, units, objective)
+    for j, leg, last in legs:
+        if frontier.achieved(leg, bindings[j]):
+            if last:  # achieved: its part stays out of later tasks
+                frontier.retire(bindings[j])
             continue
         if deadline - time.monotonic() <= 0:
             raise PlanningError(f"no plan found within {time_limit:g} s", f"the time ran out "
                                 f"at unit {j + 1} of {len(units)} (not proven impossible)")
-        parts = frontier.task_parts([bindings[j]])
-        sub, names, result = unit_plan(model, j, parts)
-        if result.status is BackendStatus.UNSOLVABLE:
-            raise NoPlanError("no plan", explain_unreachable(cell, model, frontier.state, units[j:]))
-        if result.status is BackendStatus.TIMEOUT:
-            raise PlanningError(f"no plan found within {time_limit:g} s", f"the time ran out "
-                                f"at unit {j + 1} of {len(units)} (not proven impossible)")
-        if result.status is not BackendStatus.SOLVED:
-            raise PlanningError(f"no plan found for unit {j + 1} of {len(units)}", result.detail)
-        bound = result.lower_bound
-        # every candidate is a plan for this very task (the same parts, the same names)
-        candidates = [_real(sub, result.steps, names, len(steps))]
-        for agent in sorted({a for st in candidates[0] for a in st.agents}):
-            if objective == "cost" and not _replaceable(agent, candidates[0], sub):
+        hosts = [bindings[j]]
+        if frontier.untouched(bindings[j]):  # the other sources of its kind
+            here = frontier.where[bindings[j]]
+            hosts += [p for p in frontier.lowest_free(frontier.kinds[bindings[j]],
+                                                      set(bindings.values()))
+                      if frontier.where[p] != here]
+        sources = []  # (host, its parts, its task, the way back to real names, A*'s result)
+        for host in hosts:
+            parts = frontier.task_parts([host])
+            sources.append((host, parts, *unit_plan(model, j, leg, host, parts)))
+        solved = [s for s in sources if s[4].status is BackendStatus.SOLVED]
+        if not solved:
+            statuses = {s[4].status for s in sources}
+            if statuses == {BackendStatus.UNSOLVABLE}:
+                raise NoPlanError("no plan", explain_unreachable(cell, model, frontier.state,
+                                                                 units[j:]))
+            if BackendStatus.TIMEOUT in statuses:
+                raise PlanningError(f"no plan found within {time_limit:g} s", f"the time ran "
+                                    f"out at unit {j + 1} of {len(units)} (not proven impossible)")
+            raise PlanningError(f"no plan found for unit {j + 1} of {len(units)}",
+                                sources[0][4].detail)
+        # A*'s bound for the unit: the least over its sources, when every source has one
+        bound = min((s[4].lower_bound for s in sources), default=None) if all(
+            s[4].lower_bound is not None for s in sources) else None
+        # each candidate: (its part, a plan for its task in real names)
+        candidates = [(host, _real(sub, result.steps, names, len(steps)))
+                      for host, _, sub, names, result in solved]
+        host, parts, sub, names, result = min(
+            solved, key=lambda s: sum(st.cost for st in _real(s[2], s[4].steps, s[3], 0)))
+        first = next(c for h, c in candidates if h == host)
+        for agent in sorted({a for st in first for a in st.agents}):
+            if objective == "cost" and not _replaceable(agent, first, sub):
                 continue  # no equally cheap allocation without it: no tie to break
             if agent not in without:
                 without[agent] = replace(model, unavailable=model.unavailable | {agent}, memo={})
             # optional: a search may not take the time the remaining units need
-            _, _, alt = unit_plan(without[agent], j, parts, max(0.5, 3 * result.seconds))
+            _, _, alt = unit_plan(without[agent], j, leg, host, parts,
+                                 max(0.5, 3 * result.seconds))
             if alt.status is BackendStatus.SOLVED:
-                candidates.append(_real(sub, alt.steps, names, len(steps)))
-        chosen = _choose(candidates, timeline, objective, cell)
+                candidates.append((host, _real(sub, alt.steps, names, len(steps))))
+        bindings[j], chosen = _choose(candidates, timeline, objective, cell,
+                                      final=(j, leg, last) == legs[-1])
         timeline.add(chosen)
         for step in chosen:  # carry the whole state forward
             frontier.apply(step.action, step.args)
         steps += chosen
-    plan = Plan(steps, "fd-opt", False, None, time.monotonic() - start, frontier.state)
-    # One unit planned over interchangeable parts: A*'s bound for it bounds the whole task.
-    if len(units) - sum(achieved(state, u, bindings[i]) for i, u in enumerate(units)) <= 1:
-        _settle(plan, 0.0 if not steps else bound, "the A* bound")
+        if last:
+            frontier.retire(bindings[j])
+    plan = Plan(steps, "fd-opt", False, None, time.monotonic() - start, frontier.state,
+                bindings=bindings)
+    # One unit planned over interchangeable parts, every source searched: A*'s bound for it
+    # bounds the whole task.
+    if not steps:
+        _settle(plan, 0.0, "the A* bound")
+    elif len(legs) == 1 and _interchangeable(cell, state, units, every_source=True):
+        _settle(plan, bound, "the A* bound")
     return plan
+
+
+def _legs(cell: Cell, units: list[Unit], objective: str) -> list[tuple[int, Unit, bool]]:
+    """The order in which `_by_unit` plans: (unit index, the goal of this leg, whether it is
+    the unit's last leg). For `cost`, each unit whole, in order. For the time objectives, a
+    product unit whose goal is not its assembly place is split into made there and delivered,
+    and each delivery follows the making of the next unit."""
+    if objective == "cost":
+        return [(j, u, True) for j, u in enumerate(units)]
+    made_at = {after: p.at for p in cell.products.values() for _, _, after in p.stages()}
+    out, waiting = [], None
+    for j, unit in enumerate(units):
+        place = made_at.get(unit.kind)
+        if place is None or place == unit.at:
+            out.append((j, unit, True))
+            continue
+        out.append((j, Unit(unit.kind, place), False))
+        if waiting is not None:
+            out.append(waiting)
+        waiting = (j, unit, True)
+    if waiting is not None:
+        out.append(waiting)
+    return out
 
 
 def _replaceable(agent: str, steps: list[PlanStep], task: Task) -> bool:
@@ -260,23 +375,29 @@ def _real(sub: Task, found: list[Step], names: dict[str, str], done: int) -> lis
             for i, st in enumerate(checked, 1)]
 
 
-def _choose(candidates: list[list[PlanStep]], timeline: Timeline, objective: str,
-            cell: Cell) -> list[PlanStep]:
+def _choose(candidates: list[tuple[str, list[PlanStep]]], timeline: Timeline, objective: str,
+            cell: Cell, final: bool = False) -> tuple[str, list[PlanStep]]:
     """The candidate the objective prefers. `cost`: the cheapest, and among the equally cheap
     (exact costs, within float noise) the one that ends the schedule soonest; `makespan`: the
     one that ends it soonest, then the cheapest; `balanced`: the least cost + w * end time,
-    w the cell's cost per second of work (`time_weight`)."""
+    w the cell's cost per second of work (`time_weight`). Among candidates that end at the
+    same time, the one that leaves the agents free soonest (the sum of the times each agent
+    is done) comes first: the next unit starts from there; for the `final` leg, nothing
+    starts from there and the cheaper comes first."""
     scored = []
-    for steps in candidates:
-        cost, end = sum(st.cost for st in steps), timeline.finish(steps)
-        scored.append((cost, end, steps))
-    cheapest = min(c for c, _, _ in scored)
+    for candidate in candidates:
+        steps = candidate[1]
+        end, free = timeline.trial(steps)
+        cost = sum(st.cost for st in steps)
+        scored.append((cost, end, cost if final else free, candidate))
+    cheapest = min(x[0] for x in scored)
     if objective == "cost":
-        return min((x for x in scored if gap_closed(x[0], cheapest)), key=lambda x: x[1])[2]
+        return min((x for x in scored if gap_closed(x[0], cheapest)),
+                   key=lambda x: x[1:3])[3]
     if objective == "makespan":
-        return min(scored, key=lambda x: (x[1], x[0]))[2]
+        return min(scored, key=lambda x: (x[1], x[2], x[0]))[3]
     w = time_weight(cell)
-    return min(scored, key=lambda x: x[0] + w * x[1])[2]
+    return min(scored, key=lambda x: (x[0] + w * x[1], x[2]))[3]
 
 
 def time_weight(cell: Cell) -> float:
@@ -320,7 +441,10 @@ def _renamed(action: str, args: tuple[str, ...], parts: dict[str, str]) -> tuple
 
 
 def _result_plan(full: Task, result: BackendResult, planner: str, cell: Cell, model: CostModel,
-                 state: State, units: list[Unit], time_limit: float) -> Plan:
+                 state: State, units: list[Unit], time_limit: float,
+                 bound_holds: bool = True) -> Plan:
+    """The plan a whole-task search found; its A* bound counts only where `bound_holds`
+    (`_interchangeable`)."""
     if result.status is BackendStatus.UNSOLVABLE:
         raise NoPlanError("no plan", explain_unreachable(cell, model, state, units))
     if result.status is BackendStatus.TIMEOUT:
@@ -330,5 +454,27 @@ def _result_plan(full: Task, result: BackendResult, planner: str, cell: Cell, mo
         raise PlanningError(f"{planner} found no plan", f"{result.detail} (not proven impossible)")
     steps, final = validate(full, [Step(s.action, s.args) for s in result.steps])
     plan = Plan(steps, planner, False, None, result.seconds, final, result.detail)
-    _settle(plan, result.lower_bound, "the A* bound")
+    if bound_holds:
+        _settle(plan, result.lower_bound, "the A* bound")
     return plan
+
+
+def _interchangeable(cell: Cell, state: State, units: list[Unit], *,
+                     every_source: bool = False) -> bool:
+    """Whether the parts bound to the units are as good as any others, so that a search's
+    bound for the bound task bounds the real problem: every part that could serve a unit is
+    an untouched supply part of the unit's host kind, all at one place (or at several, when
+    `every_source` was searched). A part already in play, or a second source, could make
+    another binding cheaper."""
+    kinds, where = parts_in(state), locations(state)
+    for unit in set(units):
+        chain = kind_chain(cell, unit.kind)
+        places = set()
+        for part, kind in kinds.items():
+            if kind in chain:
+                if kind != chain[0] or where.get(part) not in cell.parts[kind].supply:
+                    return False
+                places.add(where[part])
+        if len(places) > 1 and not every_source:
+            return False
+    return True

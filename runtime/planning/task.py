@@ -44,11 +44,14 @@ def part_index(name: str) -> tuple[str, int]:
 
 
 def initial_state(cell: Cell, cycles: int = 1) -> State:
-    """Parts (`count` per cycle, named `<kind>_<i>`), agents at their start, initial I_k."""
+    """Parts (`count` per cycle at each supply location, named `<kind>_<i>`, numbered location
+    by location), agents at their start, initial I_k."""
     atoms: set[Atom] = set()
     for kind, part in cell.parts.items():
-        for i in range(1, part.count * cycles + 1):
-            atoms |= {("at", f"{kind}_{i}", part.at), ("kind", f"{kind}_{i}", kind)}
+        n = part.count * cycles
+        for j, place in enumerate(part.supply):
+            for i in range(j * n + 1, (j + 1) * n + 1):
+                atoms |= {("at", f"{kind}_{i}", place), ("kind", f"{kind}_{i}", kind)}
     for name, agent in cell.agents.items():
         atoms |= {("agent-at", name, agent.at), ("carries", name, NOTHING), ("knows", name, NO_INFO)}
         atoms |= {("knows", name, item) for item in agent.knows}
@@ -57,7 +60,8 @@ def initial_state(cell: Cell, cycles: int = 1) -> State:
 
 def with_supply(cell: Cell, state: State, units: Iterable[Unit]) -> State:
     """The state plus fresh parts for `units` at their supply locations (an order at run time
-    comes with its material), numbered after the parts already there."""
+    comes with its material; one part at each supply location of its kind, so that the
+    planner can still take the cheapest), numbered after the parts already there."""
     atoms = set(state)
     top: dict[str, int] = {}
     for atom in state:
@@ -69,9 +73,10 @@ def with_supply(cell: Cell, state: State, units: Iterable[Unit]) -> State:
                         if unit.kind in [s[2] for s in p.stages()]), None)
         chain = [product.host, *product.add] if product else [unit.kind]
         for kind in chain:
-            top[kind] = top.get(kind, 0) + 1
-            name = f"{kind}_{top[kind]}"
-            atoms |= {("at", name, cell.parts[kind].at), ("kind", name, kind)}
+            for place in cell.parts[kind].supply:
+                top[kind] = top.get(kind, 0) + 1
+                name = f"{kind}_{top[kind]}"
+                atoms |= {("at", name, place), ("kind", name, kind)}
     return frozenset(atoms)
 
 
@@ -129,12 +134,12 @@ def bind_units(cell: Cell, state: State, units: Iterable[Unit],
             continue
         if unit not in ranked:
             chain = kind_chain(cell, unit.kind)
-            home = cell.parts[chain[0]].at
+            home = cell.parts[chain[0]].supply
 
             def progress(p: str, unit: Unit = unit, chain: list[str] = chain,
-                         home: str = home) -> tuple:
+                         home: tuple[str, ...] = home) -> tuple:
                 return (-int(kinds[p] == unit.kind and where.get(p) == unit.at),
-                        -chain.index(kinds[p]), -int(where.get(p) != home), part_index(p)[1])
+                        -chain.index(kinds[p]), -int(where.get(p) not in home), part_index(p)[1])
 
             ranked[unit] = (sorted((p for p, k in kinds.items() if k in chain), key=progress), 0)
         order, next_ = ranked[unit]
@@ -164,8 +169,8 @@ class Frontier:
     task costs what that task holds, not what the whole state holds.
 
     A part is *in play* once it has left its supply location (or has become a product stage);
-    untouched supply parts are interchangeable and are handed out lowest index first. Parts of
-    finished units are retired: later tasks leave them alone.
+    untouched supply parts of one kind at one place are interchangeable and are handed out
+    lowest index first. Parts of finished units are retired: later tasks leave them alone.
     """
 
     def __init__(self, cell: Cell, state: State) -> None:
@@ -178,11 +183,15 @@ class Frontier:
         self.retired: set[str] = set()
         self.active: set[str] = set()  # in play, not retired
         self._untouched: set[str] = set()
-        # per raw kind: its parts by index, and where the lowest untouched one may be
-        self._supply: dict[str, list[str]] = {}
+        # per (raw kind, supply location): the parts lying there at the start, by index, and
+        # where the lowest untouched one may be
+        self._supply: dict[tuple[str, str], list[str]] = {}
+        self._home: dict[str, tuple[str, str]] = {}
         for p in sorted(self.kinds, key=lambda p: part_index(p)[1]):
-            if self.kinds[p] in cell.parts:
-                self._supply.setdefault(self.kinds[p], []).append(p)
+            kind, place = self.kinds[p], self.where.get(p)
+            if kind in cell.parts and place in cell.parts[kind].supply:
+                self._supply.setdefault((kind, place), []).append(p)
+                self._home[p] = (kind, place)
         self._rank = {p: i for parts in self._supply.values() for i, p in enumerate(parts)}
         self._first = dict.fromkeys(self._supply, 0)
         for p in self.kinds:
@@ -190,11 +199,11 @@ class Frontier:
 
     def _classify(self, part: str) -> None:
         kind = self.kinds.get(part)
-        raw = kind in self.cell.parts
-        untouched = raw and self.where.get(part) == self.cell.parts[kind].at
+        home = self._home.get(part)
+        untouched = home is not None and home == (kind, self.where.get(part))
         if untouched and part not in self._untouched:
             self._untouched.add(part)
-            self._first[kind] = min(self._first[kind], self._rank[part])
+            self._first[home] = min(self._first[home], self._rank[part])
         elif not untouched:
             self._untouched.discard(part)
         if kind is not None and not untouched and part not in self.retired:
@@ -229,24 +238,35 @@ class Frontier:
         self.retired.add(part)
         self.active.discard(part)
 
-    def _lowest_free(self, kind: str, chosen: set[str]) -> str | None:
-        parts, i = self._supply.get(kind, []), self._first.get(kind, 0)
-        while i < len(parts) and parts[i] not in self._untouched:
-            i += 1
-        if kind in self._first:
-            self._first[kind] = i
-        return next((p for p in parts[i:] if p in self._untouched and p not in chosen), None)
+    def lowest_free(self, kind: str, chosen: AbstractSet[str]) -> list[str]:
+        """The lowest untouched part of raw `kind` not in `chosen` at each of its supply
+        locations that still has one."""
+        out = []
+        for place in self.cell.parts[kind].supply:
+            key = (kind, place)
+            parts, i = self._supply.get(key, []), self._first.get(key, 0)
+            while i < len(parts) and parts[i] not in self._untouched:
+                i += 1
+            if key in self._first:
+                self._first[key] = i
+            free = next((p for p in parts[i:] if p in self._untouched and p not in chosen), None)
+            if free is not None:
+                out.append(free)
+        return out
+
+    def untouched(self, part: str) -> bool:
+        """Whether `part` still lies where it was supplied."""
+        return part in self._untouched
 
     def task_parts(self, hosts: Iterable[str]) -> set[str]:
         """The parts a task for `hosts` needs: every active part, the hosts, and one untouched
-        supply part of each kind still to be mounted on a host."""
+        supply part of each kind still to be mounted on a host, at each of its supply
+        locations (so that the search picks the cheaper source)."""
         hosts = list(hosts)
         chosen = self.active | set(hosts)
         for host in hosts:
             for added in stages_left(self.cell, self.kinds[host]):
-                free = self._lowest_free(added, chosen)
-                if free is not None:
-                    chosen.add(free)
+                chosen.update(self.lowest_free(added, chosen))
         return chosen - self.retired
 
     def substate(self, parts: Iterable[str]) -> State:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+import signal
 import subprocess
 import time
 from pathlib import Path
@@ -16,6 +18,7 @@ from runtime.bus.messages import Command, Query
 from runtime.bus.session import ZenohBus
 from runtime.cli import main
 from runtime.errors import ShopfloorError
+from tests.support.notify import NotifySocket
 from tests.support.processes import CELL, SHOPFLOOR, Monitor, endpoint, read_line, spawn, stop, wait_until
 
 
@@ -267,3 +270,23 @@ def test_agent_config_reads_a_bus_file_beside_it(tmp_path: Path) -> None:
     path.write_text("cell: c\nheartbeat_period: 0.2\n")
     with pytest.raises(ShopfloorError, match="agent: required"):
         AgentConfig.load(path)
+
+
+def test_the_agent_is_a_notify_service(tmp_path: Path, free_port) -> None:
+    """`shopfloor agent` under Type=notify: READY once it accepts commands, pings from its
+    wait loop, STOPPING on SIGTERM."""
+    sock = NotifySocket(str(tmp_path / "notify"))
+    path = agent_config(tmp_path, {"mode": "peer", "listen": [endpoint(free_port())]})
+    env = {**os.environ, "NOTIFY_SOCKET": sock.address, "WATCHDOG_USEC": "400000"}
+    proc = subprocess.Popen([*SHOPFLOOR, "agent", "sim", "--config", str(path)], cwd=tmp_path,
+                            env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        got = sock.until_pinged(proc)
+        assert got and got[0].startswith("READY=1\nSTATUS=sim robot1"), got
+        assert got.count("WATCHDOG=1") >= 3
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(15) == 0
+        assert "STOPPING=1" in [m for _, m in sock.messages(0.2)]
+    finally:
+        stop(proc)
+        sock.close()

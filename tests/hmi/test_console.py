@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import json
 import os
 import shlex
 import shutil
 import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -14,11 +16,13 @@ import pytest
 import yaml
 
 from agents.human import PROBLEM_REASON
-from hmi.console import ConsoleResponder
+from hmi.console import ConsoleResponder, WorkerTerminal
 from runtime.bus.config import BusConfig
 from runtime.bus.messages import Command
 from runtime.bus.session import ZenohBus
-from tests.support.processes import CELL, REPO, SHOPFLOOR, Monitor, endpoint, wait_until
+from tests.runtime.cli.support import LOG_LINE
+from tests.runtime.cli.support import Terminal as PseudoTerminal
+from tests.support.processes import CELL, REPO, SHOPFLOOR, Monitor, endpoint, stop, wait_until
 
 
 def command(action_id: str) -> Command:
@@ -98,6 +102,7 @@ def test_console_in_a_real_terminal(tmp_path, free_port) -> None:
     config.write_text(yaml.safe_dump({
         "cell": CELL, "agent": "human1", "heartbeat_period": 0.2,
         "bus": {"mode": "peer", "listen": [endpoint(port)]},
+        "journal": str(tmp_path / "human1.journal"),  # a fresh agent: no earlier run's t1
     }))
     socket = f"shopfloor-test-{uuid.uuid4().hex[:8]}"
     tmux = ["tmux", "-L", socket]
@@ -188,7 +193,8 @@ def test_a_console_process_without_input_fails_orders_at_once(tmp_path, free_por
     config = tmp_path / "human1.yaml"
     config.write_text(yaml.safe_dump({
         "cell": CELL, "agent": "human1", "heartbeat_period": 0.2,
-        "bus": {"mode": "peer", "listen": [endpoint(port)]}}))
+        "bus": {"mode": "peer", "listen": [endpoint(port)]},
+        "journal": str(tmp_path / "human1.journal")}))
     proc = subprocess.Popen(
         [*SHOPFLOOR, hmi, "--config", str(config)], cwd=REPO, text=True,
         stdout=subprocess.PIPE, stderr=subprocess.PIPE,
@@ -209,3 +215,72 @@ def test_a_console_process_without_input_fails_orders_at_once(tmp_path, free_por
         out, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err
     assert "Traceback" not in err
+    if hmi == "console":  # the dialogue alone on stdout, the process's log on stderr
+        assert "ORDER 2 [n2]" in out and not any(LOG_LINE.match(line) for line in
+                                                 out.splitlines()), out
+        assert all(LOG_LINE.match(line) for line in err.splitlines()), err
+
+
+@pytest.mark.slow
+def test_run_with_the_console_keeps_the_log_off_the_workers_terminal(tmp_path, free_port):
+    """`shopfloor run --human console` on a real pseudo-terminal that is stdin and stderr:
+    the orders and answers are alone on it, the log goes to <journal>.log, and the worker
+    finishes the run by typing."""
+    term = PseudoTerminal()
+    report = tmp_path / "report.json"
+    with open(report, "w") as out:
+        proc = subprocess.Popen(
+            [*SHOPFLOOR, "run", "domains/paper_cell", "--sim-agents", "--human", "console",
+             "--listen", endpoint(free_port()), "--journal", str(tmp_path / "cell.journal"),
+             "--json"], cwd=REPO, stdin=term.slave, stdout=out, stderr=term.slave,
+            start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    term.release_slave()
+    answered = 0
+    try:
+        deadline = time.monotonic() + 60
+        while proc.poll() is None and time.monotonic() < deadline:
+            orders = term.screen().count("ORDER ")
+            if orders > answered:  # a new order on screen: the worker answers it
+                term.type("finish")
+                answered = orders
+            time.sleep(0.05)
+        assert proc.wait(10) == 0, term.screen()[-2000:]
+    finally:
+        stop(proc)
+        screen = term.screen()
+        term.close()
+    log = (tmp_path / "cell.log").read_text()
+    assert f"the daemon logs to {tmp_path / 'cell.log'}" in screen
+    assert answered > 0 and screen.count("Got it, finished.") == answered
+    assert not [line for line in screen.splitlines() if LOG_LINE.match(line)], screen
+    assert "[run] ->" not in screen and "[run] -> " in log
+    assert all(LOG_LINE.match(line) for line in log.splitlines()), log[-2000:]
+    rep = json.loads(report.read_text())
+    assert rep["goal_reached"] and answered == sum("worker" in e["agents"]
+                                                   for e in rep["executed"])
+
+
+def test_run_refuses_the_console_without_a_terminal():
+    done = subprocess.run([*SHOPFLOOR, "run", "domains/paper_cell", "--sim-agents", "--human",
+                           "console"], cwd=REPO, stdin=subprocess.DEVNULL, capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 1 and "Traceback" not in done.stderr
+    assert "--human console: standard input is not a terminal" in done.stderr
+    assert "shopfloor console --config" in done.stderr
+
+
+def test_the_workers_terminal_knows_whether_a_descriptor_writes_to_it():
+    """What decides where `run --human console` logs: stderr on the worker's terminal
+    itself (the log must go elsewhere), on another terminal or a pipe (it may stay)."""
+    ours, other = PseudoTerminal(), PseudoTerminal()
+    r, w = os.pipe()
+    try:
+        with open(os.ttyname(ours.slave), "w") as out:
+            terminal = WorkerTerminal(os.ttyname(ours.slave), sys.stdin, out)
+            assert terminal.shared_with(ours.slave)
+            assert not terminal.shared_with(other.slave) and not terminal.shared_with(w)
+    finally:
+        ours.close()
+        other.close()
+        os.close(r)
+        os.close(w)

@@ -2,13 +2,19 @@
 
 Each utterance is padded with half a second of room noise on both sides, as a headset
 microphone would deliver it; digital silence is not what a recognizer meets in a cell.
-The noise comes from a seeded generator, so a test hears the same audio on every run;
-benchmarks/asr.py draws several seeds to measure how much a verdict depends on the noise.
+The noise comes from a seeded generator, so a test hears the same audio on every run.
 Used by the ASR tests and by benchmarks/asr.py, so both measure the same audio.
+
+`render` makes the harder audio of a shop floor: mains hum plus broadband noise at a given
+signal-to-noise ratio, and a breath or a click after the word. The frozen held-out corpus
+(`tests/corpora/held_out.json`, read by `held_out_set`) is described in those terms, so
+it is a few kilobytes of manifest instead of megabytes of WAVs.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import re
 import subprocess
 import tempfile
@@ -18,6 +24,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.signal import lfilter
 
 from hmi.audio import read_wav
 
@@ -29,12 +36,6 @@ ESPEAK_SPEED = (150, 175, 200)  # words per minute; 175 is espeak-ng's default
 COMMAND_WORDS = ("finish", "repeat", "problem", "i cannot", "help")
 SENTENCES = ("the weather is nice today", "please bring the box to the table")
 DISTRACTORS = ("finished?", "fish", "finland", "spanish", "fin", "furnish", *SENTENCES)
-# A held-out check (benchmarks/asr.py --held-out): voices, speeds and words the tests never
-# use, so that tuning on the test corpus cannot hide a recognizer that only learned it.
-HELD_OUT_DISTRACTORS = ("punish", "vanish", "banish", "finished", "finishing", "finest",
-                        "fresh", "finish it", "the finish")
-
-
 @dataclass(frozen=True)
 class Voice:
     """One synthetic speaker: engine, voice name and speed setting."""
@@ -55,14 +56,6 @@ def all_voices() -> list[Voice]:
     return flite + espeak
 
 
-def held_out_voices() -> list[Voice]:
-    """Sixteen voices outside `all_voices`: other espeak-ng variants, other flite speeds."""
-    espeak = [Voice("espeak", v, s) for v in ("en-us+f3", "en-us+m3", "en-029", "en-gb-x-gbclan")
-              for s in (160, 190)]
-    flite = [Voice("flite", v, s) for v in FLITE_VOICES for s in (0.92, 1.1)]
-    return espeak + flite
-
-
 def some_voices(n: int) -> list[Voice]:
     """An evenly spread subset, so quick tests still cover both engines and all speeds."""
     voices = all_voices()
@@ -74,6 +67,61 @@ def synthesize(text: str, voice: Voice, out: Path, noise_level: float = 0.003,
                seed: int = 0) -> Path:
     """Speak `text` with `voice` into `out` as a 16 kHz mono 16-bit WAV with noise padding.
     The noise depends on `seed`, the text and the voice only."""
+    pcm = _speech(text, voice, pad=("pad", "0.5", "0.7"))
+    key = zlib.crc32(f"{seed}|{text}|{voice.label}".encode())
+    _write(out, pcm + _noise(len(pcm), noise_level, key))
+    return out
+
+
+TAILS = ("none", "breath", "click")  # what may follow the word before the worker is quiet
+
+
+@dataclass(frozen=True)
+class Condition:
+    """How an utterance reaches the microphone: `snr_db` of mains hum (`hum_hz` and its
+    harmonics) plus broadband noise against the speech (None: the quiet room of
+    `synthesize`), a `tail` sound after the word, and the `seed` of every random draw."""
+
+    snr_db: float | None = None
+    hum_hz: float = 50.0
+    tail: str = "none"
+    seed: int = 0
+    lead_s: float = 0.4
+    trail_s: float = 0.6
+
+    @property
+    def label(self) -> str:
+        snr = "quiet" if self.snr_db is None else f"snr{self.snr_db:g}-hum{self.hum_hz:g}"
+        return f"{snr}-{self.tail}-s{self.seed}"
+
+
+def render(text: str, voice: Voice, condition: Condition, out: Path) -> Path:
+    """Speak `text` with `voice` under `condition` into `out` (16 kHz mono 16-bit).
+
+    The tail starts 0.12-0.2 s after the word: a breath is 0.25 s of band-limited noise
+    18 dB under the speech, a click a 4 ms burst 12 dB under its peak. The SNR compares the
+    speech's power over its voiced frames with the noise's over the whole file."""
+    rng = np.random.default_rng(zlib.crc32(f"{condition.seed}|{text}|{voice.label}".encode()))
+    speech = _speech(text, voice)
+    rms = np.sqrt(np.mean(_voiced(speech) ** 2))
+    parts = [np.zeros(int(condition.lead_s * 16000)), speech]
+    if condition.tail != "none":
+        parts.append(np.zeros(int(rng.uniform(0.12, 0.2) * 16000)))
+        parts.append(_tail(condition.tail, rms, np.abs(speech).max(), rng))
+    parts.append(np.zeros(int(condition.trail_s * 16000)))
+    signal = np.concatenate(parts)
+    if condition.snr_db is None:
+        noise = _noise(len(signal), 0.003, int(rng.integers(2**31)))
+    else:
+        noise = _factory_noise(len(signal), condition.hum_hz, rng)
+        noise *= rms / np.sqrt(np.mean(noise**2)) / 10 ** (condition.snr_db / 20)
+    _write(out, signal + noise)
+    return out
+
+
+def _speech(text: str, voice: Voice, pad: tuple[str, ...] = ()) -> np.ndarray:
+    """The voice's rendering of `text` at 16 kHz, peak-normalised to -6 dBFS, then `pad`
+    (sox effect arguments)."""
     with tempfile.TemporaryDirectory() as tmp:
         raw = Path(tmp) / "raw.wav"
         if voice.engine == "flite":
@@ -84,12 +132,45 @@ def synthesize(text: str, voice: Voice, out: Path, noise_level: float = 0.003,
                    text]
         subprocess.run(cmd, check=True, capture_output=True)
         speech = Path(tmp) / "speech.wav"
-        _sox(str(raw), "-r", "16000", "-c", "1", "-b", "16", str(speech),
-             "gain", "-n", "-6", "pad", "0.5", "0.7")
-        pcm = np.frombuffer(read_wav(speech), dtype=np.int16)
-    key = zlib.crc32(f"{seed}|{text}|{voice.label}".encode())
-    _write(out, pcm.astype(np.float64) + _noise(len(pcm), noise_level, key))
-    return out
+        _sox(str(raw), "-r", "16000", "-c", "1", "-b", "16", str(speech), "gain", "-n", "-6", *pad)
+        return np.frombuffer(read_wav(speech), dtype=np.int16).astype(np.float64)
+
+
+def _voiced(speech: np.ndarray) -> np.ndarray:
+    """The 10 ms frames within 30 dB of the loudest: the speech, not its pauses."""
+    frames = speech[: len(speech) // 160 * 160].reshape(-1, 160)
+    power = (frames**2).mean(1)
+    return frames[power > power.max() / 1000].ravel()
+
+
+def _tail(kind: str, rms: float, peak: float, rng: np.random.Generator) -> np.ndarray:
+    if kind == "breath":
+        n = 4000
+        white = rng.normal(0.0, 1.0, n)
+        spectrum = np.fft.rfft(white)
+        freqs = np.fft.rfftfreq(n, 1 / 16000)
+        spectrum[(freqs < 500) | (freqs > 3000)] = 0
+        burst = np.fft.irfft(spectrum, n) * np.hanning(n)
+        return burst * rms / 10 ** (18 / 20) / np.sqrt(np.mean(burst**2))
+    if kind == "click":
+        n = 64
+        burst = rng.normal(0.0, 1.0, n) * np.exp(-np.arange(n) / 12)
+        return burst * peak / 10 ** (12 / 20) / np.abs(burst).max()
+    raise ValueError(f"unknown tail {kind!r}; choose one of {', '.join(TAILS)}")
+
+
+def _factory_noise(samples: int, hum_hz: float, rng: np.random.Generator) -> np.ndarray:
+    """Equal power of mains hum (fundamental and two harmonics, a slow wobble) and
+    broadband noise tilted towards the low end, as motors and fans make it."""
+    t = np.arange(samples) / 16000
+    phase = rng.uniform(0, 2 * np.pi, 3)
+    hum = sum(a * np.sin(2 * np.pi * k * hum_hz * t + p)
+              for k, a, p in zip((1, 2, 3), (1.0, 0.5, 0.3), phase))
+    hum *= 1 + 0.1 * np.sin(2 * np.pi * rng.uniform(0.5, 2.0) * t)
+    white = rng.normal(0.0, 1.0, samples)
+    broad = lfilter([1.0], [1.0, -0.7], white)  # one-pole low-pass: a tilt, not a band limit
+    broad = 0.5 * broad + 0.5 * white * np.std(broad)
+    return hum / np.std(hum) + broad / np.std(broad)
 
 
 def silence(out: Path, seconds: float = 2.0, noise_level: float = 0.003, seed: int = 0
@@ -135,3 +216,88 @@ def _sox(*args: str) -> None:
     subprocess.run(["sox", "-R", "-q", *args], check=True, capture_output=True)
 
 
+
+
+@dataclass(frozen=True)
+class Item:
+    """One utterance of a corpus: what is said, by whom, how it reaches the microphone."""
+
+    text: str
+    voice: Voice
+    condition: Condition
+
+    @property
+    def label(self) -> str:
+        slug = "_".join(re.findall(r"[a-z0-9]+", self.text.lower())) + (
+            "_dot" if self.text.endswith(".") else "")
+        return f"{slug}__{self.voice.label}__{self.condition.label}"
+
+    def render(self, out_dir: Path) -> Path:
+        """The item's WAV in `out_dir` (made once, then reused)."""
+        out_dir.mkdir(parents=True, exist_ok=True)
+        path = out_dir / f"{self.label}.wav"
+        if not path.exists():
+            render(self.text, self.voice, self.condition, path)
+        return path
+
+    def answer(self, text: str, offset: int) -> Item:
+        """The same speaker saying `text` in the same place, with fresh noise and tail draws."""
+        return Item(text, self.voice, Condition(self.condition.snr_db, self.condition.hum_hz,
+                                                self.condition.tail,
+                                                self.condition.seed + offset))
+
+
+# The tuning corpus: the voices of the tests plus those of the issue that found the misses
+# (flite slt, rms, kal, awb at normal speed; espeak-ng en-us at 120-200 wpm), in quiet and
+# in 50 Hz factory noise. Nothing of the held-out set is here: other voices and speeds,
+# 60 Hz hum, other seeds.
+TUNING_VOICES = (*(Voice("flite", v, 1.0) for v in ("slt", "rms", "kal", "awb")),
+                 *(Voice("espeak", "en-us", s) for s in (120, 130, 140, 150, 175, 200)),
+                 Voice("flite", "kal16", 0.85), Voice("flite", "awb", 1.2),
+                 Voice("espeak", "en-gb", 200), Voice("espeak", "en-gb-scotland", 150))
+TUNING_CONDITIONS = (Condition(), Condition(19, 50, "none", 1), Condition(16, 50, "breath", 2),
+                     Condition(11, 50, "click", 3), Condition(None, 50, "breath", 4))
+TUNING_DISTRACTORS = (*DISTRACTORS, "punish", "vanish", "banish", "furnished", "finishing",
+                      "finished", "finish it", "please finish the job")
+ANSWER_SEED_OFFSET = 1000  # tuning answers; the held-out manifest names its own
+
+
+def tuning_items(texts: tuple[str, ...] | list[str]) -> list[Item]:
+    """Every tuning voice saying every text, each under one tuning condition in turn."""
+    return [Item(text, voice, TUNING_CONDITIONS[(i + j) % len(TUNING_CONDITIONS)])
+            for i, text in enumerate(texts) for j, voice in enumerate(TUNING_VOICES)]
+
+
+def tuning_finish_items() -> list[Item]:
+    """"finish" (or "finish.", in turn) by every tuning voice under every tuning condition."""
+    return [Item(("finish", "finish.")[(i + j) % 2], voice, condition)
+            for i, voice in enumerate(TUNING_VOICES)
+            for j, condition in enumerate(TUNING_CONDITIONS)]
+
+
+HELD_OUT_MANIFEST = Path(__file__).resolve().parents[1] / "corpora" / "held_out.json"
+
+
+@dataclass(frozen=True)
+class HeldOut:
+    """The frozen held-out corpus: finish trials, distractors, and the answer seed offset."""
+
+    finish: list[Item]
+    distractors: list[Item]
+    answer_offset: int
+    sha256: str
+
+
+def held_out_set(path: Path = HELD_OUT_MANIFEST) -> HeldOut:
+    """Read the frozen manifest. Its sha256 comes along, so a benchmark can refuse to report
+    on a set that changed after it was frozen."""
+    raw = path.read_bytes()
+    data = json.loads(raw)
+    voices = [Voice(v["engine"], v["name"], v["speed"]) for v in data["voices"]]
+
+    def items(rows: list[dict]) -> list[Item]:
+        return [Item(r["text"], voices[r["voice"]],
+                     Condition(r["snr_db"], r["hum_hz"], r["tail"], r["seed"])) for r in rows]
+
+    return HeldOut(items(data["finish"]), items(data["distractors"]),
+                   data["answer_seed_offset"], hashlib.sha256(raw).hexdigest())

@@ -98,6 +98,7 @@ def test_costs_per_kind_and_the_default_says_which(tmp_path, capsys):
     assert (doc["kind"], doc["kind_chosen_as"]) == ("base", "given") and e["total"] == 1
     assert main(["costs", str(tmp_path)]) == 0
     out = capsys.readouterr().out
-    assert "for part kind finished_part, the heaviest (--kind for another: base, ring)" in out
+    assert "for part kind finished_part (from workspace), the heaviest (--kind for another: base, " \
+        "ring)" in out
     assert main(["costs", str(tmp_path), "--kind", "nope"]) == 1
     assert "--kind: unknown part kind 'nope'" in capsys.readouterr().err

@@ -172,6 +172,18 @@ class ScriptedTeam:
                 return
 
 
+class Said(list):
+    """The daemon's progress lines, as `say(message, level)` gets them; `levels` beside."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.levels: list[str] = []
+
+    def __call__(self, message: str, level: str = "info") -> None:
+        self.append(message)
+        self.levels.append(level)
+
+
 class EventLog:
     """Every event the dispatcher emits, as a monitor receives them."""
 

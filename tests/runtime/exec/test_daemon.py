@@ -13,11 +13,11 @@ from runtime.errors import ShopfloorError
 from runtime.exec.daemon import Daemon, RunOptions, RunReport
 from runtime.exec.journal import END, PLAN, RESUME, START, JournalError, replay
 from runtime.signals import Shutdown
-from tests.runtime.exec.scripted import EventLog, ScriptedTeam, paper_cell
+from tests.runtime.exec.scripted import EventLog, Said, ScriptedTeam, paper_cell
 from tests.support.memory_bus import MemoryNetwork
 
-REPORT_KEYS = ["goal_reached", "reason", "plan_versions", "replans", "executed", "cost",
-               "final_state", "journal", "run_id", "timing"]
+REPORT_KEYS = ["goal_reached", "reason", "plan_versions", "replans", "plan_history", "executed",
+               "cost", "final_state", "journal", "run_id", "timing"]
 
 
 def daemon_run(daemon: Daemon, scripts: dict | None = None) -> tuple[RunReport, EventLog]:
@@ -36,8 +36,8 @@ def daemon_run(daemon: Daemon, scripts: dict | None = None) -> tuple[RunReport, 
 
 def test_a_run_reports_what_shopfloor_run_prints(tmp_path):
     journal = tmp_path / "cell.journal"
-    said: list[str] = []
-    daemon = Daemon(paper_cell(), RunOptions(time_scale=0.0, journal=journal), say=said.append)
+    said = Said()
+    daemon = Daemon(paper_cell(), RunOptions(time_scale=0.0, journal=journal), say=said)
     report, log = daemon_run(daemon)
     data = report.to_json()
     assert list(data) == REPORT_KEYS and list(data["timing"]) == ["planning_s", "execution_s"]
@@ -84,9 +84,9 @@ def test_a_resumed_daemon_finishes_the_journals_run(tmp_path):
     before, _ = daemon_run(first, {"robot2": {1: "hang"}})
     assert before.reason == "deadline reached" and not before.goal_reached
     # cycles come from the journal, not the options
-    said: list[str] = []
+    said = Said()
     again = Daemon(paper_cell(), RunOptions(time_scale=0.0, journal=journal, resume=True,
-                                            cycles=3), say=said.append)
+                                            cycles=3), say=said)
     report, _ = daemon_run(again)
     assert report.goal_reached and len(again.kb.goal) == 1
     assert [r["trigger"] for r in report.replans] == ["resume"]

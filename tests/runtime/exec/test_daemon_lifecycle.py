@@ -174,7 +174,7 @@ def test_a_full_disk_holds_the_daemon_until_there_is_room(tmp_path, free_port, d
     print(hold_line)
     print(next(line for line in log.splitlines() if "writable again" in line))
     assert f"{journal}: ENOSPC (No space left on device)" in hold_line
-    assert "\n[run] -> " not in during.partition("writable again")[0], "nothing dispatched"
+    assert "[run] -> " not in during.partition("writable again")[0], "nothing dispatched"
     assert report["goal_reached"], log[-3000:]
     code, verdict = journal_check(journal)
     assert code == 0 and verdict["sound"], verdict

@@ -171,7 +171,9 @@ def test_an_order_adds_goal_units_and_replans(tmp_path):
         d.close()
     assert len(d.kb.goal) == 2 and len(finished_parts(d.kb.atoms())) == 2
     assert [r["trigger"] for r in d.replans] == ["order"]
-    assert records(tmp_path, GOAL) == [{"units": [["finished_part", GOAL_AT]]}]
+    assert records(tmp_path, GOAL) == [{
+        "units": [["finished_part", GOAL_AT]], "order": "o1", "by": "",
+        "goal": [{"kind": "finished_part", "at": GOAL_AT, "count": 1}]}]
 
 
 def test_an_order_for_an_unknown_place_is_rejected_without_replanning(tmp_path):

@@ -11,7 +11,7 @@ from runtime.exec.journal import DISPATCH, LATE, replay
 from runtime.exec.knowledge import KnowledgeBase
 from runtime.exec.recovery import restore
 from runtime.planning.task import goal_units, initial_state
-from tests.runtime.exec.scripted import EventLog, ScriptedTeam, dispatcher, paper_cell, run
+from tests.runtime.exec.scripted import EventLog, Said, ScriptedTeam, dispatcher, paper_cell, run
 from tests.support.memory_bus import MemoryNetwork
 
 
@@ -36,10 +36,10 @@ def test_a_cut_shorter_than_the_heartbeat_timeout_loses_nothing(tmp_path):
 
 def test_an_unreachable_agent_keeps_its_action_through_the_grace(tmp_path):
     network, cell = MemoryNetwork(), paper_cell(heartbeat_timeout=0.1, recovery_grace=3.0)
-    said: list[str] = []
+    said = Said()
     with ScriptedTeam(network, cell, {"robot2": {1: "cut"}}) as team:
         d = dispatcher(network, cell, tmp_path / "cell.journal", time_scale=0.0)
-        d._say = said.append
+        d._say = said
         log = EventLog(network.bus(cell.name))
         team["robot2"].cut_for = 0.4  # several heartbeat timeouts, within the grace
         assert run(d) == "goal reached"
@@ -58,10 +58,10 @@ def test_an_unreachable_agent_keeps_its_action_through_the_grace(tmp_path):
 
 def test_with_no_plan_without_a_lost_agent_the_run_holds_until_it_is_back(tmp_path):
     network, cell = MemoryNetwork(), paper_cell(heartbeat_timeout=0.1, recovery_grace=0.1)
-    said: list[str] = []
+    said = Said()
     with ScriptedTeam(network, cell, {"worker": {1: "cut"}}) as team:
         d = dispatcher(network, cell, tmp_path / "cell.journal")
-        d._say = said.append
+        d._say = said
         log = EventLog(network.bus(cell.name))
         holding = threading.Event()
 
@@ -95,7 +95,7 @@ def test_holding_ends_at_the_deadline_when_the_agent_never_returns(tmp_path):
 def test_an_agent_failing_the_same_way_is_retried_with_backoff_then_held_out(tmp_path):
     network, cell = MemoryNetwork(), paper_cell(retry_backoff=0.02, max_retries=3)
     journal = tmp_path / "cell.journal"
-    said: list[str] = []
+    said = Said()
     monitor = network.bus(cell.name)
     snapshots: list[dict] = []
 
@@ -111,7 +111,7 @@ def test_an_agent_failing_the_same_way_is_retried_with_backoff_then_held_out(tmp
     always = {k: "fail" for k in range(1, 20)}  # a console whose stdin is closed
     with ScriptedTeam(network, cell, {"worker": always}) as team:
         d = dispatcher(network, cell, journal)
-        d._say = said.append
+        d._say = said
         assert run(d) == "goal reached"
         d.close()
     assert len(team["worker"].commands) == 4, "one try and three retries"

@@ -25,7 +25,7 @@ def first_plan(kb: KnowledgeBase) -> Decision:
 
 
 def test_the_outcomes_are_the_journal_strings():
-    assert [str(o) for o in ReplanOutcome] == ["adopted", "kept", "no_plan"]
+    assert [str(o) for o in ReplanOutcome] == ["adopted", "kept", "no_plan", "superseded"]
     assert json.dumps({"outcome": ReplanOutcome.NO_PLAN}) == '{"outcome": "no_plan"}'
 
 
@@ -96,3 +96,15 @@ def test_no_plan_when_every_agent_is_unavailable():
     decision = replan(kb, kb.state, None, **PLANNER)
     assert decision.outcome == ReplanOutcome.NO_PLAN and decision.plan is None
     assert decision.reason
+
+
+def test_a_failed_place_is_not_retried_because_the_time_ran_out():
+    """Only a proof that avoiding it leaves no plan lets replanning retry a failed place; no
+    plan found in time proves nothing (the quick phase then tries again with more time)."""
+    kb = fresh_kb()
+    plan = first_plan(kb).plan  # cached now: planning with the place allowed takes no search
+    # a place no other test bans, so that avoiding it needs a search of its own
+    kb.banned.add(cost_place(next(s for s in plan.steps if s.action == "place")))
+    decision = replan(kb, kb.state, None, planner="fd-opt", time_limit=0.05)
+    assert decision.outcome == ReplanOutcome.NO_PLAN and decision.timed_out
+    assert "within" in decision.reason

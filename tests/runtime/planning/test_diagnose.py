@@ -1,5 +1,5 @@
 """No plan: each shape of impossibility names its own cause, and a proven impossibility
-(exit 3) is told apart from a plan not found in time (exit 5)."""
+(exit 3) is told apart from a plan not found in time (exit 6)."""
 
 import copy
 

@@ -85,12 +85,14 @@ def test_timeline_trials_agree_with_the_schedule_and_leave_no_trace(setup):
     assert timeline.add(rest) == schedule(cell, plan.steps).makespan
 
 
-@pytest.mark.slow  # three cycles of a cell whose bound does not close: the fallback runs out
+@pytest.mark.slow  # three cycles, each leg with every allocation searched
 def test_makespan_objective_trades_cost_for_a_shorter_schedule():
     cell = load_cell("domains/three_stage")
     state, units = initial_state(cell, 3), goal_units(cell, 3)
-    by_cost = solve(cell, state, units, time_limit=5)
-    by_time = solve(cell, state, units, time_limit=5, objective="makespan")
+    # a budget, not a speed target: the makespan objective searches every leg (13 unit
+    # searches here, ~4.5 s on two loaded cores)
+    by_cost = solve(cell, state, units, time_limit=30)
+    by_time = solve(cell, state, units, time_limit=30, objective="makespan")
     assert by_time.objective == "makespan"
     assert schedule(cell, by_time.steps).makespan < schedule(cell, by_cost.steps).makespan
     assert by_time.total_cost >= by_cost.total_cost - 1e-9

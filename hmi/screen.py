@@ -1,0 +1,195 @@
+"""The worker screen: the current order in a browser, answered with buttons.
+
+A second text fallback beside the terminal console, for a worker at a tablet or a wall
+screen: the one current order in large text, and Finish, Problem and Repeat buttons. It
+is a `Responder` of the human agent proxy (agents.human): `order()` shows the order and
+blocks until the worker presses Finish or Problem, or the proxy stops. Only orders and the
+worker's own answers appear on the screen, never a log line.
+
+The page follows the responder by server-sent events, so a new order shows at once; an
+answer names the order it is for (its action id), so a press on a screen that still shows
+the last order cannot answer the next one.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+from sse_starlette.sse import EventSourceResponse
+from starlette.applications import Starlette
+from starlette.requests import Request
+from starlette.responses import FileResponse, JSONResponse, Response
+from starlette.routing import Mount, Route
+from starlette.staticfiles import StaticFiles
+
+from agents.human import PROBLEM_REASON
+from agents.protocol import Outcome
+from hmi.phrasing import Phrasebook, order_request
+from runtime.bus.messages import Command
+from runtime.dashboard.web import STATIC, Streams, ThreadedServer, json_object
+
+ANSWERS = ("finish", "problem", "repeat")
+MAX_REASON = 200  # characters of a typed problem reason kept
+
+
+@dataclass(frozen=True)
+class ShownOrder:
+    """What the screen shows: the order's number, action id, sentence and start."""
+
+    number: int
+    action_id: str | None
+    text: str
+    since: float
+    repeats: int = 0
+
+    def to_json(self) -> dict[str, Any]:
+        return {"number": self.number, "action_id": self.action_id, "text": self.text,
+                "since": self.since, "repeats": self.repeats}
+
+
+class ScreenResponder:
+    """Shows each order on the worker's browser screen and waits for Finish or Problem."""
+
+    def __init__(self, phrasebook: Phrasebook | None = None, *, host: str = "127.0.0.1",
+                 port: int = 0, addressee: str = "Worker", agent: str = "worker") -> None:
+        self.phrasebook = phrasebook or Phrasebook()
+        self.addressee, self.agent = addressee, agent
+        self.orders = 0
+        self._lock = threading.Lock()
+        self._current: ShownOrder | None = None
+        self._answer: tuple[str, str] | None = None
+        self._answered = threading.Condition(self._lock)
+        self._cancelled = False
+        self._said = ""  # the last confirmation, shown until the next order
+        self._listeners: list[Any] = []
+        self._streams = Streams()
+        self._http = ThreadedServer(self._app(), host, port, name=f"screen-{agent}",
+                                    streams=self._streams)
+        self.url = self._http.url
+
+    # -- the Responder -------------------------------------------------------------------
+
+    def order(self, cmd: Command) -> Outcome:
+        """Show the order, then wait for the worker's answer (or a cancel)."""
+        text = self.phrasebook.order(order_request(cmd), self.addressee)
+        with self._lock:
+            self.orders += 1
+            self._current = ShownOrder(self.orders, cmd.action_id, text, time.time())
+            self._answer, self._said = None, ""
+            self._publish()
+            while self._answer is None and not self._cancelled:
+                self._answered.wait(0.5)
+            answer, reason = self._answer or ("cancelled", "")
+            self._current = None
+            if answer == "finish":
+                self._said = self.phrasebook.reply("confirm.finish")
+            elif answer == "problem":
+                self._said = self.phrasebook.reply("confirm.problem")
+            self._publish()
+        if answer == "finish":
+            return Outcome(True)
+        if answer == "problem":
+            return Outcome(False, f"{PROBLEM_REASON}: {reason}" if reason else PROBLEM_REASON)
+        return Outcome(False, "order cancelled")
+
+    def cancel(self) -> None:
+        """End a pending order at once (the proxy is stopping)."""
+        with self._lock:
+            self._cancelled = True
+            self._answered.notify_all()
+
+    def close(self) -> None:
+        """Cancel any order and stop serving the screen."""
+        self.cancel()
+        self._http.close()
+
+    # -- what the page sees ----------------------------------------------------------
+
+    def view(self) -> dict[str, Any]:
+        """The screen's content as JSON data."""
+        with self._lock:
+            return self._view()
+
+    def _view(self) -> dict[str, Any]:
+        return {"agent": self.agent, "order": self._current.to_json() if self._current else None,
+                "said": self._said, "stopped": self._cancelled}
+
+    def _publish(self) -> None:
+        """Hand the screen's new content to every open page (the lock is held)."""
+        text = json.dumps(self._view())
+        for hand_on in list(self._listeners):
+            hand_on(text)
+
+    def answer(self, word: str, action_id: str | None, reason: str = "") -> str | None:
+        """The worker pressed a button; None if taken, else why not."""
+        if word not in ANSWERS:
+            return f"unknown answer {word!r} (expected {', '.join(ANSWERS)})"
+        with self._lock:
+            current = self._current
+            if current is None or self._answer is not None:
+                return "there is no order waiting for an answer"
+            if action_id != current.action_id:
+                return "that answer is for another order than the one waiting"
+            if word == "repeat":
+                self._current = ShownOrder(current.number, current.action_id, current.text,
+                                           current.since, current.repeats + 1)
+                self._said = self.phrasebook.reply("confirm.repeat")
+            else:
+                self._answer = (word, reason.strip()[:MAX_REASON])
+                self._answered.notify_all()
+            self._publish()
+        return None
+
+    def _app(self) -> Starlette:
+        page = STATIC / "screen.html"
+
+        async def index(request: Request) -> Response:
+            return FileResponse(page)
+
+        async def state(request: Request) -> Response:
+            return JSONResponse(self.view())
+
+        async def stream(request: Request) -> Response:
+
+            async def events():
+                # set up when the response starts, so the finally below always undoes it
+                loop = asyncio.get_running_loop()
+                updates: asyncio.Queue[str | None] = self._streams.open()
+
+                def hand_on(text: str) -> None:
+                    loop.call_soon_threadsafe(updates.put_nowait, text)
+
+                with self._lock:
+                    self._listeners.append(hand_on)
+                    first = json.dumps(self._view())
+                try:
+                    yield {"event": "screen", "data": first}
+                    while (text := await updates.get()) is not None:
+                        yield {"event": "screen", "data": text}
+                finally:
+                    with self._lock:
+                        self._listeners.remove(hand_on)
+                    self._streams.close(updates)
+
+            return EventSourceResponse(events(), ping=10)
+
+        async def answer(request: Request) -> Response:
+            body = await json_object(request)
+            if isinstance(body, Response):
+                return body
+            refused = self.answer(str(body.get("answer")), body.get("action_id"),
+                                  str(body.get("reason") or ""))
+            if refused:
+                return JSONResponse({"error": refused}, 409)
+            return JSONResponse({"taken": body.get("answer")})
+
+        return Starlette(routes=[
+            Route("/", index), Route("/api/screen", state), Route("/api/stream", stream),
+            Route("/api/answer", answer, methods=["POST"]),
+            Mount("/static", app=StaticFiles(directory=STATIC), name="static"),
+        ])

@@ -1,0 +1,38 @@
+// The factory view: one card per followed cell, live from each cell's stream.
+"use strict";
+
+function renderCard(card, view, linked) {
+  const r = view ? view.run : {};
+  const banner = view ? daemonBanner(view, linked) : { cls: "waiting", text: "connecting…" };
+  const link = `/cell/${encodeURIComponent(card.dataset.cell)}`;
+  card.replaceChildren(
+    el("h2", {}, el("a", { href: link }, card.dataset.cell)),
+    el("div", { class: `banner ${banner.cls}` }, banner.text),
+    view ? el("div", {}, `plan v${r.plan_version || "–"} · ${r.done}/${r.total} actions · `
+              + `${r.parts_done}/${r.parts_total} parts`
+              + (r.cycle_time != null ? ` · cycle ${r.cycle_time.toFixed(2)} s` : "")
+              + ` · cost ${(r.cost_so_far ?? 0).toFixed(3)}${r.paused ? " · PAUSED" : ""}`) : "",
+    view ? el("progress", { class: "run", max: r.total || 1, value: r.done || 0 }) : "",
+    view ? el("div", {}, Object.values(view.agents).map(pillFor)) : "",
+    view?.events.length ? el("div", { class: "note last" },
+                             `${clock(view.events.at(-1).stamp)} ${eventText(view.events.at(-1))}`) : "",
+  );
+}
+
+function pillFor(a) {
+  const pill = statePill(a.state);
+  pill.textContent = `${a.name}: ${a.state}`;
+  return pill;
+}
+
+fetch("/api/cells").then((r) => r.json()).then(({ cells }) => {
+  const box = document.getElementById("cells");
+  for (const { name } of cells) {
+    const card = el("div", { class: "cellcard", "data-cell": name });
+    box.append(card);
+    let view = null, linked = false;
+    renderCard(card, null, false);
+    followCell(name, (v) => { view = v; renderCard(card, view, linked); },
+               (ok) => { linked = ok; if (view) renderCard(card, view, linked); });
+  }
+});

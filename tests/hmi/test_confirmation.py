@@ -1,0 +1,92 @@
+"""Confirmation instead of silence: real synthesized answers, the real recognizer and the
+real TTS. An answer that only sounds like "finish" is asked back about; a verified "yes"
+settles it; unclear answers end, after the phrasebook's number of questions, at the
+fallback Responder."""
+
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from agents.human import ScriptedResponder
+from hmi.asr.recognizer import make_recognizer
+from hmi.audio import DirectorySink
+from hmi.node import SpeechResponder, directory_input
+from hmi.phrasing import Phrasebook
+from hmi.tts import Pyttsx3Speaker
+from runtime.bus.messages import Command
+from tests.support import speechgen
+from tests.support.processes import CELL
+
+pytestmark = pytest.mark.slow
+
+SLT = speechgen.Voice("flite", "slt", 1.0)
+QUIET = speechgen.Condition()
+NOISY = speechgen.Condition(16.0, 50.0, "none", 2)  # machine hum and broadband noise
+
+
+def answers(tmp_path: Path, *items: speechgen.Item) -> None:
+    """One WAV in answers/ holding the worker's utterances in order."""
+    parts = [str(item.render(tmp_path / "parts")) for item in items]
+    out = tmp_path / "answers" / "1.wav"
+    out.parent.mkdir(exist_ok=True)
+    subprocess.run(["sox", *parts, str(out)], check=True, capture_output=True)
+
+
+@pytest.fixture(scope="module")
+def recognizer():
+    return make_recognizer("pocketsphinx")
+
+
+def node(tmp_path: Path, recognizer, fallback=None) -> SpeechResponder:
+    speaker = Pyttsx3Speaker(DirectorySink(tmp_path / "headset"), rate=220)
+    return SpeechResponder(speaker, recognizer, directory_input(str(tmp_path / "answers")),
+                           Phrasebook(), silence_s=3.0, max_prompts=1, fallback=fallback)
+
+
+def order() -> Command:
+    return Command(cell=CELL, action_id="c1", plan_version=1, agent="worker", action="pick",
+                   args=["worker"], details={"kind": "ring", "location": "storage_1"})
+
+
+def test_a_finish_in_machine_noise_is_asked_back_and_confirmed(tmp_path, recognizer):
+    """At 16 dB SNR "finish" is never taken on its own (its cohort check is not safe
+    there): the HMI asks, and a verified "yes" settles it in the second turn."""
+    answers(tmp_path, speechgen.Item("finish", SLT, NOISY), speechgen.Item("yes", SLT, QUIET))
+    hmi = node(tmp_path, recognizer)
+    assert hmi.order(order()).succeeded
+    book = Phrasebook()
+    said = [e.text for e in hmi.dialogue if e.speaker == "hmi"]
+    assert said[1:] == [book.reply("ask.finish"), book.reply("confirm.finish")]
+    first, second = [e for e in hmi.dialogue if e.speaker == "worker"]
+    assert (first.command, first.candidate) == (None, "finish") and first.doubt
+    assert second.command == "yes"
+
+
+def test_finished_is_never_taken_and_unclear_answers_go_to_the_fallback(tmp_path, recognizer):
+    """"finished" sounds like finish: it is asked about, never taken. Two unclear answers
+    later the order goes to the fallback Responder, which settles it."""
+    sentence = "the weather is nice today"
+    answers(tmp_path, speechgen.Item("finished", SLT, QUIET),
+            speechgen.Item(sentence, SLT, QUIET), speechgen.Item(sentence, SLT, QUIET))
+    fallback = ScriptedResponder(0.0)
+    hmi = node(tmp_path, recognizer, fallback)
+    assert hmi.order(order()).succeeded
+    assert fallback.answers == ["finish"]  # settled there, not by the voice
+    book = Phrasebook()
+    said = [e.text for e in hmi.dialogue if e.speaker == "hmi"]
+    assert said[1:] == [book.reply("ask.finish"), book.reply("unclear"), book.reply("fallback")]
+    assert all(e.command != "finish" for e in hmi.dialogue if e.speaker == "worker")
+
+
+def test_no_drops_the_question(tmp_path, recognizer):
+    no = speechgen.Item("no", speechgen.Voice("flite", "rms", 1.0), QUIET)
+    answers(tmp_path, speechgen.Item("finished", SLT, QUIET), no,
+            speechgen.Item("finish", SLT, QUIET))
+    hmi = node(tmp_path, recognizer)
+    assert hmi.order(order()).succeeded
+    said = [e.text for e in hmi.dialogue if e.speaker == "hmi"]
+    assert Phrasebook().reply("confirm.no") in said
+    assert [e.command for e in hmi.dialogue if e.speaker == "worker"] == [None, "no", "finish"]

@@ -1,0 +1,181 @@
+"""The dashboard in a real browser (Debian's chromium, headless, via playwright) on a real
+run: `shopfloor run --sim-agents` with an injected failure, through a router, followed by
+a `shopfloor dashboard` process, and serving its own page with `--http`. Everything is
+read from the page: progress, the replan, a pause and a resume that hold and release the
+run, the end of the run, and the daemon's own page."""
+
+from __future__ import annotations
+
+import json
+import re
+import statistics
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+from tests.runtime.dashboard.browser import chromium_page
+from tests.support.processes import REPO, SHOPFLOOR, read_line, spawn, stop, wait_until
+
+pytestmark = pytest.mark.slow
+CELL = "domains/paper_cell"
+WAIT_MS = 30_000  # the longest any page wait may take
+
+
+def client_config(tmp_path: Path, router: str) -> str:
+    conf = tmp_path / "client.json"
+    conf.write_text(json.dumps({"mode": "client", "connect": [router],
+                                "scouting": {"multicast": {"enabled": False}}}))
+    return str(conf)
+
+
+def shown(page, selector: str) -> None:
+    """Wait until the Gantt has drawn an item matching `selector` (the timeline keeps items
+    that scrolled out of its window in the page, so "the first match visible" would not do)."""
+    page.wait_for_function(f"document.querySelectorAll({json.dumps(selector)}).length > 0",
+                           timeout=WAIT_MS)
+
+
+def card(page, name: str) -> str:
+    return page.inner_text(f"#{name} .value")
+
+
+def test_a_run_live_in_the_browser_with_replan_pause_and_resume(tmp_path, router):
+    bus = ["--bus", client_config(tmp_path, router)]
+    dashboard = spawn([*SHOPFLOOR, "dashboard", CELL, "--http", "127.0.0.1:0", "--json", *bus])
+    daemon_log = tmp_path / "daemon.log"
+    daemon = None
+    try:
+        url = json.loads(read_line(dashboard, 30))["url"]
+        with chromium_page() as page:
+            page.goto(f"{url}/")  # one cell: the index opens its page
+            assert page.url == f"{url}/cell/paper_cell"
+            page.wait_for_selector("#daemon.waiting", timeout=WAIT_MS)
+            # Latency: what the page receives, against the daemon's own stamp of the event.
+            page.evaluate("""() => { window.lags = [];
+                const s = new EventSource('/api/cell/paper_cell/stream');
+                s.addEventListener('delta', (e) => { const d = JSON.parse(e.data);
+                    for (const ev of d.events || []) window.lags.push(Date.now() / 1000 - ev.stamp); });
+            }""")
+            with open(daemon_log, "w") as log:
+                daemon = subprocess.Popen(
+                    [*SHOPFLOOR, "run", CELL, "--sim-agents", "--cycles", "3", "--time-scale",
+                     "0.1", "--inject", "robot1:fail:2", "--keep-running", "--json",
+                     "--journal", str(tmp_path / "run.journal"), "--http", "127.0.0.1:0", *bus],
+                    cwd=REPO, stdout=subprocess.PIPE, stderr=log, text=True)
+            page.wait_for_selector("#daemon.running", timeout=WAIT_MS)
+
+            # progress, live: actions done counts up, bars appear in the Gantt
+            page.wait_for_function("parseInt(document.querySelector('#actions-done .value')"
+                                   ".textContent) >= 2", timeout=WAIT_MS)
+            shown(page, ".vis-item.exec.ok")
+            # the injected failure, and the replan it caused, with its trigger
+            page.wait_for_selector("#replans tbody tr", timeout=WAIT_MS)
+            assert "failure" in page.inner_text("#replans tbody tr")
+            assert "injected failure" in page.inner_text("#replans tbody tr")
+            shown(page, ".vis-item.replan")
+            shown(page, ".vis-item.exec.failed")
+            assert card(page, "plan-version") == "v2"
+
+            # pause: the daemon says so, and nothing new is dispatched while paused
+            page.click("#pause")
+            page.wait_for_function("document.querySelector('#run-state .value').textContent"
+                                   " === 'PAUSED'", timeout=WAIT_MS)
+            assert "control pause" in page.inner_text("#events")
+            # the actions in flight finish; then none starts (the page's own view of them)
+            running = "Object.values(view.actions).filter((a) => a.result === 'running').length"
+            page.wait_for_function(f"{running} === 0", timeout=WAIT_MS)
+            dispatched = page.evaluate("Object.keys(view.actions).length")
+            time.sleep(1.0)  # ten nominal seconds at this time scale: long enough to dispatch
+            assert page.evaluate("Object.keys(view.actions).length") == dispatched
+            assert page.evaluate(running) == 0
+            held = card(page, "actions-done")
+            page.screenshot(path=str(tmp_path / "dashboard-paused.png"), full_page=True)
+
+            page.click("#resume")
+            page.wait_for_function("document.querySelector('#run-state .value').textContent"
+                                   " !== 'PAUSED'", timeout=WAIT_MS)
+            page.wait_for_function(f"document.querySelector('#actions-done .value').textContent"
+                                   f" !== {json.dumps(held)}", timeout=WAIT_MS)
+            page.wait_for_function("document.querySelector('#parts-done .value').textContent"
+                                   " === '3/3'", timeout=60_000)
+            page.click("#view-fit")
+            page.screenshot(path=str(tmp_path / "dashboard.png"), full_page=True)
+            lags = page.evaluate("window.lags")
+            print(f"bus event -> page: {len(lags)} events, median "
+                  f"{statistics.median(lags) * 1000:.0f} ms, max {max(lags) * 1000:.0f} ms")
+
+            # the daemon's own page (run --http) shows the same run
+            served = re.search(r"dashboard on (http://127\.0\.0\.1:\d+)", daemon_log.read_text())
+            assert served, daemon_log.read_text()
+            own = page.context.new_page()
+            own.goto(f"{served.group(1)}/cell/paper_cell")
+            own.wait_for_function("document.querySelector('#parts-done .value').textContent"
+                                  " === '3/3'", timeout=WAIT_MS)
+            assert own.inner_text("#run-id .value") == page.inner_text("#run-id .value")
+            own.close()
+
+            # an order from the page: the daemon plans for it and the cell makes one more part
+            page.fill("#order-count", "1")
+            page.select_option("#order-kind", "finished_part")
+            page.select_option("#order-at", "storage_3")
+            page.click("#order-add")
+            page.wait_for_function("document.querySelector('#parts-done .value').textContent"
+                                   " === '4/4'", timeout=60_000)
+            page.wait_for_function("document.querySelector('#orders td.order-state')?.textContent"
+                                   " === 'done 1/1'", timeout=WAIT_MS)
+            # another, removed at once: the daemon answers the removal
+            page.click("#order-add")
+            page.wait_for_selector("#orders tr[data-order='o2'] button", timeout=WAIT_MS)
+            page.click("#orders tr[data-order='o2'] button")
+            page.wait_for_function("document.getElementById('events').textContent"
+                                   ".includes('control order_remove o2')", timeout=WAIT_MS)
+            # robot2 out of service and back, from its row
+            robot2 = "#agents tr[data-agent='robot2']"
+            page.click(f"{robot2} button")
+            page.wait_for_function(f"document.querySelector(\"{robot2} .pill\").textContent"
+                                   " === 'out of service'", timeout=WAIT_MS)
+            page.click(f"{robot2} button")
+            page.wait_for_function(f"document.querySelector(\"{robot2} .pill\").textContent"
+                                   " !== 'out of service'", timeout=WAIT_MS)
+            assert "control agent_in robot2: applied" in page.inner_text("#events")
+
+            # cancel ends the run; the page says the run finished, then that the daemon left
+            page.once("dialog", lambda dialog: dialog.accept())
+            page.click("#cancel")
+            report = json.loads(daemon.communicate(timeout=60)[0])
+            assert report["goal_reached"]
+            page.wait_for_selector("#daemon.gone", timeout=WAIT_MS)
+            assert "run finished" in page.inner_text("#daemon")
+    finally:
+        if daemon is not None:
+            stop(daemon)
+        stop(dashboard)
+
+
+def test_a_killed_daemon_is_said_plainly(tmp_path, router):
+    bus = ["--bus", client_config(tmp_path, router)]
+    # 20 cycles at a fifth of real time: about a minute, killed long before its end
+    daemon = spawn([*SHOPFLOOR, "run", CELL, "--sim-agents", "--cycles", "20", "--time-scale",
+                    "0.2", "--keep-running", "--journal", str(tmp_path / "run.journal"), *bus])
+    dashboard = spawn([*SHOPFLOOR, "dashboard", CELL, "--http", "127.0.0.1:0", "--json", *bus])
+    try:
+        url = json.loads(read_line(dashboard, 30))["url"]
+        with chromium_page() as page:
+            page.goto(f"{url}/cell/paper_cell")
+            shown(page, ".vis-item.exec.ok")
+            daemon.kill()  # kill -9: no goodbye on the bus
+            killed = time.monotonic()
+            page.wait_for_selector("#daemon.gone", timeout=WAIT_MS)
+            print(f"kill -9 -> 'DAEMON GONE' on the page: {time.monotonic() - killed:.2f} s")
+            assert "DAEMON GONE" in page.inner_text("#daemon")
+            # the controls are off: nothing would answer them
+            assert page.is_disabled("#pause")
+            # 20 cycles stay readable: the window follows now, and "Whole run" shows it all
+            page.click("#view-fit")
+            page.screenshot(path=str(tmp_path / "dashboard-gone.png"), full_page=True)
+    finally:
+        daemon.wait(10) if daemon.poll() is not None else stop(daemon)
+        stop(dashboard)
+    wait_until(lambda: daemon.poll() is not None, 10, "the killed daemon reaped")
