@@ -182,7 +182,8 @@ def anytime_isolated(full: float) -> dict:
 
     cold()
     start = time.perf_counter()
-    job = QuickJob(problem, None, planner="fd-opt", quick=1.0, full=full, keep_if_no_worse=False)
+    job = QuickJob(problem, None, planner="fd-opt", quick=1.0, full=full, keep_if_no_worse=False,
+                   relaxation_first=True)  # as the dispatcher does for a replan
     job.wait(2 * full)
     adopt = time.perf_counter() - start
     quick = job.decision.plan

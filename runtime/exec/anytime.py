@@ -73,8 +73,10 @@ class QuickJob:
     plan is found or proven impossible. `decision` is None until it is done."""
 
     def __init__(self, problem: Problem, remaining: list[PlanStep] | None, *, planner: str,
-                 quick: float, full: float, keep_if_no_worse: bool) -> None:
+                 quick: float, full: float, keep_if_no_worse: bool,
+                 relaxation_first: bool = False) -> None:
         self.problem, self.remaining, self.keep = problem, remaining, keep_if_no_worse
+        self.relaxation_first = relaxation_first  # for the first attempt (see `solve`)
         self.decision: Decision | None = None
         self.budget = min(quick, full)  # the budget of the last attempt
         self.started = time.monotonic()
@@ -97,12 +99,13 @@ class QuickJob:
 
     def _run(self) -> None:
         planner, quick, full = self._args
-        budget = min(quick, full)
+        budget, relaxation_first = min(quick, full), self.relaxation_first
         try:
             while True:
                 decision = replan(self.problem.knowledge(), self.problem.state, self.remaining,
                                   planner=planner, time_limit=budget,
-                                  keep_if_no_worse=self.keep)
+                                  keep_if_no_worse=self.keep, relaxation_first=relaxation_first)
+                relaxation_first = False
                 if not decision.timed_out or budget >= full or self._cancelled.is_set():
                     break
                 budget = self.budget = min(ESCALATION * budget, full)

@@ -339,8 +339,12 @@ class Dispatcher:
         # A budget the last proven plan would have fitted in: a planner that proves it
         # returns at once, and a first attempt cut short would be time lost.
         quick = max(self._quick_limit, min(self._time_limit, PROOF_MARGIN * self._proof_s))
+        # A replan on a running floor tries the relaxation's own plan first: proven in a
+        # fraction of a second where it applies (the run's first plan keeps the makespan
+        # tie-break of the unit-by-unit search).
         self._job = QuickJob(problem, remaining, planner=self._planner, quick=quick,
-                             full=self._time_limit, keep_if_no_worse=keep_if_no_worse)
+                             full=self._time_limit, keep_if_no_worse=keep_if_no_worse,
+                             relaxation_first=trigger != "start")
         self._job_for = {"trigger": trigger, "detail": short(detail), "events": events,
                          "cost_before": round(sum(s.cost for s in remaining), 6)
                          if remaining and self._steps else None}

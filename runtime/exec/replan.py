@@ -61,8 +61,9 @@ class Decision:
 
 def replan(kb: KnowledgeBase, projected: State, remaining: list[PlanStep] | None, *,
            planner: str, time_limit: float, unavailable: frozenset[str] = frozenset(),
-           keep_if_no_worse: bool = False) -> Decision:
-    """Plan from `projected`; `remaining` are the old plan's steps not yet started."""
+           keep_if_no_worse: bool = False, relaxation_first: bool = False) -> Decision:
+    """Plan from `projected`; `remaining` are the old plan's steps not yet started.
+    `relaxation_first`: see `solve` (a replan on a running floor)."""
     start = time.monotonic()
     goal = list(kb.goal)
     attempts = [frozenset(kb.banned), frozenset()] if kb.banned else [frozenset()]
@@ -73,7 +74,7 @@ def replan(kb: KnowledgeBase, projected: State, remaining: list[PlanStep] | None
         try:
             fresh = solve(kb.cell, projected, goal, planner=planner, time_limit=time_limit,
                           computed=kb.computed, unavailable=frozenset(kb.lost) | unavailable,
-                          banned=banned)
+                          banned=banned, relaxation_first=relaxation_first)
             used = banned
             break
         except NoPlanError as err:

@@ -80,13 +80,18 @@ def solve(cell: Cell, state: State, units: list[Unit], *, planner: str = "fd-opt
           time_limit: float = 60.0, computed: bool = False,
           unavailable: frozenset[str] = frozenset(),
           banned: frozenset[tuple[str, str, str]] = frozenset(),
-          progress: Progress | None = None, objective: str = "cost") -> Plan:
+          progress: Progress | None = None, objective: str = "cost",
+          relaxation_first: bool = False) -> Plan:
     """Plan from `state` to every unit of `units` within `time_limit` seconds of wall-clock
     time, every sub-call included. Raises NoPlanError when no plan exists, PlanningError when
     none was found in time or the planner cannot run.
 
     `objective` (fd-opt only): `cost` finds a cost-optimal plan and breaks ties by makespan;
-    `makespan` and `balanced` trade cost for a shorter schedule (see `_choose`)."""
+    `makespan` and `balanced` trade cost for a shorter schedule (see `_choose`).
+
+    `relaxation_first` (fd-opt, `cost`): try the flow relaxation's own solution before any
+    search; where it can be carried out it is proven optimal in a fraction of a second (what a
+    replan on a running floor wants), though without the makespan tie-break."""
     start = time.monotonic()
     deadline = start + time_limit
     if planner not in PLANNERS:
@@ -104,6 +109,11 @@ def solve(cell: Cell, state: State, units: list[Unit], *, planner: str = "fd-opt
     if cause:
         raise NoPlanError("no plan", cause)
     full = build_task(cell, model, state, [(u, bindings[i]) for i, u in enumerate(units)])
+    if relaxation_first and planner == "fd-opt" and objective == "cost":
+        plan = _relaxation_plan(cell, model, full, state, units, deadline, say)
+        if plan is not None:
+            plan.seconds = time.monotonic() - start
+            return plan
     if planner == "fd-opt":  # it binds each unit to the part from the source it chose
         plan = _by_unit(cell, model, state, units, dict(bindings), deadline, time_limit, say,
                         objective)
@@ -185,7 +195,7 @@ def _settle(plan: Plan, bound: float | None, source: str) -> None:
         plan.optimal, plan.detail = True, f"proven optimal: cost equals {source}"
 
 
-def _flow_bound(full: Task, state: State, units: list[Unit], upper: float, deadline: float,
+def _flow_bound(full: Task, state: State, units: list[Unit], upper: float | None, deadline: float,
                 say: Progress, openings: bool) -> FlowBound:
     # scipy's MILP loads only when a bound is asked for
     from runtime.planning.bound import FlowBound, flow_bound
@@ -195,6 +205,31 @@ def _flow_bound(full: Task, state: State, units: list[Unit], upper: float, deadl
     except PlanningError as err:  # no bound is no reason to withhold the plan
         say(f"bound: {err}")
         return FlowBound(None)
+
+
+def _relaxation_plan(cell: Cell, model: CostModel, full: Task, state: State, units: list[Unit],
+                     deadline: float, say: Progress) -> Plan | None:
+    """The flow relaxation's integral solution carried out as a plan, when that meets the
+    relaxation's bound: optimal without a search. Else None (the search goes on as usual).
+
+    The integral program caps the number of actions by a cost `cap` (taken generously from
+    the linear relaxation, which takes milliseconds). Its value bounds every plan that costs
+    at most `cap`; a real plan within `cap` that meets it is therefore optimal: any cheaper
+    plan would also be within `cap`, and not below the bound."""
+    say("bound: the flow relaxation first")
+    linear = _flow_bound(full, state, units, None, deadline, say, False)
+    if linear.value is None or time.monotonic() >= deadline:
+        return None
+    cap = 2 * linear.value + 1
+    flow = _flow_bound(full, state, units, cap, deadline, say, False)
+    if not flow.walks:
+        return None
+    plan = _walked(cell, model, full, state, units, flow)
+    if plan is None or plan.total_cost > cap or not gap_closed(plan.total_cost, flow.value):
+        return None
+    say(f"bound: the relaxation's own solution is a plan, cost {plan.total_cost:.6f}")
+    _settle(plan, flow.value, "the flow lower bound")
+    return plan
 
 
 def _walked(cell: Cell, model: CostModel, full: Task, state: State, units: list[Unit],

@@ -88,3 +88,29 @@ def test_walks_that_do_not_reach_the_goal_give_no_plan():
                   if not (e.stage and e.stage[1] == "gear"))
     assert len(stuck) < len(flow.walks)
     assert _walked(cell, model, task, state, units, FlowBound(flow.value, stuck, flow.ends)) is None
+
+
+HEAVY = yaml.safe_load(open("domains/heavy_line/cell.yaml"))
+PAPER = yaml.safe_load(open("domains/paper_cell/cell.yaml"))
+
+
+@pytest.mark.parametrize("data", [PAPER, HEAVY, THREE, TAUGHT], ids=lambda d: d["cell"])
+def test_the_relaxation_first_agrees_with_monolithic_a_star(data):
+    """`relaxation_first` (a replan on a running floor): where the relaxation's own plan
+    meets its bound it is taken without a search, else the usual search runs; either way the
+    cost is A*'s optimum and the claim of optimality holds."""
+    cell = _moved(data)
+    state, units = initial_state(cell, 1), goal_units(cell, 1)
+    mono = solve(cell, state, units, planner="fd-mono", time_limit=60)
+    assert mono.optimal
+    messages = []
+    plan = solve(cell, state, units, time_limit=30, relaxation_first=True,
+                 progress=messages.append)
+    assert "bound: the flow relaxation first" in messages
+    walked = any("the relaxation's own solution is a plan" in m for m in messages)
+    assert walked == (data in (PAPER, HEAVY))  # three_stage's walks wait on each other
+    assert plan.optimal, plan.detail
+    assert plan.total_cost == pytest.approx(mono.total_cost, abs=1e-9)
+    task, _, _ = _full(cell, 1)
+    steps, _ = validate(task, [Step(s.action, s.args) for s in plan.steps])
+    assert sum(s.cost for s in steps) == pytest.approx(plan.total_cost)
