@@ -10,6 +10,7 @@ import dataclasses
 import functools
 import json
 import math
+import re
 import time
 import types
 import typing
@@ -57,6 +58,16 @@ _ID_FIELDS = ("cell", "agent", "action_id", "item")
 
 def _names(enum: type[StrEnum]) -> tuple[str, ...]:
     return tuple(str(member) for member in enum)
+
+
+# An action's id: `<run id>-v<plan version>s<step index>`, unique across runs; agents key
+# their records by it, and monitors read the plan version and step back out of it.
+ACTION_ID = re.compile(r"\b(?P<run>r[0-9a-f]+)-v(?P<version>\d+)s(?P<index>\d+)\b")
+
+
+def action_id(run_id: str, version: int, index: int) -> str:
+    """The id of step `index` of plan `version` of run `run_id` (see `ACTION_ID`)."""
+    return f"{run_id}-v{version}s{index}"
 
 
 class BusMessageError(ShopfloorError):

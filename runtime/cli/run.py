@@ -8,7 +8,6 @@ import faulthandler
 import json
 import logging
 import os
-import re
 import sys
 import time
 from collections.abc import Callable, Iterator
@@ -16,6 +15,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from runtime import logs
+from runtime.bus.messages import ACTION_ID
 from runtime.bus.session import ZenohBus
 from runtime.cell.model import Cell
 from runtime.cli._common import bus_config as _bus_config
@@ -27,6 +27,7 @@ from runtime.cli._monitor import (
     LineView,
     PanelView,
     follow,
+    progress_text,
     status_lines,
     terminal_width,
 )
@@ -195,15 +196,17 @@ class DaemonLog:
 
     def __init__(self) -> None:
         self.log = logging.getLogger("run")
-        self._action: re.Pattern[str] | None = None
+        self._run_id: str | None = None
 
     def bind(self, cell: str, run_id: str) -> None:
         """From now on every JSON line names the cell and the run."""
         logs.bind(cell=cell, run_id=run_id)
-        self._action = re.compile(rf"\b{re.escape(run_id)}-v\d+s\d+\b")
+        self._run_id = run_id
 
     def __call__(self, message: str, level: str = "info") -> None:
-        found = self._action.search(message) if self._action else None
+        found = ACTION_ID.search(message)
+        if found and found["run"] != self._run_id:
+            found = None
         self.log.log(logging.getLevelNamesMapping().get(level.upper(), logging.INFO), "%s",
                      message, extra={"action_id": found.group()} if found else None)
 
@@ -235,8 +238,7 @@ class Liveness:
 def _progress(daemon: Daemon) -> str:
     """The daemon's progress in one line, for `systemctl status`."""
     state = daemon.dispatcher.snapshot()
-    return (f"run {state['run_id']}: {state['done']}/{state['total']} actions, plan "
-            f"v{state['plan_version']}, cost so far {state['cost_so_far']:.3f}")
+    return f"run {state['run_id']}: {progress_text(state)}"
 
 
 @contextlib.contextmanager

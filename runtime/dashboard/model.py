@@ -22,7 +22,6 @@ from __future__ import annotations
 import copy
 import json
 import math
-import re
 import statistics
 import threading
 import time
@@ -30,12 +29,18 @@ from collections import Counter, deque
 from collections.abc import Callable
 from typing import Any
 
-from runtime.bus.messages import ActionState, Event, Heartbeat, Message, PlanUpdate, Status
+from runtime.bus.messages import (
+    ACTION_ID,
+    ActionState,
+    Event,
+    Heartbeat,
+    Message,
+    PlanUpdate,
+    Status,
+)
 from runtime.cell.model import Cell
 from runtime.planning.task import Unit, achieved, bind_units
 
-# `<run id>-v<plan version>s<step index>`, as the dispatcher names actions
-ACTION_ID = re.compile(r"-v(\d+)s(\d+)$")
 EVENTS_KEPT = 200  # journal events the page lists
 # A daemon that keeps running for days must not grow the view without end: the oldest
 # actions, replans and plan steps go first (the counters for /metrics stay whole).
@@ -608,12 +613,10 @@ def _trim(table: dict, keep: int) -> None:
 
 def _version_step(aid: str, version: Any, step: Any) -> tuple[int | None, int | None]:
     """Plan version and step index of an action id (the event's fields where given)."""
-    m = ACTION_ID.search(aid)
-    v = version if isinstance(version, int) else (int(m.group(1)) if m else None)
-    s = step if isinstance(step, int) else (int(m.group(2)) if m else None)
-    if m and v != int(m.group(1)):  # the id is authoritative for the action's own version
-        v = int(m.group(1))
-    return v, s
+    m = ACTION_ID.fullmatch(aid)
+    v = int(m["version"]) if m else (version if isinstance(version, int) else None)
+    s = step if isinstance(step, int) else (int(m["index"]) if m else None)
+    return v, s  # the id is authoritative for the action's own version
 
 
 def _planned(cell: Cell, steps: list[dict[str, Any]]) -> list[dict[str, Any]]:

@@ -53,6 +53,7 @@ from runtime.bus.messages import (
     Rejected,
     Role,
     Status,
+    action_id,
 )
 from runtime.cell.actions import BY_NAME, NO_INFO, bindings, ground
 from runtime.errors import PlanningError
@@ -89,11 +90,6 @@ def _num(value: float | None) -> str:
 def new_run_id() -> str:
     """A fresh run's id: `r` and 10 hex digits."""
     return "r" + secrets.token_hex(5)
-
-
-def action_id(run_id: str, version: int, index: int) -> str:
-    """The id of step `index` of plan `version` of a run (agents key their records by it)."""
-    return f"{run_id}-v{version}s{index}"
 
 
 @dataclass
