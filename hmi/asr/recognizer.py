@@ -144,8 +144,8 @@ class Recognizer:
                     continue
                 return self._result(self._position - self._endpointer.speech_end)
         if speaking:  # stream ended mid-utterance: that is the end of speech
-            self._endpointer.end_stream(self._pending)
-            if self._pending:
+            if self._pending:  # the endpointer cannot take an empty last frame
+                self._endpointer.end_stream(self._pending)
                 self._feed(self._pending)
             self._pending = b""
             return self._result(0.0)

@@ -1,4 +1,5 @@
-"""Test utterances made offline: flite and espeak-ng voices at several speeds, 16 kHz mono.
+"""Test utterances made offline: flite, espeak-ng and festival voices at several speeds,
+16 kHz mono.
 
 Each utterance is padded with half a second of room noise on both sides, as a headset
 microphone would deliver it; digital silence is not what a recognizer meets in a cell.
@@ -124,15 +125,24 @@ def _speech(text: str, voice: Voice, pad: tuple[str, ...] = ()) -> np.ndarray:
     (sox effect arguments)."""
     with tempfile.TemporaryDirectory() as tmp:
         raw = Path(tmp) / "raw.wav"
+        tempo: tuple[str, ...] = ()
         if voice.engine == "flite":
             cmd = ["flite", "-voice", voice.name, "--setf", f"duration_stretch={voice.speed}",
                    "-t", text, "-o", str(raw)]
+        elif voice.engine == "festival":
+            # Its HTS voices ignore Duration_Stretch: the speed is a duration stretch done
+            # by sox's tempo (pitch kept), the same for every festival voice.
+            script = Path(tmp) / "text.txt"
+            script.write_text(text, encoding="utf-8")
+            cmd = ["text2wave", "-eval", f"(voice_{voice.name})", "-o", str(raw), str(script)]
+            tempo = ("tempo", "-s", f"{1 / voice.speed:.4f}")
         else:
             cmd = ["espeak-ng", "-v", voice.name, "-s", str(int(voice.speed)), "-w", str(raw),
                    text]
         subprocess.run(cmd, check=True, capture_output=True)
         speech = Path(tmp) / "speech.wav"
-        _sox(str(raw), "-r", "16000", "-c", "1", "-b", "16", str(speech), "gain", "-n", "-6", *pad)
+        _sox(str(raw), "-r", "16000", "-c", "1", "-b", "16", str(speech), *tempo, "gain", "-n",
+             "-6", *pad)
         return np.frombuffer(read_wav(speech), dtype=np.int16).astype(np.float64)
 
 
