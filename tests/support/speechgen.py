@@ -8,8 +8,9 @@ Used by the ASR tests and by benchmarks/asr.py, so both measure the same audio.
 
 `render` makes the harder audio of a shop floor: mains hum plus broadband noise at a given
 signal-to-noise ratio, and a breath or a click after the word. The frozen held-out corpus
-(`tests/corpora/held_out.json`, read by `held_out_set`) is described in those terms, so
-it is a few kilobytes of manifest instead of megabytes of WAVs.
+(`tests/corpora/held_out_v2.json`, read by `held_out_set`) is described in those terms, so
+it is a few kilobytes of manifest instead of megabytes of WAVs. Set v1
+(`held_out_v1.json`) was reported once and is tuning data since.
 """
 
 from __future__ import annotations
@@ -39,15 +40,18 @@ SENTENCES = ("the weather is nice today", "please bring the box to the table")
 DISTRACTORS = ("finished?", "fish", "finland", "spanish", "fin", "furnish", *SENTENCES)
 @dataclass(frozen=True)
 class Voice:
-    """One synthetic speaker: engine, voice name and speed setting."""
+    """One synthetic speaker: engine, voice name and speed setting, and a pitch shift in
+    cents (sox's `pitch`, which moves the formants too: another vocal tract)."""
 
     engine: str
     name: str
     speed: float
+    pitch: int = 0
 
     @property
     def label(self) -> str:
-        return f"{self.engine}-{self.name}-{self.speed:g}"
+        shift = f"-p{self.pitch:+d}" if self.pitch else ""
+        return f"{self.engine}-{self.name}-{self.speed:g}{shift}"
 
 
 def all_voices() -> list[Voice]:
@@ -141,8 +145,9 @@ def _speech(text: str, voice: Voice, pad: tuple[str, ...] = ()) -> np.ndarray:
                    text]
         subprocess.run(cmd, check=True, capture_output=True)
         speech = Path(tmp) / "speech.wav"
-        _sox(str(raw), "-r", "16000", "-c", "1", "-b", "16", str(speech), *tempo, "gain", "-n",
-             "-6", *pad)
+        shift = ("pitch", str(voice.pitch)) if voice.pitch else ()
+        _sox(str(raw), "-r", "16000", "-c", "1", "-b", "16", str(speech), *tempo, *shift,
+             "gain", "-n", "-6", *pad)
         return np.frombuffer(read_wav(speech), dtype=np.int16).astype(np.float64)
 
 
@@ -259,8 +264,8 @@ class Item:
 
 # The tuning corpus: the voices of the tests plus those of the issue that found the misses
 # (flite slt, rms, kal, awb at normal speed; espeak-ng en-us at 120-200 wpm), in quiet and
-# in 50 Hz factory noise. Nothing of the held-out set is here: other voices and speeds,
-# 60 Hz hum, other seeds.
+# in 50 Hz factory noise; since set v1 was reported, its trials too. Nothing of the held-out
+# set v2 is here: other voices, synthesizers and speeds, other distractors and seeds.
 TUNING_VOICES = (*(Voice("flite", v, 1.0) for v in ("slt", "rms", "kal", "awb")),
                  *(Voice("espeak", "en-us", s) for s in (120, 130, 140, 150, 175, 200)),
                  Voice("flite", "kal16", 0.85), Voice("flite", "awb", 1.2),
@@ -285,7 +290,10 @@ def tuning_finish_items() -> list[Item]:
             for j, condition in enumerate(TUNING_CONDITIONS)]
 
 
-HELD_OUT_MANIFEST = Path(__file__).resolve().parents[1] / "corpora" / "held_out.json"
+CORPORA = Path(__file__).resolve().parents[1] / "corpora"
+HELD_OUT_MANIFEST = CORPORA / "held_out_v3.json"  # frozen, not yet looked at
+V1_MANIFEST = CORPORA / "held_out_v1.json"  # reported once; tuning data since
+V2_MANIFEST = CORPORA / "held_out_v2.json"  # looked at during tuning: tuning data
 
 
 @dataclass(frozen=True)
@@ -303,7 +311,8 @@ def held_out_set(path: Path = HELD_OUT_MANIFEST) -> HeldOut:
     on a set that changed after it was frozen."""
     raw = path.read_bytes()
     data = json.loads(raw)
-    voices = [Voice(v["engine"], v["name"], v["speed"]) for v in data["voices"]]
+    voices = [Voice(v["engine"], v["name"], v["speed"], v.get("pitch", 0))
+              for v in data["voices"]]
 
     def items(rows: list[dict]) -> list[Item]:
         return [Item(r["text"], voices[r["voice"]],
