@@ -1,7 +1,7 @@
 """Voice confirmations: how often "finish" gets through, in how many turns, and whether
 anything else ever does.
 
-    .venv/bin/python -m benchmarks.asr [--set test|held-out|enrolment-test|enrolment|all]
+    .venv/bin/python -m benchmarks.asr [--set test|v1|v2|held-out|enrolment-test|enrolment|all]
                                        [--limit N] [--audio-dir DIR] [--json]
 
 Every trial is a real dialogue: the real `SpeechResponder` (its confirmation policy from the
@@ -14,8 +14,10 @@ orders are not rendered (the transcript is kept): what is measured is hearing.
 Sets:
 - `test`: the tuning corpus (tests/support/speechgen.py: the tests' and the issue's voices,
   quiet and 50 Hz factory noise) - the numbers the thresholds were tuned on;
-- `held-out`: the frozen manifest tests/corpora/held_out.json (other voices, speeds, 60 Hz
-  hum, seeds), checked against HELD_OUT_SHA256 so a changed set cannot be reported;
+- `v1`, `v2`: earlier held-out sets (tests/corpora/held_out_v1.json, reported once;
+  held_out_v2.json, looked at during tuning): tuning data since;
+- `held-out`: the frozen set v3, tests/corpora/held_out_v3.json (other voices, speeds and
+  distractors), checked against HELD_OUT_SHA256 so a changed set cannot be reported;
 - `enrolment`: the held-out trials again, each voice first enrolled (`shopfloor enroll`'s
   code) with three samples of each command under conditions of its own;
   `enrolment-test` does the same on the tuning corpus (where its thresholds were set).
@@ -44,10 +46,13 @@ from hmi.phrasing import Phrasebook
 from runtime.bus.messages import Command
 from tests.support import speechgen  # the corpus generator, shared with the tests
 
-HELD_OUT_SHA256 = "e5ac9b64749512bbd2d466f6a29f60153f54c109b25ff0a22297b15827aa9911"
+HELD_OUT_SHA256 = "6992e5ec48d9612eb29e6e2cddefb132550c1250b734cd09970425e8e7c3fa52"  # v3
+V1_SHA256 = "e5ac9b64749512bbd2d466f6a29f60153f54c109b25ff0a22297b15827aa9911"
+V2_SHA256 = "35af501b98d7d0a46def01a42b9042c398d99cd6f1b250c88506f4b96dd7ba41"
 TARGETS = {"within_two": 0.95, "within_one": 0.85, "latency_p95_ms": 300.0}
 ENROL_SAMPLES = 3
 ENROL_SEED_OFFSET = 700000
+WAIT_CHUNKS = 100  # 3 s of room noise at most while the simulated worker waits to be asked
 
 
 class TranscriptSpeaker:
@@ -89,7 +94,14 @@ class SimulatedWorker:
 
     def chunks(self) -> Iterator[bytes]:
         step = 960  # 30 ms
+        room, spoken = b"", 0
         for turn in range(self._max):
+            # A worker answers what was asked: until the HMI speaks after the last answer
+            # (the endpointer reads on past the last word before it decides), room noise.
+            for _ in range(WAIT_CHUNKS if turn else 0):
+                if len(self._speaker.said) > spoken:
+                    break
+                yield room
             said = self._speaker.said[-1] if turn else ""
             if turn and said in (self._book.reply("confirm.finish"),
                                  self._book.reply("confirm.problem"),
@@ -99,6 +111,8 @@ class SimulatedWorker:
             text = ("yes" if self._finish else "no") if asked else self._item.text
             utterance = self._item if turn == 0 else self._item.answer(text, self._offset * turn)
             pcm = read_wav(utterance.render(self._audio))
+            room = pcm[-step:]  # the utterance's trailing room noise, no speech
+            spoken = len(self._speaker.said)
             for start in range(0, len(pcm), step):
                 yield pcm[start : start + step]
 
@@ -201,7 +215,8 @@ def enrolled_rows(finish: list[speechgen.Item], distractors: list[speechgen.Item
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--set", default="all",
-                        choices=("test", "held-out", "enrolment-test", "enrolment", "all"))
+                        choices=("test", "v1", "v2", "held-out", "enrolment-test",
+                                 "enrolment", "all"))
     parser.add_argument("--limit", type=int, default=None,
                         help="at most N trials of each kind per set (a quick look)")
     parser.add_argument("--audio-dir", default=None, help="keep/reuse generated audio here")
@@ -209,24 +224,31 @@ def main() -> int:
     args = parser.parse_args()
 
     held = speechgen.held_out_set()
-    if held.sha256 != HELD_OUT_SHA256:
-        print(f"held-out manifest changed after it was frozen (sha256 {held.sha256}); "
-              "refusing to report on it", file=sys.stderr)
-        return 2
+    v1, v2 = (speechgen.held_out_set(m) for m in (speechgen.V1_MANIFEST, speechgen.V2_MANIFEST))
+    for name, found, frozen in (("held-out", held, HELD_OUT_SHA256), ("v1", v1, V1_SHA256),
+                                ("v2", v2, V2_SHA256)):
+        if found.sha256 != frozen:
+            print(f"{name} manifest changed after it was frozen (sha256 {found.sha256}); "
+                  "refusing to report on it", file=sys.stderr)
+            return 2
     cut = slice(args.limit)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         audio = Path(args.audio_dir or tmp)
-        if args.set in ("test", "held-out", "all"):
+        if args.set in ("test", "v1", "v2", "held-out", "all"):
             recognizer = make_recognizer()
         if args.set in ("test", "all"):
             finish = speechgen.tuning_finish_items()[cut]
             other = speechgen.tuning_items(speechgen.TUNING_DISTRACTORS)[cut]
             rows.append(measure(recognizer, finish, other, audio, speechgen.ANSWER_SEED_OFFSET,
                                 "test (tuning corpus)"))
+        for name, old in (("v1", v1), ("v2", v2)):
+            if args.set in (name, "all"):
+                rows.append(measure(recognizer, old.finish[cut], old.distractors[cut], audio,
+                                    old.answer_offset, f"{name} (now tuning data)"))
         if args.set in ("held-out", "all"):
             rows.append(measure(recognizer, held.finish[cut], held.distractors[cut], audio,
-                                held.answer_offset, "held-out (frozen)"))
+                                held.answer_offset, "held-out v3 (frozen)"))
         if args.set in ("enrolment-test", "all"):
             rows.append(enrolled_rows(speechgen.tuning_finish_items()[cut],
                                       speechgen.tuning_items(speechgen.TUNING_DISTRACTORS)[cut],

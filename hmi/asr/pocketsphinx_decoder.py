@@ -22,15 +22,25 @@ from hmi.audio import SAMPLE_RATE
 from runtime.errors import ShopfloorError
 
 ANSWERS = frozenset({"yes", "no"})  # what a confirmation question expects
-# Other short answers, none of them a yes. "yet" is not among them: said alone it answers
-# nothing, and it took a third of the yeses in noise; "not yet" is two words, and a yes
-# must be all that pass 1 heard.
-ANSWER_RIVALS = ("not", "now", "nope")
-NEGATIVE_RIVALS = frozenset({"not", "nope"})  # mean no; a false no only drops a question
+# The answer grammar. "yeah", "yep" and "nope" are left out: with them a tenth of the yeses
+# came out "nope" or "yeah"-"no" splits on the tuning corpus, while pass 1 still hears them
+# and the grammar names them "yes". "not" is in it for "not yet", which is a no.
+ANSWER_GRAMMAR = ("yes", "no", "not")
+NEGATIVE_ANSWERS = frozenset({"no", "not"})  # a false no only drops a question
+# A yes is one stretch of voice ("not yet" has two: its /t/ closure splits them): voiced
+# 10 ms frames within STRETCH_DB of the peak, runs of at least STRETCH_FRAMES, gaps shorter
+# than STRETCH_GAP merged. Tuning corpus: 248 of 250 yeses one stretch, 102 of 125 "not yet"
+# two.
+STRETCH_DB, STRETCH_FRAMES, STRETCH_GAP = 20.0, 5, 6
 STRICT_WORDS = frozenset(w for p, c in PHRASES.items() if c in STRICT for w in p.split())
 # A first pass of more words than this is a sentence ("I will finish it later"): no
 # candidate, whatever command word is in it.
 CANDIDATE_WORDS = 3
+ANSWER_WORDS = 2  # pass 1 may split a yes in two ("feet each"); "not yet" is two words
+# A pass 1 of at most SCAN_WORDS words, none a command, and at most SCAN_STRETCHES stretches
+# of voice is word-length: it may be a "finish" pass 1 missed.
+SCAN_WORDS, SCAN_STRETCHES = 2, 2
+AWAITED = "finish"  # the answer an order waits for
 FRAME_SAMPLES = SAMPLE_RATE // 100  # pocketsphinx decodes 10 ms frames
 # Noise floor feed() adds, in LSB (standard deviation; about -70 dBFS): a microphone's
 # floor is far above it, but a TTS file's digital silence would otherwise reach the
@@ -50,9 +60,10 @@ FAINT_DB, AFTER_DB, AFTER_FRAMES = 24.0, 18.0, 4
 # is another event, which pass 1 hears as a word if it is one.
 GAP_DB, RISE_DB, RISE_FRAMES, CLOSURE_FRAMES = 26.0, 8.0, 2, 15
 # A strict command is taken on its own only where the voice stands this far over the noise
-# left after the front end; in more noise the cohort check lost "punish", "banish" and
-# "finished" on the tuning corpus, so there the HMI asks back.
-CLEAR_DB = 36.0
+# left after the front end; in more noise the cohort check lost "punish", "banish",
+# "vanished" and "finished" on the tuning data, so there the HMI asks back. At 20 dB SNR the
+# level reached 38.8 dB on the tuning data, in the quiet room never less than 43.9.
+CLEAR_DB = 41.0
 TRIM_FRAMES = 15  # verification hears 150 ms past pass 1's last word, enough for a /t/
 QUIET_FRAMES = 10  # the utterance's quietest 100 ms: the room without the worker
 
@@ -91,7 +102,7 @@ class PocketsphinxDecoder:
                  cache_dir: str | Path | None = None) -> None:
         # No built-in dither: its random stream runs on across utterances, so a verdict
         # would depend on what was heard before. feed() dithers with a per-utterance seed.
-        config = Config(loglevel="FATAL", dither=False)
+        config = Config(loglevel="FATAL", dither=False, fwdflat=False, bestpath=False)
         cache = Path(cache_dir or os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
         cache = cache / "shopfloor"
         unigrams = _unigrams(config)
@@ -129,12 +140,9 @@ class PocketsphinxDecoder:
                 f"verify_{word}", f"#JSGF V1.0;\ngrammar v;\npublic <w> = {alternatives};\n")
         self._continuous = {w for w in strict
                             if not STOPS & set((self._decoder.lookup_word(w) or "").split())}
-        # The answer to a yes/no question: its phrases against the other short answers.
-        answers = [p for p in PHRASES if PHRASES[p] in ANSWERS] + list(ANSWER_RIVALS)
         self._decoder.add_jsgf_string(
-            "verify_answer", f"#JSGF V1.0;\ngrammar a;\npublic <w> = {' | '.join(answers)};\n")
-        self._answer_words = {w for p in answers for w in p.split()}
-        self._answer_words |= {w for w, target in self._trigger.items() if target in answers}
+            "verify_answer",
+            f"#JSGF V1.0;\ngrammar a;\npublic <w> = {' | '.join(ANSWER_GRAMMAR)};\n")
         self._expect: frozenset[str] = frozenset()
         self._pcm = bytearray()
         self._dither = np.random.default_rng(1)
@@ -164,13 +172,21 @@ class PocketsphinxDecoder:
         self._end()
         words, end_frame = self._heard_words()
         text = " ".join(words)
-        if ANSWERS <= self._expect and len(words) <= CANDIDATE_WORDS and any(
-                w in self._answer_words for w in words) and not any(
+        if not words:  # voice, but pass 1 named no word: verification hears it all
+            end_frame = len(self._pcm) // (2 * FRAME_SAMPLES)
+        if ANSWERS <= self._expect and len(words) <= ANSWER_WORDS and command_for(
+                text) in (None, *ANSWERS) and not any(
                 self._trigger.get(w) in STRICT_WORDS for w in words):
+            # Asked "did you say finish?", a short answer that is no other command is heard
+            # as an answer, whatever pass 1 made of it ("end", "us" for a yes in noise):
+            # pass 1 has the whole vocabulary to choose from, the answer grammar only the
+            # answers.
             return self._answer(text, end_frame)
         triggered = [self._trigger[w] for w in words if w in self._trigger]
-        if not triggered or len(words) > CANDIDATE_WORDS:
+        if len(words) > CANDIDATE_WORDS:
             return Hypothesis(text)
+        if not triggered:
+            return self._scan(text) if len(words) <= SCAN_WORDS else Hypothesis(text)
         # The command word pass 1 points at: the command itself if it was heard, else the
         # first word that sounds like one ("punish", "finish if" -> finish).
         word = next((w for w in words if w in COMMAND_WORDS and w in self._trigger), triggered[0])
@@ -185,6 +201,16 @@ class PocketsphinxDecoder:
         if target in STRICT and _frame_levels(bytes(self._pcm)).max() < CLEAR_DB:
             return Hypothesis(text, None, target, NOISE_DOUBT)
         return Hypothesis(text, target)
+
+    def _scan(self, text: str) -> Hypothesis:
+        """A short utterance in which pass 1 found no command ("feed each", "huge" or "and"
+        for some voices' "finish" in noise). During an order "finish" is the answer the HMI
+        waits for, so a word-length answer it cannot place is asked back about, as a person
+        would ("did you say finish?"); it is never taken as the command, and only a verified
+        yes settles it."""
+        if _stretches(bytes(self._pcm)) > SCAN_STRETCHES:
+            return Hypothesis(text)
+        return Hypothesis(text, None, AWAITED, f"first pass heard {text or 'no word'!r}")
 
     def _verify(self, search: str, end_frame: int) -> tuple[str, list[tuple[int, int]]]:
         """The words of `search` (a verification grammar) on this utterance, and the frame
@@ -201,17 +227,18 @@ class PocketsphinxDecoder:
             self._decoder.activate_search(self._search)
 
     def _answer(self, text: str, end_frame: int) -> Hypothesis:
-        """The answer to "did you say ...?": yes or no, against the other short answers
-        ("not", "now", "nope"). Two choices that share hardly a sound need no
-        wide cohort; a false "yes" would also need a false candidate before it."""
+        """The answer to "did you say ...?": yes or no, heard with the answer grammar
+        whatever pass 1 made of it. Two choices that share hardly a sound need no wide
+        cohort; a false "yes" would also need a false candidate before it."""
         verdict, _ = self._verify("verify_answer", end_frame)
-        command = "no" if verdict in NEGATIVE_RIVALS else command_for(verdict)
-        if command == "yes" and command_for(text) != "yes":
-            # "not yet" came out of pass 1 as "got yep" or "felt yes": a yes must be alone.
-            return Hypothesis(text, None, None, f"more than a yes in {text!r}")
-        if command in ANSWERS:
-            return Hypothesis(text, command)
-        return Hypothesis(text, None, None, f"answer sounds like {verdict or 'nothing'!r}")
+        if verdict in NEGATIVE_ANSWERS:
+            return Hypothesis(text, "no")
+        if verdict == "yes":
+            if _stretches(bytes(self._pcm)) == 1:
+                return Hypothesis(text, "yes")
+            # "not yet" heard as "yes": a yes must be all that was said; the HMI asks again.
+            return Hypothesis(text, None, None, "more than a yes")
+        return Hypothesis(text, None, None, "answer sounds like nothing")
 
     def _quieted_after(self, frame: int) -> bytes:
         """The utterance with everything from `frame` on replaced by its own quietest
@@ -374,6 +401,22 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_text(text, encoding="utf-8")
     tmp.replace(path)
+
+
+def _stretches(pcm: bytes) -> int:
+    """How many stretches of voice `pcm` holds (see STRETCH_DB): one for a single syllable."""
+    level, voice = _frame_levels(pcm), voiced(pcm)
+    if not level.size:
+        return 0
+    on = voice[: level.size] & (level[: voice.size] >= level.max() - STRETCH_DB)
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], on.astype(np.int8), [0]])))
+    runs: list[list[int]] = []
+    for start, end in zip(edges[::2], edges[1::2]):
+        if runs and start - runs[-1][1] < STRETCH_GAP:
+            runs[-1][1] = end
+        else:
+            runs.append([start, end])
+    return sum(end - start >= STRETCH_FRAMES for start, end in runs)
 
 
 def _frame_levels(pcm: bytes) -> np.ndarray:

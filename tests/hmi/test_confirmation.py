@@ -12,7 +12,7 @@ import pytest
 
 from agents.human import ScriptedResponder
 from hmi.asr.recognizer import make_recognizer
-from hmi.audio import DirectorySink
+from hmi.audio import DirectorySink, PcmSource
 from hmi.node import SpeechResponder, directory_input
 from hmi.phrasing import Phrasebook
 from hmi.tts import Pyttsx3Speaker
@@ -90,3 +90,41 @@ def test_no_drops_the_question(tmp_path, recognizer):
     said = [e.text for e in hmi.dialogue if e.speaker == "hmi"]
     assert Phrasebook().reply("confirm.no") in said
     assert [e.command for e in hmi.dialogue if e.speaker == "worker"] == [None, "no", "finish"]
+
+
+def hear(recognizer, item: speechgen.Item, tmp_path: Path, expect: frozenset[str] = frozenset()):
+    recognizer.new_stream()
+    heard = recognizer.listen(PcmSource.from_wav(item.render(tmp_path)).chunks(), 5.0, expect)
+    assert heard is not None
+    return heard
+
+
+ASKED = frozenset({"yes", "no", "finish"})  # what the HMI expects after "did you say finish?"
+
+
+def test_a_yes_that_pass_one_misheard_is_still_a_yes(tmp_path, recognizer):
+    """Pass 1 chooses among thousands of words and hears these yeses as "end" and "us";
+    asked "did you say finish?", the answer grammar hears them as what they are."""
+    for voice, condition in ((SLT, speechgen.Condition(16.0, 50.0, "breath", 2)),
+                             (speechgen.Voice("flite", "awb", 1.0), QUIET)):
+        heard = hear(recognizer, speechgen.Item("yes", voice, condition), tmp_path, ASKED)
+        assert heard.text != "yes" and heard.command == "yes", heard
+
+
+def test_not_yet_is_never_a_yes(tmp_path, recognizer):
+    """"not yet" holds two stretches of voice; the answer grammar may still hear "yes" in
+    it, so a yes must be one stretch."""
+    heard = [hear(recognizer, speechgen.Item("not yet", voice, condition), tmp_path, ASKED)
+             for voice in speechgen.TUNING_VOICES[::2] for condition in (QUIET, NOISY)]
+    assert all(h.command != "yes" for h in heard), [h for h in heard if h.command == "yes"]
+    assert sum(h.command == "no" for h in heard) >= len(heard) // 2
+
+
+def test_a_finish_pass_one_did_not_place_is_asked_about(tmp_path, recognizer):
+    """At 11 dB SNR pass 1 hears this "finish" as "did": a word-length answer it cannot
+    place, during an order, is asked about instead of answered with the help text."""
+    item = speechgen.Item("finish.", speechgen.Voice("espeak", "en-gb", 200),
+                          speechgen.Condition(11.0, 50.0, "click", 3))
+    heard = hear(recognizer, item, tmp_path)
+    assert heard.command is None and heard.candidate == "finish", heard
+    assert heard.doubt.startswith("first pass heard")

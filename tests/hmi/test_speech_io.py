@@ -24,8 +24,18 @@ def test_held_out_manifest_is_the_frozen_one() -> None:
     held = speechgen.held_out_set()
     assert held.sha256 == HELD_OUT_SHA256
     assert HELD_OUT_SHA256 in (REPO / "docs" / "speech.md").read_text(encoding="utf-8")
-    tuning = {v.label for v in speechgen.TUNING_VOICES} | {v.label for v in speechgen.all_voices()}
-    assert not {i.voice.label for i in held.finish + held.distractors} & tuning
+    # Nothing of set v3 was tuned on: not the tuning corpus, not the earlier sets (tuning
+    # data since), except the two distractors the issue names.
+    tuning = speechgen.tuning_finish_items() + speechgen.tuning_items(speechgen.TUNING_DISTRACTORS)
+    for manifest in (speechgen.V1_MANIFEST, speechgen.V2_MANIFEST):
+        old = speechgen.held_out_set(manifest)
+        tuning += old.finish + old.distractors
+    tuning_voices = {i.voice.label for i in tuning} | {v.label for v in speechgen.all_voices()}
+    assert not {i.voice.label for i in held.finish + held.distractors} & tuning_voices
+    assert {i.text for i in held.distractors} & {i.text for i in tuning} == {
+        "finished", "finishing"}
+    assert not {i.condition.seed for i in held.finish + held.distractors} & {
+        i.condition.seed for i in tuning}
 
 
 @pytest.mark.skipif(not ALSA_CONF.exists(), reason="no ALSA configuration (libasound2)")
