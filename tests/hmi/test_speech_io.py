@@ -24,14 +24,24 @@ def test_held_out_manifest_is_the_frozen_one() -> None:
     held = speechgen.held_out_set()
     assert held.sha256 == HELD_OUT_SHA256
     assert HELD_OUT_SHA256 in (REPO / "docs" / "speech.md").read_text(encoding="utf-8")
-    # Nothing of set v3 was tuned on: not the tuning corpus, not the earlier sets (tuning
+    # Nothing of set v4 was tuned on: not the tuning corpus, not the earlier sets (tuning
     # data since), except the two distractors the issue names.
     tuning = speechgen.tuning_finish_items() + speechgen.tuning_items(speechgen.TUNING_DISTRACTORS)
-    for manifest in (speechgen.V1_MANIFEST, speechgen.V2_MANIFEST):
+    for manifest in (speechgen.V1_MANIFEST, speechgen.V2_MANIFEST, speechgen.V3_MANIFEST):
         old = speechgen.held_out_set(manifest)
         tuning += old.finish + old.distractors
     tuning_voices = {i.voice.label for i in tuning} | {v.label for v in speechgen.all_voices()}
     assert not {i.voice.label for i in held.finish + held.distractors} & tuning_voices
+    # espeak-ng ignores some variants and accents (en-gb+f3 speaks as en-gb, en-us-nyc as
+    # en-us): a held-out voice must sound different, not just be named differently.
+    def sound(name: str) -> bytes:
+        return subprocess.run(["espeak-ng", "-v", name, "-s", "175", "--stdout", "finish"],
+                              check=True, capture_output=True).stdout
+
+    espeak = {i.voice.name for i in tuning if i.voice.engine == "espeak"} | {
+        v.name for v in speechgen.all_voices() if v.engine == "espeak"}
+    heard = {sound(name) for name in espeak}
+    assert not {sound(i.voice.name) for i in held.finish if i.voice.engine == "espeak"} & heard
     assert {i.text for i in held.distractors} & {i.text for i in tuning} == {
         "finished", "finishing"}
     assert not {i.condition.seed for i in held.finish + held.distractors} & {
