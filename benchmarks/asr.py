@@ -1,7 +1,7 @@
 """Voice confirmations: how often "finish" gets through, in how many turns, and whether
 anything else ever does.
 
-    .venv/bin/python -m benchmarks.asr [--set test|v1|v2|v3|held-out|enrolment-test|enrolment|all]
+    .venv/bin/python -m benchmarks.asr [--set test|v1|...|v4|held-out|enrolment-test|enrolment|all]
                                        [--limit N] [--audio-dir DIR] [--json]
 
 Every trial is a real dialogue: the real `SpeechResponder` (its confirmation policy from the
@@ -14,9 +14,9 @@ orders are not rendered (the transcript is kept): what is measured is hearing.
 Sets:
 - `test`: the tuning corpus (tests/support/speechgen.py: the tests' and the issue's voices,
   quiet and 50 Hz factory noise) - the numbers the thresholds were tuned on;
-- `v1`, `v2`, `v3`: earlier held-out sets (tests/corpora/held_out_v1.json and v3, each
+- `v1` ... `v4`: earlier held-out sets (tests/corpora/held_out_v1.json, v3 and v4, each
   reported once; v2, looked at during tuning): tuning data since;
-- `held-out`: the frozen set v4, tests/corpora/held_out_v4.json (other voices, speeds and
+- `held-out`: the frozen set v5, tests/corpora/held_out_v5.json (other voices, speeds and
   distractors), checked against HELD_OUT_SHA256 so a changed set cannot be reported;
 - `enrolment`: the held-out trials again, each voice first enrolled (`shopfloor enroll`'s
   code) with three samples of each command under conditions of its own;
@@ -46,10 +46,11 @@ from hmi.phrasing import Phrasebook
 from runtime.bus.messages import Command
 from tests.support import speechgen  # the corpus generator, shared with the tests
 
-HELD_OUT_SHA256 = "cc47e95e776793cc8d183cceacf4f15a7eedca0300f9193a1f5b81581774720a"  # v4
+HELD_OUT_SHA256 = "944e0f4b99f44e54fcdce82d5da06a1ed21715d790a28e0d849c0609d7ca99cf"  # v5
 V1_SHA256 = "e5ac9b64749512bbd2d466f6a29f60153f54c109b25ff0a22297b15827aa9911"
 V2_SHA256 = "35af501b98d7d0a46def01a42b9042c398d99cd6f1b250c88506f4b96dd7ba41"
 V3_SHA256 = "6992e5ec48d9612eb29e6e2cddefb132550c1250b734cd09970425e8e7c3fa52"
+V4_SHA256 = "cc47e95e776793cc8d183cceacf4f15a7eedca0300f9193a1f5b81581774720a"
 TARGETS = {"within_two": 0.95, "within_one": 0.85, "latency_p95_ms": 300.0}
 ENROL_SAMPLES = 3
 ENROL_SEED_OFFSET = 700000
@@ -216,8 +217,8 @@ def enrolled_rows(finish: list[speechgen.Item], distractors: list[speechgen.Item
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--set", default="all",
-                        choices=("test", "v1", "v2", "v3", "held-out", "enrolment-test",
-                                 "enrolment", "all"))
+                        choices=("test", "v1", "v2", "v3", "v4", "held-out",
+                                 "enrolment-test", "enrolment", "all"))
     parser.add_argument("--limit", type=int, default=None,
                         help="at most N trials of each kind per set (a quick look)")
     parser.add_argument("--audio-dir", default=None, help="keep/reuse generated audio here")
@@ -225,11 +226,13 @@ def main() -> int:
     args = parser.parse_args()
 
     held = speechgen.held_out_set()
-    v1, v2, v3 = (speechgen.held_out_set(m) for m in (
-        speechgen.V1_MANIFEST, speechgen.V2_MANIFEST, speechgen.V3_MANIFEST))
-    for name, found, frozen in (("held-out", held, HELD_OUT_SHA256), ("v1", v1, V1_SHA256),
-                                ("v2", v2, V2_SHA256), ("v3", v3, V3_SHA256)):
-        if found.sha256 != frozen:
+    earlier = {name: speechgen.held_out_set(manifest) for name, manifest in (
+        ("v1", speechgen.V1_MANIFEST), ("v2", speechgen.V2_MANIFEST),
+        ("v3", speechgen.V3_MANIFEST), ("v4", speechgen.V4_MANIFEST))}
+    frozen = {"held-out": HELD_OUT_SHA256, "v1": V1_SHA256, "v2": V2_SHA256, "v3": V3_SHA256,
+              "v4": V4_SHA256}
+    for name, found in (("held-out", held), *earlier.items()):
+        if found.sha256 != frozen[name]:
             print(f"{name} manifest changed after it was frozen (sha256 {found.sha256}); "
                   "refusing to report on it", file=sys.stderr)
             return 2
@@ -237,20 +240,20 @@ def main() -> int:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         audio = Path(args.audio_dir or tmp)
-        if args.set in ("test", "v1", "v2", "v3", "held-out", "all"):
+        if args.set in ("test", *earlier, "held-out", "all"):
             recognizer = make_recognizer()
         if args.set in ("test", "all"):
             finish = speechgen.tuning_finish_items()[cut]
             other = speechgen.tuning_items(speechgen.TUNING_DISTRACTORS)[cut]
             rows.append(measure(recognizer, finish, other, audio, speechgen.ANSWER_SEED_OFFSET,
                                 "test (tuning corpus)"))
-        for name, old in (("v1", v1), ("v2", v2), ("v3", v3)):
+        for name, old in earlier.items():
             if args.set in (name, "all"):
                 rows.append(measure(recognizer, old.finish[cut], old.distractors[cut], audio,
                                     old.answer_offset, f"{name} (now tuning data)"))
         if args.set in ("held-out", "all"):
             rows.append(measure(recognizer, held.finish[cut], held.distractors[cut], audio,
-                                held.answer_offset, "held-out v4 (frozen)"))
+                                held.answer_offset, "held-out v5 (frozen)"))
         if args.set in ("enrolment-test", "all"):
             rows.append(enrolled_rows(speechgen.tuning_finish_items()[cut],
                                       speechgen.tuning_items(speechgen.TUNING_DISTRACTORS)[cut],

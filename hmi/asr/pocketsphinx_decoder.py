@@ -178,9 +178,8 @@ class PocketsphinxDecoder:
                 text) in (None, *ANSWERS) and not any(
                 self._trigger.get(w) in STRICT_WORDS for w in words):
             # Asked "did you say finish?", a short answer that is no other command is heard
-            # as an answer, whatever pass 1 made of it ("end", "us" for a yes in noise):
-            # pass 1 has the whole vocabulary to choose from, the answer grammar only the
-            # answers.
+            # with the answer grammar: a no whatever pass 1 made of it, a yes only if pass
+            # 1 heard one too.
             return self._answer(text, end_frame)
         triggered = [self._trigger[w] for w in words if w in self._trigger]
         if len(words) > CANDIDATE_WORDS:
@@ -233,12 +232,17 @@ class PocketsphinxDecoder:
         verdict, _ = self._verify("verify_answer", end_frame)
         if verdict in NEGATIVE_ANSWERS:
             return Hypothesis(text, "no")
-        if verdict == "yes":
-            if _stretches(bytes(self._pcm)) == 1:
-                return Hypothesis(text, "yes")
+        if verdict != "yes":
+            return Hypothesis(text, None, None, "answer sounds like nothing")
+        if command_for(text) != "yes":
+            # The grammar must name something; a voice the model hears badly had its "no"
+            # named "yes" (set v4: "you yep", "flu if"). A yes needs pass 1 too, which
+            # chooses among thousands of words; the HMI asks again.
+            return Hypothesis(text, None, None, f"pass 1 heard {text or 'no word'!r}, not a yes")
+        if _stretches(bytes(self._pcm)) != 1:
             # "not yet" heard as "yes": a yes must be all that was said; the HMI asks again.
             return Hypothesis(text, None, None, "more than a yes")
-        return Hypothesis(text, None, None, "answer sounds like nothing")
+        return Hypothesis(text, "yes")
 
     def _quieted_after(self, frame: int) -> bytes:
         """The utterance with everything from `frame` on replaced by its own quietest

@@ -8,8 +8,8 @@ Used by the ASR tests and by benchmarks/asr.py, so both measure the same audio.
 
 `render` makes the harder audio of a shop floor: mains hum plus broadband noise at a given
 signal-to-noise ratio, and a breath or a click after the word. The frozen held-out corpus
-(`tests/corpora/held_out_v4.json`, read by `held_out_set`) is described in those terms, so
-it is a few kilobytes of manifest instead of megabytes of WAVs. Sets v1-v3 are tuning data
+(`tests/corpora/held_out_v5.json`, read by `held_out_set`) is described in those terms, so
+it is a few kilobytes of manifest instead of megabytes of WAVs. Sets v1-v4 are tuning data
 now (see docs/speech.md).
 """
 
@@ -291,10 +291,11 @@ def tuning_finish_items() -> list[Item]:
 
 
 CORPORA = Path(__file__).resolve().parents[1] / "corpora"
-HELD_OUT_MANIFEST = CORPORA / "held_out_v4.json"  # frozen, not yet looked at
+HELD_OUT_MANIFEST = CORPORA / "held_out_v5.json"  # frozen, not yet looked at
 V1_MANIFEST = CORPORA / "held_out_v1.json"  # reported once; tuning data since
 V2_MANIFEST = CORPORA / "held_out_v2.json"  # looked at during tuning: tuning data
 V3_MANIFEST = CORPORA / "held_out_v3.json"  # reported once; tuning data since
+V4_MANIFEST = CORPORA / "held_out_v4.json"  # reported once; tuning data since
 
 
 @dataclass(frozen=True)
