@@ -32,6 +32,11 @@ NEGATIVE_ANSWERS = frozenset({"no", "not"})  # a false no only drops a question
 # than STRETCH_GAP merged. Tuning corpus: 248 of 250 yeses one stretch, 102 of 125 "not yet"
 # two.
 STRETCH_DB, STRETCH_FRAMES, STRETCH_GAP = 20.0, 5, 6
+# The /s/ of "yes": unvoiced 10 ms frames, within SIBILANT_WINDOW frames after the last
+# stretch of voice, whose 3.5-7.8 kHz band stands SIBILANT_DB over its own floor (10th
+# percentile) and no more than 3 dB under the band below. At least SIBILANT_FRAMES of them.
+# Tuning data (sets v1-v4 and the tuning corpus): 91 % of the yeses, none of 495 noes.
+SIBILANT_DB, SIBILANT_FRAMES, SIBILANT_WINDOW = 8.0, 3, 30
 STRICT_WORDS = frozenset(w for p, c in PHRASES.items() if c in STRICT for w in p.split())
 # A first pass of more words than this is a sentence ("I will finish it later"): no
 # candidate, whatever command word is in it.
@@ -230,16 +235,21 @@ class PocketsphinxDecoder:
         whatever pass 1 made of it. Two choices that share hardly a sound need no wide
         cohort; a false "yes" would also need a false candidate before it."""
         verdict, _ = self._verify("verify_answer", end_frame)
+        pcm = bytes(self._pcm)
+        hiss = _sibilant_frames(pcm) >= SIBILANT_FRAMES
         if verdict in NEGATIVE_ANSWERS:
+            # A no ends in voice ("no") or a short burst ("not"); one that ends in a hiss
+            # is a yes the grammar misnamed, or no clear answer: the HMI asks again.
+            if hiss:
+                return Hypothesis(text, None, None, f"sounds like {verdict!r}, ends like yes")
             return Hypothesis(text, "no")
         if verdict != "yes":
             return Hypothesis(text, None, None, "answer sounds like nothing")
-        if command_for(text) != "yes":
-            # The grammar must name something; a voice the model hears badly had its "no"
-            # named "yes" (set v4: "you yep", "flu if"). A yes needs pass 1 too, which
-            # chooses among thousands of words; the HMI asks again.
-            return Hypothesis(text, None, None, f"pass 1 heard {text or 'no word'!r}, not a yes")
-        if _stretches(bytes(self._pcm)) != 1:
+        if not hiss:
+            # The grammar must name something; for one voice it named "no" "yes" ten times
+            # in twelve (set v4). A yes must also end in its /s/, which no "no" has.
+            return Hypothesis(text, None, None, "sounds like yes, but no /s/")
+        if _stretches(pcm) != 1:
             # "not yet" heard as "yes": a yes must be all that was said; the HMI asks again.
             return Hypothesis(text, None, None, "more than a yes")
         return Hypothesis(text, "yes")
@@ -405,6 +415,28 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp = path.with_suffix(f".{os.getpid()}.tmp")
     tmp.write_text(text, encoding="utf-8")
     tmp.replace(path)
+
+
+def _sibilant_frames(pcm: bytes) -> int:
+    """How many frames of a hiss (an /s/, see SIBILANT_DB) follow the last voice in `pcm`."""
+    level, voice = _frame_levels(pcm), voiced(pcm)
+    x = np.frombuffer(pcm, dtype=np.int16).astype(np.float64)
+    n = min(level.size, voice.size, x.size // FRAME_SAMPLES)
+    if n == 0:
+        return 0
+    x = np.concatenate([x, np.zeros(2 * FRAME_SAMPLES)])
+    frames = np.lib.stride_tricks.sliding_window_view(x, 2 * FRAME_SAMPLES)[::FRAME_SAMPLES][:n]
+    power = np.abs(np.fft.rfft(frames * np.hanning(2 * FRAME_SAMPLES), axis=1)) ** 2
+    freqs = np.fft.rfftfreq(2 * FRAME_SAMPLES, 1 / SAMPLE_RATE)
+    high = 10 * np.log10(power[:, (freqs >= 3500) & (freqs <= 7800)].sum(1) + 1.0)
+    low = 10 * np.log10(power[:, (freqs >= 100) & (freqs < 3500)].sum(1) + 1.0)
+    on = voice[:n] & (level[:n] >= level[:n].max() - STRETCH_DB)
+    if not on.any():
+        return 0
+    after = slice(np.flatnonzero(on)[-1] + 1, np.flatnonzero(on)[-1] + 1 + SIBILANT_WINDOW)
+    hiss = (high[after] >= np.percentile(high, 10) + SIBILANT_DB) & (
+        high[after] >= low[after] - 3.0) & ~voice[:n][after]
+    return int(np.count_nonzero(hiss))
 
 
 def _stretches(pcm: bytes) -> int:

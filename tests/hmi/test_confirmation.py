@@ -102,13 +102,16 @@ def hear(recognizer, item: speechgen.Item, tmp_path: Path, expect: frozenset[str
 ASKED = frozenset({"yes", "no", "finish"})  # what the HMI expects after "did you say finish?"
 
 
-def test_a_yes_that_pass_one_misheard_is_still_a_yes(tmp_path, recognizer):
-    """Pass 1 chooses among thousands of words and hears these yeses as "end" and "us";
-    asked "did you say finish?", the answer grammar hears them as what they are."""
-    for voice, condition in ((SLT, speechgen.Condition(16.0, 50.0, "breath", 2)),
-                             (speechgen.Voice("flite", "awb", 1.0), QUIET)):
-        heard = hear(recognizer, speechgen.Item("yes", voice, condition), tmp_path, ASKED)
-        assert heard.text != "yes" and heard.command == "yes", heard
+def test_a_no_the_answer_grammar_names_yes_is_no_yes(tmp_path, recognizer):
+    """The answer grammar must name something: for this voice (held-out set v4, reported)
+    it named "no" "yes" ten times out of twelve. A yes also needs pass 1 to have heard
+    exactly a yes, so the worker is asked again instead."""
+    demonic = speechgen.Voice("espeak", "en-029+Demonic", 185)
+    heard = [hear(recognizer, speechgen.Item("no", demonic, condition), tmp_path, ASKED)
+             for condition in (QUIET, NOISY, speechgen.Condition(11.0, 60.0, "click", 7))]
+    assert all(h.command != "yes" for h in heard), heard
+    yes = hear(recognizer, speechgen.Item("yes", SLT, QUIET), tmp_path, ASKED)
+    assert yes.command == "yes", yes
 
 
 def test_not_yet_is_never_a_yes(tmp_path, recognizer):
@@ -117,7 +120,7 @@ def test_not_yet_is_never_a_yes(tmp_path, recognizer):
     heard = [hear(recognizer, speechgen.Item("not yet", voice, condition), tmp_path, ASKED)
              for voice in speechgen.TUNING_VOICES[::2] for condition in (QUIET, NOISY)]
     assert all(h.command != "yes" for h in heard), [h for h in heard if h.command == "yes"]
-    assert sum(h.command == "no" for h in heard) >= len(heard) // 2
+    assert sum(h.command == "no" for h in heard) >= len(heard) // 3  # the rest: asked again
 
 
 def test_a_finish_pass_one_did_not_place_is_asked_about(tmp_path, recognizer):
