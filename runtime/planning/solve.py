@@ -218,7 +218,8 @@ def _relaxation_plan(cell: Cell, model: CostModel, full: Task, state: State, uni
     plan would also be within `cap`, and not below the bound."""
     say("bound: the flow relaxation first")
     linear = _flow_bound(full, state, units, None, deadline, say, False)
-    if linear.value is None or time.monotonic() >= deadline:
+    # An infinite bound (the relaxation finds no plan) gives no cap: the search decides.
+    if linear.value is None or math.isinf(linear.value) or time.monotonic() >= deadline:
         return None
     cap = 2 * linear.value + 1
     flow = _flow_bound(full, state, units, cap, deadline, say, False)

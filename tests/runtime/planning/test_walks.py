@@ -114,3 +114,27 @@ def test_the_relaxation_first_agrees_with_monolithic_a_star(data):
     task, _, _ = _full(cell, 1)
     steps, _ = validate(task, [Step(s.action, s.args) for s in plan.steps])
     assert sum(s.cost for s in steps) == pytest.approx(plan.total_cost)
+
+
+def test_the_relaxation_first_on_a_state_it_proves_hopeless():
+    """A state the flow relaxation finds infeasible (here: a ring short) has an infinite
+    bound; the relaxation first must step aside for the search instead of capping the
+    actions at an infinite cost (an OverflowError, seen once in a chaos run). The search
+    then says why there is no plan."""
+    import time
+
+    from runtime.errors import PlanningError
+    from runtime.planning.solve import _relaxation_plan
+
+    cell = _moved(PAPER)
+    state, units = initial_state(cell, 1), goal_units(cell, 1)
+    ring = min(a[1] for a in state if a[0] == "at" and a[1].startswith("ring"))
+    state = frozenset(a for a in state if not (a[0] == "at" and a[1] == ring))
+    task, _, _ = _full(cell, 1)
+    assert flow_bound(task, state, units).value == float("inf")
+    model = CostModel(cell, knowledge=knowledge_of(state))
+    said = []
+    assert _relaxation_plan(cell, model, task, state, units, time.monotonic() + 30,
+                            said.append) is None
+    with pytest.raises(PlanningError):
+        solve(cell, state, units, time_limit=30, relaxation_first=True)
