@@ -47,10 +47,12 @@ from runtime.bus.messages import Command
 from tests.support import speechgen  # the corpus generator, shared with the tests
 
 HELD_OUT_SHA256 = "944e0f4b99f44e54fcdce82d5da06a1ed21715d790a28e0d849c0609d7ca99cf"  # v5
-V1_SHA256 = "e5ac9b64749512bbd2d466f6a29f60153f54c109b25ff0a22297b15827aa9911"
-V2_SHA256 = "35af501b98d7d0a46def01a42b9042c398d99cd6f1b250c88506f4b96dd7ba41"
-V3_SHA256 = "6992e5ec48d9612eb29e6e2cddefb132550c1250b734cd09970425e8e7c3fa52"
-V4_SHA256 = "cc47e95e776793cc8d183cceacf4f15a7eedca0300f9193a1f5b81581774720a"
+EARLIER_SHA256 = {  # the sets in speechgen.EARLIER_MANIFESTS, as they were frozen
+    "v1": "e5ac9b64749512bbd2d466f6a29f60153f54c109b25ff0a22297b15827aa9911",
+    "v2": "35af501b98d7d0a46def01a42b9042c398d99cd6f1b250c88506f4b96dd7ba41",
+    "v3": "6992e5ec48d9612eb29e6e2cddefb132550c1250b734cd09970425e8e7c3fa52",
+    "v4": "cc47e95e776793cc8d183cceacf4f15a7eedca0300f9193a1f5b81581774720a",
+}
 TARGETS = {"within_two": 0.95, "within_one": 0.85, "latency_p95_ms": 300.0}
 ENROL_SAMPLES = 3
 ENROL_SEED_OFFSET = 700000
@@ -217,7 +219,7 @@ def enrolled_rows(finish: list[speechgen.Item], distractors: list[speechgen.Item
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--set", default="all",
-                        choices=("test", "v1", "v2", "v3", "v4", "held-out",
+                        choices=("test", *speechgen.EARLIER_MANIFESTS, "held-out",
                                  "enrolment-test", "enrolment", "all"))
     parser.add_argument("--limit", type=int, default=None,
                         help="at most N trials of each kind per set (a quick look)")
@@ -226,11 +228,9 @@ def main() -> int:
     args = parser.parse_args()
 
     held = speechgen.held_out_set()
-    earlier = {name: speechgen.held_out_set(manifest) for name, manifest in (
-        ("v1", speechgen.V1_MANIFEST), ("v2", speechgen.V2_MANIFEST),
-        ("v3", speechgen.V3_MANIFEST), ("v4", speechgen.V4_MANIFEST))}
-    frozen = {"held-out": HELD_OUT_SHA256, "v1": V1_SHA256, "v2": V2_SHA256, "v3": V3_SHA256,
-              "v4": V4_SHA256}
+    earlier = {name: speechgen.held_out_set(manifest)
+               for name, manifest in speechgen.EARLIER_MANIFESTS.items()}
+    frozen = {"held-out": HELD_OUT_SHA256, **EARLIER_SHA256}
     for name, found in (("held-out", held), *earlier.items()):
         if found.sha256 != frozen[name]:
             print(f"{name} manifest changed after it was frozen (sha256 {found.sha256}); "

@@ -45,17 +45,30 @@ def loopback_config() -> Callable[..., BusConfig]:
 
 
 @pytest.fixture
-def bus_pair(free_port, loopback_config) -> Iterator[tuple[Bus, Bus]]:
-    """Two peer buses of cell `testcell`, the first listening, the second connected to it."""
-    port = free_port()
-    first = ZenohBus.open(loopback_config("peer", listen=[port]), CELL)
-    second = ZenohBus.open(loopback_config("peer", connect=[port]), CELL)
-    try:
+def peer_pair(free_port, loopback_config) -> Iterator[Callable[[str], tuple[Bus, Bus]]]:
+    """Opens two peer buses of a cell, the first listening, the second connected to it
+    (once they see each other); all are closed at teardown, the connected one first."""
+    opened: list[Bus] = []
+
+    def make(cell: str) -> tuple[Bus, Bus]:
+        port = free_port()
+        opened.append(ZenohBus.open(loopback_config("peer", listen=[port]), cell))
+        opened.append(ZenohBus.open(loopback_config("peer", connect=[port]), cell))
+        second = opened[-1]
         wait_until(lambda: second.session.info.peers_zid(), 5.0, "peers connected")
-        yield first, second
+        return opened[-2], second
+
+    try:
+        yield make
     finally:
-        second.close()
-        first.close()
+        for bus in reversed(opened):
+            bus.close()
+
+
+@pytest.fixture
+def bus_pair(peer_pair) -> tuple[Bus, Bus]:
+    """Two peer buses of cell `testcell`, the first listening, the second connected to it."""
+    return peer_pair(CELL)
 
 
 @pytest.fixture

@@ -10,6 +10,7 @@ import json
 import math
 import os
 import zlib
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -150,6 +151,7 @@ class PocketsphinxDecoder:
             f"#JSGF V1.0;\ngrammar a;\npublic <w> = {' | '.join(ANSWER_GRAMMAR)};\n")
         self._expect: frozenset[str] = frozenset()
         self._pcm = bytearray()
+        self._shape: _Contour | None = None  # of self._pcm, made once it is asked for
         self._dither = np.random.default_rng(1)
 
     def expect(self, commands: frozenset[str]) -> None:
@@ -157,6 +159,7 @@ class PocketsphinxDecoder:
 
     def start(self) -> None:
         self._pcm.clear()
+        self._shape = None
         self._dither = np.random.default_rng(1)
         self._fresh_utterance()
 
@@ -171,6 +174,7 @@ class PocketsphinxDecoder:
         samples += np.round(self._dither.normal(0.0, DITHER, samples.size)).astype(np.int32)
         pcm = np.clip(samples, -32768, 32767).astype(np.int16).tobytes()
         self._pcm += pcm
+        self._shape = None
         self._decoder.process_raw(pcm, False, False)
 
     def finish(self) -> Hypothesis:
@@ -202,7 +206,7 @@ class PocketsphinxDecoder:
             return Hypothesis(text, None, target, f"first pass heard {text!r}")
         if target in STRICT and not self._alone(word, span):
             return Hypothesis(text, None, target, "a sound after the word")
-        if target in STRICT and _frame_levels(bytes(self._pcm)).max() < CLEAR_DB:
+        if target in STRICT and self._contour().peak < CLEAR_DB:
             return Hypothesis(text, None, target, NOISE_DOUBT)
         return Hypothesis(text, target)
 
@@ -212,7 +216,7 @@ class PocketsphinxDecoder:
         waits for, so a word-length answer it cannot place is asked back about, as a person
         would ("did you say finish?"); it is never taken as the command, and only a verified
         yes settles it."""
-        if _stretches(bytes(self._pcm)) > SCAN_STRETCHES:
+        if _stretches(self._contour()) > SCAN_STRETCHES:
             return Hypothesis(text)
         return Hypothesis(text, None, AWAITED, f"first pass heard {text or 'no word'!r}")
 
@@ -235,8 +239,8 @@ class PocketsphinxDecoder:
         whatever pass 1 made of it. Two choices that share hardly a sound need no wide
         cohort; a false "yes" would also need a false candidate before it."""
         verdict, _ = self._verify("verify_answer", end_frame)
-        pcm = bytes(self._pcm)
-        hiss = _sibilant_frames(pcm) >= SIBILANT_FRAMES
+        shape = self._contour()
+        hiss = _sibilant_frames(bytes(self._pcm), shape) >= SIBILANT_FRAMES
         if verdict in NEGATIVE_ANSWERS:
             # A no ends in voice ("no") or a short burst ("not"); one that ends in a hiss
             # is a yes the grammar misnamed, or no clear answer: the HMI asks again.
@@ -249,7 +253,7 @@ class PocketsphinxDecoder:
             # The grammar must name something; for one voice it named "no" "yes" ten times
             # in twelve (set v4). A yes must also end in its /s/, which no "no" has.
             return Hypothesis(text, None, None, "sounds like yes, but no /s/")
-        if _stretches(pcm) != 1:
+        if _stretches(shape) != 1:
             # "not yet" heard as "yes": a yes must be all that was said; the HMI asks again.
             return Hypothesis(text, None, None, "more than a yes")
         return Hypothesis(text, "yes")
@@ -263,8 +267,7 @@ class PocketsphinxDecoder:
         if cut >= len(pcm):
             return pcm
         step = FRAME_SAMPLES * 2
-        level = _frame_levels(pcm)
-        quietest = np.sort(np.argsort(level)[:QUIET_FRAMES])
+        quietest = np.sort(np.argsort(self._contour().level)[:QUIET_FRAMES])
         quiet = b"".join(pcm[i * step : (i + 1) * step] for i in quietest) or b"\0\0"
         rest = len(pcm) - cut
         return pcm[:cut] + (quiet * (rest // len(quiet) + 1))[:rest]
@@ -273,11 +276,11 @@ class PocketsphinxDecoder:
         """Pass 1's words, less those that are no speech: too faint, or without a voiced
         frame (in machine noise, or for a breath after the command, the decoder names the
         sound: "finish if", "finish that"), and the frame where the last of them ends."""
-        level = _frame_levels(bytes(self._pcm))
+        shape = self._contour()
+        level, voice = shape.level, shape.voice
         if not level.size:
             return [], 0
-        voice = voiced(bytes(self._pcm))
-        peak = level.max()
+        peak = shape.peak
         words, end = [], 0
         for seg in self._decoder.seg() or ():
             if seg.word.startswith(("<", "[", "+")):
@@ -298,13 +301,14 @@ class PocketsphinxDecoder:
         aligner often stretches the word over such a release, so the second check does not
         trust the alignment.
         """
-        level = _frame_levels(bytes(self._pcm))
+        shape = self._contour()
+        level = shape.level
         if not level.size:
             return False
-        peak = level.max()
+        peak = shape.peak
         if span:
             start = span[-1][1] + 1 + guard
-            after = (level[start:] >= peak - AFTER_DB) & voiced(bytes(self._pcm))[start:]
+            after = (level[start:] >= peak - AFTER_DB) & shape.voice[start:]
             if np.count_nonzero(after) >= AFTER_FRAMES:
                 return False
         if word in self._continuous:
@@ -317,6 +321,12 @@ class PocketsphinxDecoder:
                 if np.count_nonzero(rise >= RISE_DB) >= RISE_FRAMES:
                     return False
         return True
+
+    def _contour(self) -> _Contour:
+        """The utterance's frame levels and voicing, computed once for all the checks."""
+        if self._shape is None:
+            self._shape = _Contour.of(bytes(self._pcm))
+        return self._shape
 
     def _end(self) -> str:
         self._decoder.end_utt()
@@ -417,35 +427,52 @@ def _write_atomic(path: Path, text: str) -> None:
     tmp.replace(path)
 
 
-def _sibilant_frames(pcm: bytes) -> int:
+@dataclass(frozen=True)
+class _Contour:
+    """An utterance's 10 ms frames: energy over its floor (`_frame_levels`) and voicing
+    (`frontend.voiced`), the same length."""
+
+    level: np.ndarray
+    voice: np.ndarray
+
+    @classmethod
+    def of(cls, pcm: bytes) -> _Contour:
+        return cls(_frame_levels(pcm), voiced(pcm))
+
+    @property
+    def peak(self) -> float:
+        return float(self.level.max()) if self.level.size else 0.0
+
+    @property
+    def strong(self) -> np.ndarray:
+        """Voiced frames within STRETCH_DB of the peak: the syllables, not their tails."""
+        return self.voice & (self.level >= self.peak - STRETCH_DB)
+
+
+def _sibilant_frames(pcm: bytes, shape: _Contour) -> int:
     """How many frames of a hiss (an /s/, see SIBILANT_DB) follow the last voice in `pcm`."""
-    level, voice = _frame_levels(pcm), voiced(pcm)
-    x = np.frombuffer(pcm, dtype=np.int16).astype(np.float64)
-    n = min(level.size, voice.size, x.size // FRAME_SAMPLES)
-    if n == 0:
+    n = shape.level.size
+    on = shape.strong
+    if n == 0 or not on.any():
         return 0
+    x = np.frombuffer(pcm, dtype=np.int16).astype(np.float64)
     x = np.concatenate([x, np.zeros(2 * FRAME_SAMPLES)])
     frames = np.lib.stride_tricks.sliding_window_view(x, 2 * FRAME_SAMPLES)[::FRAME_SAMPLES][:n]
     power = np.abs(np.fft.rfft(frames * np.hanning(2 * FRAME_SAMPLES), axis=1)) ** 2
     freqs = np.fft.rfftfreq(2 * FRAME_SAMPLES, 1 / SAMPLE_RATE)
     high = 10 * np.log10(power[:, (freqs >= 3500) & (freqs <= 7800)].sum(1) + 1.0)
     low = 10 * np.log10(power[:, (freqs >= 100) & (freqs < 3500)].sum(1) + 1.0)
-    on = voice[:n] & (level[:n] >= level[:n].max() - STRETCH_DB)
-    if not on.any():
-        return 0
-    after = slice(np.flatnonzero(on)[-1] + 1, np.flatnonzero(on)[-1] + 1 + SIBILANT_WINDOW)
+    last = np.flatnonzero(on)[-1]
+    after = slice(last + 1, last + 1 + SIBILANT_WINDOW)
     hiss = (high[after] >= np.percentile(high, 10) + SIBILANT_DB) & (
-        high[after] >= low[after] - 3.0) & ~voice[:n][after]
+        high[after] >= low[after] - 3.0) & ~shape.voice[after]
     return int(np.count_nonzero(hiss))
 
 
-def _stretches(pcm: bytes) -> int:
-    """How many stretches of voice `pcm` holds (see STRETCH_DB): one for a single syllable."""
-    level, voice = _frame_levels(pcm), voiced(pcm)
-    if not level.size:
-        return 0
-    on = voice[: level.size] & (level[: voice.size] >= level.max() - STRETCH_DB)
-    edges = np.flatnonzero(np.diff(np.concatenate([[0], on.astype(np.int8), [0]])))
+def _stretches(shape: _Contour) -> int:
+    """How many stretches of voice an utterance holds (see STRETCH_DB): one for a single
+    syllable."""
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], shape.strong.astype(np.int8), [0]])))
     runs: list[list[int]] = []
     for start, end in zip(edges[::2], edges[1::2]):
         if runs and start - runs[-1][1] < STRETCH_GAP:

@@ -35,31 +35,28 @@ def _common(p: argparse.ArgumentParser, reason: bool = True) -> None:
         p.add_argument("--reason", default="", help="why, for the journal and the monitors")
 
 
+# The commands with no argument but the cell: name, command, help, description.
+_SIMPLE = (
+    ("pause", ControlCommand.PAUSE, "dispatch nothing new; the actions running finish",
+     "Pause a running daemon: it dispatches nothing new, the actions in flight finish and "
+     "their results are applied. The pause is journaled: a restarted daemon is still paused. "
+     "Time paused does not count against the run's --max-seconds."),
+    ("resume", ControlCommand.RESUME, "dispatch again after a pause",
+     "Resume a paused daemon (not `shopfloor run --resume`, which continues a journal's run "
+     "after a restart)."),
+    ("cancel", ControlCommand.CANCEL, "end the run once the actions running finish",
+     "Cancel a running daemon's run: nothing new is dispatched, the actions in flight finish, "
+     "then the run ends with reason 'cancelled' and its journal is closed (`--resume auto` "
+     "starts a new run after it)."),
+)
+
+
 def register(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("pause", help="dispatch nothing new; the actions running finish",
-                       description="Pause a running daemon: it dispatches nothing new, the "
-                       "actions in flight finish and their results are applied. The pause is "
-                       "journaled: a restarted daemon is still paused. Time paused does not "
-                       "count against the run's --max-seconds.")
-    p.add_argument("cell")
-    _common(p)
-    p.set_defaults(handler=cmd_simple, command=ControlCommand.PAUSE)
-
-    p = sub.add_parser("resume", help="dispatch again after a pause",
-                       description="Resume a paused daemon (not `shopfloor run --resume`, "
-                       "which continues a journal's run after a restart).")
-    p.add_argument("cell")
-    _common(p)
-    p.set_defaults(handler=cmd_simple, command=ControlCommand.RESUME)
-
-    p = sub.add_parser("cancel", help="end the run once the actions running finish",
-                       description="Cancel a running daemon's run: nothing new is dispatched, "
-                       "the actions in flight finish, then the run ends with reason "
-                       "'cancelled' and its journal is closed (`--resume auto` starts a new "
-                       "run after it).")
-    p.add_argument("cell")
-    _common(p)
-    p.set_defaults(handler=cmd_simple, command=ControlCommand.CANCEL)
+    for name, command, short, description in _SIMPLE:
+        p = sub.add_parser(name, help=short, description=description)
+        p.add_argument("cell")
+        _common(p)
+        p.set_defaults(handler=cmd_simple, command=command)
 
     p = sub.add_parser("order", help="add, remove or list a running daemon's orders",
                        description="Orders are goals added at run time; the daemon gives each "

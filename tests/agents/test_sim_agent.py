@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import time
 from pathlib import Path
@@ -284,9 +283,9 @@ def test_the_agent_is_a_notify_service(tmp_path: Path, free_port) -> None:
         got = sock.until_pinged(proc)
         assert got and got[0].startswith("READY=1\nSTATUS=sim robot1"), got
         assert got.count("WATCHDOG=1") >= 3
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(15) == 0
-        assert "STOPPING=1" in [m for _, m in sock.messages(0.2)]
+        code, stopping = sock.terminate(proc)
+        assert code == 0
+        assert "STOPPING=1" in stopping
     finally:
         stop(proc)
         sock.close()

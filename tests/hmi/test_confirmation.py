@@ -93,9 +93,8 @@ def test_no_drops_the_question(tmp_path, recognizer):
 
 
 def hear(recognizer, item: speechgen.Item, tmp_path: Path, expect: frozenset[str] = frozenset()):
-    recognizer.new_stream()
-    heard = recognizer.listen(PcmSource.from_wav(item.render(tmp_path)).chunks(), 5.0, expect)
-    assert heard is not None
+    heard = recognizer.recognize(PcmSource.from_wav(item.render(tmp_path)), 5.0, expect)
+    assert heard.latency_ms > 0, f"no speech heard in {item.label}"  # else an empty verdict
     return heard
 
 

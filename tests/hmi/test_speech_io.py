@@ -27,8 +27,7 @@ def test_held_out_manifest_is_the_frozen_one() -> None:
     # Nothing of set v5 was tuned on: not the tuning corpus, not the earlier sets (tuning
     # data since), except the two distractors the issue names.
     tuning = speechgen.tuning_finish_items() + speechgen.tuning_items(speechgen.TUNING_DISTRACTORS)
-    for manifest in (speechgen.V1_MANIFEST, speechgen.V2_MANIFEST, speechgen.V3_MANIFEST,
-                     speechgen.V4_MANIFEST):
+    for manifest in speechgen.EARLIER_MANIFESTS.values():
         old = speechgen.held_out_set(manifest)
         tuning += old.finish + old.distractors
     tuning_voices = {i.voice.label for i in tuning} | {v.label for v in speechgen.all_voices()}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import signal
 import socket
 import time
 
@@ -37,3 +38,10 @@ class NotifySocket:
                 proc.poll() is None:
             got += [m for _, m in self.messages(0.1)]
         return got
+
+    def terminate(self, proc, timeout: float = 15.0) -> tuple[int, list[str]]:
+        """SIGTERM the service `proc`, as systemd stops it: its exit code, and what it sent
+        while it stopped."""
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(timeout)
+        return code, [m for _, m in self.messages(0.2)]

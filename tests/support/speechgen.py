@@ -292,10 +292,9 @@ def tuning_finish_items() -> list[Item]:
 
 CORPORA = Path(__file__).resolve().parents[1] / "corpora"
 HELD_OUT_MANIFEST = CORPORA / "held_out_v5.json"  # frozen, not yet looked at
-V1_MANIFEST = CORPORA / "held_out_v1.json"  # reported once; tuning data since
-V2_MANIFEST = CORPORA / "held_out_v2.json"  # looked at during tuning: tuning data
-V3_MANIFEST = CORPORA / "held_out_v3.json"  # reported once; tuning data since
-V4_MANIFEST = CORPORA / "held_out_v4.json"  # reported once; tuning data since
+# The earlier held-out sets, tuning data now: v1, v3 and v4 were reported once each, v2 was
+# looked at during tuning.
+EARLIER_MANIFESTS = {f"v{n}": CORPORA / f"held_out_v{n}.json" for n in (1, 2, 3, 4)}
 
 
 @dataclass(frozen=True)

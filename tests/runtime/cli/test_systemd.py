@@ -4,7 +4,6 @@ the watchdog period while the loop ticks and none once it stops, STOPPING."""
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import time
 import uuid
@@ -92,9 +91,9 @@ def test_the_router_is_a_notify_service(tmp_path, free_port):
     try:
         got = sock.until_pinged(proc)
         assert got[0] == f"READY=1\nSTATUS=listening on {ep}" and got.count("WATCHDOG=1") >= 3
-        proc.send_signal(signal.SIGTERM)
-        assert proc.wait(15) == 0
-        assert "STOPPING=1" in [m for _, m in sock.messages(0.2)]
+        code, stopping = sock.terminate(proc)
+        assert code == 0
+        assert "STOPPING=1" in stopping
     finally:
         stop(proc)
         sock.close()

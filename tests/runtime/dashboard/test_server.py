@@ -10,7 +10,6 @@ import queue
 import subprocess
 import threading
 import time
-from collections.abc import Iterator
 
 import httpx
 import pytest
@@ -27,17 +26,9 @@ PAPER = load_cell("domains/paper_cell")
 
 
 @pytest.fixture
-def daemon_and_dashboard(free_port, loopback_config) -> Iterator[tuple[ZenohBus, ZenohBus]]:
+def daemon_and_dashboard(peer_pair) -> tuple[ZenohBus, ZenohBus]:
     """A bus for the daemon's side (listening) and one for the dashboard (connected)."""
-    port = free_port()
-    daemon = ZenohBus.open(loopback_config("peer", listen=[port]), PAPER.name)
-    dashboard = ZenohBus.open(loopback_config("peer", connect=[port]), PAPER.name)
-    try:
-        wait_until(lambda: dashboard.session.info.peers_zid(), 5.0, "peers connected")
-        yield daemon, dashboard
-    finally:
-        dashboard.close()
-        daemon.close()
+    return peer_pair(PAPER.name)
 
 
 class Stream:
