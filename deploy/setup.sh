@@ -12,10 +12,10 @@ shift || true
 say() { printf '[setup] %s\n' "$*" >&2; }
 
 # chromium: the dashboard's browser tests drive Debian's chromium (headless, via playwright).
-# festival and two of its voices: the speech benchmark's held-out voices (another synthesizer
-# than the tuning corpus's flite and espeak-ng).
+# festival and three of its voices: the speech benchmark's held-out voices (another
+# synthesizer than the tuning corpus's flite and espeak-ng; ked only in set v6).
 APT_PACKAGES=(python3 python3-venv python3-dev espeak-ng libespeak-ng1 flite libportaudio2 sox tmux chromium
-              festival festvox-kallpc16k festvox-us-slt-hts)
+              festival festvox-kallpc16k festvox-kdlpc16k festvox-us-slt-hts)
 missing=()
 for p in "${APT_PACKAGES[@]}"; do
   dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")

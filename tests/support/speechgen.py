@@ -8,8 +8,8 @@ Used by the ASR tests and by benchmarks/asr.py, so both measure the same audio.
 
 `render` makes the harder audio of a shop floor: mains hum plus broadband noise at a given
 signal-to-noise ratio, and a breath or a click after the word. The frozen held-out corpus
-(`tests/corpora/held_out_v5.json`, read by `held_out_set`) is described in those terms, so
-it is a few kilobytes of manifest instead of megabytes of WAVs. Sets v1-v4 are tuning data
+(`tests/corpora/held_out_v6.json`, read by `held_out_set`) is described in those terms, so
+it is a few kilobytes of manifest instead of megabytes of WAVs. Sets v1-v5 are tuning data
 now (see docs/speech.md).
 """
 
@@ -291,10 +291,10 @@ def tuning_finish_items() -> list[Item]:
 
 
 CORPORA = Path(__file__).resolve().parents[1] / "corpora"
-HELD_OUT_MANIFEST = CORPORA / "held_out_v5.json"  # frozen, not yet looked at
-# The earlier held-out sets, tuning data now: v1, v3 and v4 were reported once each, v2 was
-# looked at during tuning.
-EARLIER_MANIFESTS = {f"v{n}": CORPORA / f"held_out_v{n}.json" for n in (1, 2, 3, 4)}
+HELD_OUT_MANIFEST = CORPORA / "held_out_v6.json"  # frozen, not yet looked at
+# The earlier held-out sets, tuning data now: v1, v3, v4 and v5 were reported once each, v2
+# was looked at during tuning.
+EARLIER_MANIFESTS = {f"v{n}": CORPORA / f"held_out_v{n}.json" for n in (1, 2, 3, 4, 5)}
 
 
 @dataclass(frozen=True)
