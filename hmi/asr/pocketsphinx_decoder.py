@@ -18,6 +18,7 @@ from pocketsphinx import Config, LogMath, NGramModel
 from pocketsphinx import Decoder as PsDecoder
 
 from hmi.asr import COMMAND_WORDS, NOISE_DOUBT, PHRASES, STRICT, Hypothesis, command_for
+from hmi.asr.detector import FinishDetector
 from hmi.asr.frontend import voiced
 from hmi.audio import SAMPLE_RATE
 from runtime.errors import ShopfloorError
@@ -46,6 +47,9 @@ ANSWER_WORDS = 2  # pass 1 may split a yes in two ("feet each"); "not yet" is tw
 # A pass 1 of at most SCAN_WORDS words, none a command, and at most SCAN_STRETCHES stretches
 # of voice is word-length: it may be a "finish" pass 1 missed.
 SCAN_WORDS, SCAN_STRETCHES = 2, 2
+# The learned detector may take a "finish" candidate of at most this many pass-1 words
+# ("fish in", "feed each"); more is a phrase, and "finish it now" must be asked about.
+DETECT_WORDS = 2
 AWAITED = "finish"  # the answer an order waits for
 FRAME_SAMPLES = SAMPLE_RATE // 100  # pocketsphinx decodes 10 ms frames
 # Noise floor feed() adds, in LSB (standard deviation; about -70 dBFS): a microphone's
@@ -100,12 +104,18 @@ class PocketsphinxDecoder:
 
     The other commands keep the lighter check, which misses fewer of them; a false
     "repeat" or "problem" costs only a repetition or a replan.
+
+    A "finish" those checks leave in doubt (a rival won the verification, pass 1 heard
+    another word, too much noise) is taken after all when the learned `detector`
+    (`hmi.asr.detector`) scores the utterance over its threshold and pass 1 heard no more
+    than a word or two; otherwise it stays a candidate, and the HMI asks back.
     """
 
     def __init__(self, background_words: int = 3000, command_prior: float = 0.07,
                  cohort_distance: int = 2, cohort_vocabulary: int = 30000,
                  command_weight: float = 2.0,
-                 cache_dir: str | Path | None = None) -> None:
+                 cache_dir: str | Path | None = None,
+                 detector: FinishDetector | None = None) -> None:
         # No built-in dither: its random stream runs on across utterances, so a verdict
         # would depend on what was heard before. feed() dithers with a per-utterance seed.
         config = Config(loglevel="FATAL", dither=False, fwdflat=False, bestpath=False)
@@ -149,6 +159,7 @@ class PocketsphinxDecoder:
         self._decoder.add_jsgf_string(
             "verify_answer",
             f"#JSGF V1.0;\ngrammar a;\npublic <w> = {' | '.join(ANSWER_GRAMMAR)};\n")
+        self._detector = detector or FinishDetector()
         self._expect: frozenset[str] = frozenset()
         self._pcm = bytearray()
         self._shape: _Contour | None = None  # of self._pcm, made once it is asked for
@@ -194,11 +205,17 @@ class PocketsphinxDecoder:
         if len(words) > CANDIDATE_WORDS:
             return Hypothesis(text)
         if not triggered:
-            return self._scan(text) if len(words) <= SCAN_WORDS else Hypothesis(text)
+            if len(words) > SCAN_WORDS:
+                return Hypothesis(text)
+            return self._detected(self._scan(text), len(words))
         # The command word pass 1 points at: the command itself if it was heard, else the
         # first word that sounds like one ("punish", "finish if" -> finish).
         word = next((w for w in words if w in COMMAND_WORDS and w in self._trigger), triggered[0])
         target = next(PHRASES[p] for p in PHRASES if word in p.split())
+        return self._detected(self._checked(text, word, target, end_frame), len(words))
+
+    def _checked(self, text: str, word: str, target: str, end_frame: int) -> Hypothesis:
+        """The verification of `target` (its command `word` pointed at by pass 1)."""
         verdict, span = self._verify(f"verify_{word}", end_frame)
         if command_for(verdict) != target:
             return Hypothesis(text, None, target, f"sounds like {verdict or 'nothing'!r}")
@@ -209,6 +226,17 @@ class PocketsphinxDecoder:
         if target in STRICT and self._contour().peak < CLEAR_DB:
             return Hypothesis(text, None, target, NOISE_DOUBT)
         return Hypothesis(text, target)
+
+    def _detected(self, verdict: Hypothesis, words: int) -> Hypothesis:
+        """A "finish" candidate of at most DETECT_WORDS pass-1 words, taken when the
+        learned detector scores it over its threshold; any other verdict as it is."""
+        if verdict.candidate != AWAITED or words > DETECT_WORDS:
+            return verdict
+        score = self._detector.score(bytes(self._pcm))
+        if score < self._detector.threshold:
+            return verdict
+        return Hypothesis(verdict.text, AWAITED, None,
+                          f"{verdict.doubt}; taken by the detector ({score:.2f})")
 
     def _scan(self, text: str) -> Hypothesis:
         """A short utterance in which pass 1 found no command ("feed each", "huge" or "and"

@@ -1,0 +1,93 @@
+"""The learned "finish" check: its features, its shipped weights on real synthesized audio
+cut by the real recognizer, and the training tool's promise to leave the held-out set
+alone."""
+
+from __future__ import annotations
+
+import random
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from hmi.asr.detector import FinishDetector, features
+from hmi.asr.recognizer import Recognizer, make_recognizer
+from hmi.audio import PcmSource, read_wav
+from runtime.errors import ShopfloorError
+from tests.support import speechgen
+from tools import train_finish_detector as training
+
+NOISY = speechgen.Condition(16.0, 50.0, "none", 2)
+
+
+@pytest.fixture(scope="module")
+def detector() -> FinishDetector:
+    return FinishDetector()
+
+
+def cut(item: speechgen.Item, tmp_path: Path) -> bytes:
+    """The utterance as the decoder gets it: the recognizer's front end and endpointer."""
+    pcm = training.utterance(Recognizer(training._Keep()), read_wav(item.render(tmp_path)))
+    assert pcm is not None, f"no utterance in {item.label}"
+    return pcm
+
+
+def test_features_do_not_depend_on_the_level(tmp_path) -> None:
+    slt = speechgen.Voice("flite", "slt", 1.0)
+    for condition in (speechgen.Condition(), NOISY):
+        pcm = cut(speechgen.Item("finish", slt, condition), tmp_path)
+        base = features(pcm)
+        quieter = (np.frombuffer(pcm, dtype=np.int16) * 0.3).astype(np.int16).tobytes()
+        assert np.abs(features(quieter) - base).mean() < 0.01
+        assert base.shape == (40, 160) and 0.0 <= base.min() and base.max() <= 1.0
+
+
+@pytest.mark.slow
+def test_no_tuning_distractor_reaches_the_threshold(detector, tmp_path) -> None:
+    """The threshold was set above every negative of the tuning corpus: the shipped weights
+    and this numpy network must still agree with that calibration, and "finish" must
+    still score above what sounds like it."""
+    words = ("finished", "finishing", "punish", "finish it")
+    voices = speechgen.TUNING_VOICES[::3]
+    for voice in voices:
+        for i, condition in enumerate(speechgen.TUNING_CONDITIONS[:3]):
+            finish = detector.score(cut(speechgen.Item("finish", voice, condition), tmp_path))
+            others = [detector.score(cut(speechgen.Item(w, voice, condition), tmp_path))
+                      for w in words]
+            assert max(others) < detector.threshold, (voice.label, condition.label, others)
+            assert finish > max(others) or i, (voice.label, finish, others)
+
+
+def test_damaged_weights_name_the_file(tmp_path) -> None:
+    bad = tmp_path / "weights.npz"
+    bad.write_bytes(b"not a numpy archive")
+    with pytest.raises(ShopfloorError, match=str(bad)):
+        FinishDetector(bad)
+
+
+def test_training_leaves_the_held_out_set_alone() -> None:
+    """No voice of the frozen held-out set and none of its distractors but the two the
+    issue names is among what the training tool may draw."""
+    held = speechgen.held_out_set()
+    held_voices = {i.voice for i in held.finish + held.distractors}
+    variants = {v.name.split("+")[1] for v in held_voices if "+" in v.name}
+    others = {(v.engine, v.name) for v in held_voices if v.engine != "espeak"}
+    drawn = training.voices(random.Random(1), 5000)
+    assert not {v.name.split("+")[1] for v in drawn if v.engine == "espeak"} & variants
+    assert not {(v.engine, v.name) for v in drawn} & others
+    words = {*training.FINISH, *training.HARD, *training.PHRASES_WITH, *training.OTHER}
+    assert words & {i.text for i in held.distractors} == {"finished", "finishing"}
+
+
+@pytest.mark.slow
+def test_the_decoder_takes_a_noisy_finish_the_detector_vouches_for(tmp_path) -> None:
+    """In machine noise the decoder alone asks back about every "finish"; with the
+    detector a clear one is taken in one turn, and "finished" in the same noise is not."""
+    recognizer = make_recognizer()
+    voice = speechgen.Voice("espeak", "en-us", 150)
+    heard = recognizer.recognize(PcmSource.from_wav(
+        speechgen.Item("finish", voice, NOISY).render(tmp_path)))
+    assert heard.command == "finish" and "taken by the detector" in heard.doubt, heard
+    finished = recognizer.recognize(PcmSource.from_wav(
+        speechgen.Item("finished", voice, NOISY).render(tmp_path)))
+    assert finished.command != "finish", finished

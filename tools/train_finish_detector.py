@@ -1,0 +1,395 @@
+"""Train the learned "finish" check (`hmi/asr/detector.py`) and write its weights.
+
+    .venv/bin/pip install torch        # training only; the runtime is numpy
+    .venv/bin/python -m tools.train_finish_detector [--samples N] [--epochs E] [--out PATH]
+
+1. *Voices*: espeak-ng accent+variant pairs at 110-230 wpm (English accents, and a few
+   other languages' voices speaking English, as a worker with an accent would), flite
+   kal/kal16/rms/slt and festival kal, pitch-shifted by sox. Nothing of the frozen
+   held-out set (`tests/corpora/held_out_v6.json`) is used: not its espeak-ng pairs or
+   variants, not festival ked or HTS slt, not flite awb, and none of its distractor words
+   but "finished" and "finishing", which the issue names.
+2. *Audio*: each utterance under noise of this tool's own (pink plus a hum of random
+   harmonics at 50 or 60 Hz, 6-30 dB SNR, or a quiet room), not the generator the
+   benchmark's sets use, with a breath or click after it now and then; then through the
+   recognizer's own front end and endpointer, so the network sees what the decoder sees.
+3. *Training*: positives are "finish" alone; negatives are the words that sound like it,
+   "finish" inside a phrase, and other short answers. Voices are split 85/15 into training
+   and validation; the weights with the lowest validation loss are kept.
+   `--models` networks are trained from successive seeds.
+4. *Threshold and choice*: the tuning corpora (`speechgen`'s test set and sets v1-v5) go
+   through the real recognizer. For each network alone, and for all of them averaged,
+   the threshold is the highest score of a distractor the decoder would hand to the
+   detector, plus a margin: on that data it takes nothing for "finish". The choice that
+   then takes the most tuning "finish" trials in one turn is written.
+
+Progress goes to stderr; `--json` prints the summary as JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import random
+import sys
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from hmi.asr import Hypothesis
+from hmi.asr.detector import CLASSES, MELS, WEIGHTS, FinishDetector, features
+from hmi.asr.recognizer import Recognizer
+from hmi.audio import PcmSource, read_wav
+from tests.support import speechgen
+
+HELD_OUT_VARIANTS = {"Alex", "anika", "m1", "Lee", "Alicia", "Hugo"}  # set v6's espeak-ng
+ACCENTS = ("en-us", "en-gb", "en-gb-scotland", "en-gb-x-rp", "en-029", "en-us-nyc",
+           "en-gb-x-gbclan", "en-gb-x-gbcwmd")
+FOREIGN = ("de", "fr", "es", "it", "nl", "pl", "sv", "pt", "hi", "ru")
+VARIANTS = tuple(v for v in (
+    "Andrea Andy Annie Demonic Denis Diogo Gene Gene2 Henrique Jacky Marco Mario Michael "
+    "Mike Nguyen Storm Tweaky adam antonio aunty belinda benjamin boris caleb david ed "
+    "edward edward2 f1 f2 f3 f4 f5 grandma grandpa gustave iven iven2 iven3 iven4 john "
+    "kaukovalta klatt klatt2 klatt3 klatt4 linda m2 m3 m4 m5 m6 m7 m8 marcelo max michel "
+    "miguel norbert pablo paul pedro quincy rob robert sandro shelby steph steph2 steph3 "
+    "travis victor zac").split() if v not in HELD_OUT_VARIANTS)
+FINISH = ("finish", "finish.")
+# Negatives: the cohort and rhymes, "finish" with more, and other short answers. None of
+# set v6's distractors (mannish, varnish, tarnish, garnish, ravish, feverish, thinnish,
+# "finished already", "not finished yet", "finish it now") but finished and finishing.
+HARD = ("finished", "finishing", "finishes", "finisher", "finished?", "unfinished",
+        "refinish", "punish", "punished", "spanish", "danish", "banish", "vanish", "vanished",
+        "furnish", "furnished", "perish", "parish", "polish", "relish", "radish", "lavish",
+        "famished", "abolish", "brandish", "blemish", "cherish", "fetish", "skirmish",
+        "british", "english", "foolish", "selfish", "skittish", "childish", "swedish",
+        "impish", "peevish", "spinach", "finesse", "fission", "flourish", "phoenix",
+        "fishing", "fish", "finland", "fin", "fitness", "finalist", "diminish")
+PHRASES_WITH = ("are you finished", "finish soon", "finish later", "finish it",
+                "finish it tomorrow", "i'm finished", "is it finished", "did you finish",
+                "we finish at five", "don't finish yet", "finish line", "finish the box",
+                "i will finish it later", "please finish the job", "finish first")
+OTHER = ("yes", "no", "not yet", "repeat", "help", "problem", "i cannot", "okay", "done",
+         "wait", "fine", "finally", "fifty", "fifteen", "fiction", "vision", "mission")
+
+
+def label(text: str) -> int:
+    """The training class: 0 "finish" alone, 1 "finish" with more sound (finished,
+    finishing, "finish it"), 2 anything else. Only class 0 is taken."""
+    if text in FINISH:
+        return 0
+    return 1 if "finish" in text else 2
+
+
+def voices(rng: random.Random, n: int) -> list[speechgen.Voice]:
+    """`n` training voices drawn with `rng`."""
+    out = []
+    for _ in range(n):
+        kind = rng.random()
+        pitch = rng.choice((0, 0, *range(-400, 401, 50)))
+        if kind < 0.62:
+            out.append(speechgen.Voice("espeak", f"{rng.choice(ACCENTS)}+{rng.choice(VARIANTS)}",
+                                       rng.randrange(110, 235, 5), pitch))
+        elif kind < 0.72:
+            out.append(speechgen.Voice("espeak", f"{rng.choice(FOREIGN)}+{rng.choice(VARIANTS)}",
+                                       rng.randrange(120, 200, 5), pitch))
+        elif kind < 0.92:
+            out.append(speechgen.Voice("flite", rng.choice(("kal", "kal16", "rms", "slt")),
+                                       round(rng.uniform(0.8, 1.35), 2), pitch))
+        else:
+            out.append(speechgen.Voice("festival", "kal_diphone",
+                                       round(rng.uniform(0.8, 1.3), 2), pitch))
+    return out
+
+
+def noise(samples: int, rng: np.random.Generator) -> np.ndarray:
+    """Pink noise plus a mains hum with random harmonics, in random proportion."""
+    spectrum = np.fft.rfft(rng.normal(0, 1, samples))
+    freqs = np.fft.rfftfreq(samples, 1 / 16000)
+    spectrum[1:] /= np.sqrt(freqs[1:] / freqs[1])
+    spectrum[0] = 0
+    pink = np.fft.irfft(spectrum, samples)
+    t = np.arange(samples) / 16000
+    base = rng.choice((50.0, 60.0))
+    hum = sum(rng.uniform(0, 1) * np.sin(2 * np.pi * k * base * t + rng.uniform(0, 6.3))
+              for k in range(1, 6))
+    mix = rng.uniform(0.2, 0.8)
+    return mix * pink / pink.std() + (1 - mix) * hum / (np.std(hum) + 1e-9)
+
+
+def mix(speech: np.ndarray, rng: np.random.Generator) -> bytes:
+    """One microphone recording of `speech`: lead, tail sound, trailing room, noise."""
+    voiced = speechgen._voiced(speech)
+    rms = np.sqrt(np.mean(voiced**2))
+    parts = [np.zeros(int(rng.uniform(0.3, 0.5) * 16000)), speech]
+    tail = rng.choice(("none", "none", "breath", "click"))
+    if tail != "none":
+        parts.append(np.zeros(int(rng.uniform(0.1, 0.25) * 16000)))
+        parts.append(speechgen._tail(tail, rms, np.abs(speech).max(), rng))
+    parts.append(np.zeros(int(0.7 * 16000)))
+    signal = np.concatenate(parts)
+    if rng.random() < 0.25:
+        signal = signal + rng.normal(0, rng.uniform(5, 40), signal.size)
+    else:
+        n = noise(signal.size, rng)
+        signal = signal + n * rms / 10 ** (rng.uniform(6, 30) / 20)
+    return np.clip(np.round(signal), -32768, 32767).astype(np.int16).tobytes()
+
+
+class _Keep:
+    """A decoder that keeps the utterance's audio: the endpointer's cut, nothing decoded."""
+
+    def __init__(self) -> None:
+        self.pcm = bytearray()
+
+    def start(self) -> None:
+        self.pcm.clear()
+
+    def feed(self, pcm: bytes) -> None:
+        self.pcm += pcm
+
+    def finish(self) -> Hypothesis:
+        return Hypothesis("")
+
+    def expect(self, commands: frozenset[str]) -> None:
+        pass
+
+
+def utterance(recognizer: Recognizer, pcm: bytes) -> bytes | None:
+    """What the decoder would get of a recording: its first utterance."""
+    keep = recognizer.decoder
+    recognizer.new_stream()
+    if recognizer.listen(PcmSource(pcm).chunks()) is None:
+        return None
+    return bytes(keep.pcm)
+
+
+def _render(job: tuple[int, speechgen.Voice, str, int]) -> list[tuple[int, str, np.ndarray]]:
+    index, voice, text, copies = job
+    recognizer = Recognizer(_Keep())
+    try:
+        speech = speechgen._speech(text, voice)
+    except Exception:  # an engine that cannot say it: the sample is skipped
+        return []
+    rng = np.random.default_rng(zlib.crc32(f"{index}|{text}|{voice.label}".encode()))
+    out = []
+    for _ in range(copies):
+        cut = utterance(recognizer, mix(speech, rng))
+        if cut is not None:
+            out.append((index, text, features(cut)))
+    return out
+
+
+def training_data(samples: int, seed: int, cache: Path) -> dict[str, np.ndarray]:
+    """Features, labels and voice ids of about `samples` utterances (cached per seed)."""
+    path = cache / f"finish-detector-data-{samples}-{seed}.npz"
+    if path.exists():
+        with np.load(path) as data:
+            return dict(data)
+    rng = random.Random(seed)
+    pool = voices(rng, max(1, samples // 13))
+    jobs = []
+    for i, voice in enumerate(pool):
+        # The same voice saying "finish" and "finished": the difference is the lesson.
+        jobs += [(i, voice, rng.choice(FINISH), 2) for _ in range(2)]
+        jobs += [(i, voice, "finished", 2), (i, voice, "finishing", 1)]
+        jobs += [(i, voice, w, 1) for w in rng.sample(HARD[2:], 4)]
+        jobs += [(i, voice, w, 1) for w in rng.sample(PHRASES_WITH + OTHER, 2)]
+    rows: list[tuple[int, str, np.ndarray]] = []
+    t0 = time.perf_counter()
+    with multiprocessing.Pool() as workers:
+        for n, part in enumerate(workers.imap_unordered(_render, jobs, chunksize=8), 1):
+            rows += part
+            if n % 200 == 0:
+                print(f"  audio: {n}/{len(jobs)} ({time.perf_counter() - t0:.0f} s)",
+                      file=sys.stderr)
+    data = {"x": np.stack([r[2] for r in rows]).astype(np.float16),
+            "y": np.array([label(r[1]) for r in rows], dtype=np.int8),
+            "voice": np.array([r[0] for r in rows]),
+            "text": np.array([r[1] for r in rows])}
+    cache.mkdir(parents=True, exist_ok=True)
+    np.savez_compressed(path, **data)
+    return data
+
+
+class _Watched(FinishDetector):
+    """A detector that takes nothing and keeps the features of what it was asked about:
+    the decoder's own question, on the decoder's own audio."""
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(path)
+        self.threshold = float("inf")
+        self.asked: bytes | None = None
+
+    def score(self, pcm: bytes) -> float:
+        self.asked = pcm
+        return 0.0
+
+
+def calibration(weights: Path, audio: Path) -> dict[str, np.ndarray]:
+    """The tuning corpora (speechgen's test set and v1-v5) through the real recognizer:
+    per kind ("finish", "other") the features of each utterance the decoder would hand to
+    the detector (a "finish" candidate of at most DETECT_WORDS pass-1 words), and how many
+    the decoder verified on its own ("finish_verified", "other_verified")."""
+    from hmi.asr.pocketsphinx_decoder import AWAITED, PocketsphinxDecoder
+
+    detector = _Watched(weights)
+    recognizer = Recognizer(PocketsphinxDecoder(detector=detector))
+    finish = speechgen.tuning_finish_items()
+    other = speechgen.tuning_items(speechgen.TUNING_DISTRACTORS)
+    for manifest in speechgen.EARLIER_MANIFESTS.values():
+        held = speechgen.held_out_set(manifest)
+        finish, other = finish + held.finish, other + held.distractors
+    asked: dict[str, list[np.ndarray]] = {"finish": [], "other": []}
+    verified = {"finish": 0, "other": 0}
+    items = [*(("finish", i) for i in finish), *(("other", i) for i in other)]
+    t0 = time.perf_counter()
+    for n, (kind, item) in enumerate(items, 1):
+        detector.asked = None
+        heard = recognizer.recognize(PcmSource(read_wav(item.render(audio))))
+        if heard.command == AWAITED:
+            verified[kind] += 1
+        elif detector.asked is not None and heard.candidate == AWAITED:
+            asked[kind].append(features(detector.asked))
+        if n % 200 == 0:
+            print(f"  calibration: {n}/{len(items)} ({time.perf_counter() - t0:.0f} s)",
+                  file=sys.stderr)
+    return {"finish": np.array(asked["finish"]), "other": np.array(asked["other"]),
+            "finish_items": np.array(len(finish)), "other_items": np.array(len(other)),
+            "finish_verified": np.array(verified["finish"]),
+            "other_verified": np.array(verified["other"])}
+
+
+def train(data: dict[str, np.ndarray], epochs: int, seed: int) -> tuple[dict, float]:
+    """One network of `hmi.asr.detector`, trained in torch (`seed`: its start, order and
+    validation voices); the weights of its best epoch and their validation loss."""
+    import torch
+    from torch import nn
+
+    torch.manual_seed(seed)
+    torch.set_num_threads(2)
+    voice_ids = np.unique(data["voice"])
+    held = set(np.random.default_rng(seed).choice(voice_ids, max(1, len(voice_ids) * 15 // 100),
+                                                  replace=False))
+    val = np.isin(data["voice"], list(held))
+    x = torch.tensor(data["x"].astype(np.float32))[:, None]
+    y = torch.tensor(data["y"].astype(np.int64))
+
+    def block(c_in: int, c_out: int) -> list[nn.Module]:
+        return [nn.Conv2d(c_in, c_out, 3, padding=1), nn.ReLU(), nn.MaxPool2d(2)]
+
+    convs = nn.Sequential(*block(1, 16), *block(16, 32), *block(32, 32))
+    head = nn.Sequential(nn.Flatten(), nn.Dropout(0.3), nn.Linear(32 * 20, 64), nn.ReLU(),
+                         nn.Linear(64, CLASSES))
+
+    def forward(batch: torch.Tensor) -> torch.Tensor:
+        return head(convs(batch).mean(2))
+
+    params = [*convs.parameters(), *head.parameters()]
+    opt = torch.optim.AdamW(params, lr=2e-3, weight_decay=1e-3)
+    schedule = torch.optim.lr_scheduler.CosineAnnealingLR(opt, epochs)
+    loss_fn = nn.CrossEntropyLoss()
+    tr = np.flatnonzero(~val)
+    best, best_state = float("inf"), None
+    for epoch in range(epochs):
+        convs.train(), head.train()
+        order = np.random.default_rng(seed + epoch).permutation(tr)
+        for start in range(0, len(order), 64):
+            idx = torch.tensor(order[start : start + 64])
+            batch = x[idx]
+            # Time shifts of up to 80 ms: the onset is found from energy, not exactly.
+            shift = int(np.random.default_rng(seed * 1000 + start).integers(-8, 9))
+            batch = torch.roll(batch, shift, dims=3)
+            # A few mel bands masked: no voice is heard the same in every band.
+            band = int(np.random.default_rng(seed * 7 + start).integers(0, MELS - 4))
+            if start % 128 == 0:
+                batch = batch.clone()
+                batch[:, :, band : band + 4] = 0.0
+            opt.zero_grad()
+            loss = loss_fn(forward(batch), y[idx])
+            loss.backward()
+            opt.step()
+        schedule.step()
+        convs.eval(), head.eval()
+        with torch.no_grad():
+            v = loss_fn(forward(x[val]), y[val]).item()
+        print(f"  epoch {epoch + 1}/{epochs}: validation loss {v:.4f}", file=sys.stderr)
+        if v < best:
+            best = v
+            best_state = {f"conv{i}.{k}": t.detach().numpy().copy()
+                          for i, layer in enumerate(m for m in convs if isinstance(m, nn.Conv2d))
+                          for k, t in (("w", layer.weight), ("b", layer.bias))}
+            dense = [m for m in head if isinstance(m, nn.Linear)]
+            best_state.update({f"fc{i}.{k}": t.detach().numpy().copy()
+                               for i, layer in enumerate(dense)
+                               for k, t in (("w", layer.weight), ("b", layer.bias))})
+    return best_state, best
+
+
+def write_weights(weights: dict[str, np.ndarray], out: Path, margin: float, audio: Path
+                  ) -> dict:
+    """Calibrate on the tuning corpora, keep the networks that take the most tuning
+    "finish" trials in one turn (each alone, or all averaged), and write them to `out` with
+    their threshold; the calibration's figures."""
+    tmp = out.with_suffix(".tmp.npz")
+    np.savez_compressed(tmp, threshold=np.float32(1.0), **weights)
+    data = calibration(tmp, audio)
+    tmp.unlink()
+    models = sorted({k.split(".", 1)[0] for k in weights})
+    choices = [[m] for m in models] + ([models] if len(models) > 1 else [])
+    best: dict = {}
+    for chosen in choices:
+        kept = {k: v for k, v in weights.items() if k.split(".", 1)[0] in chosen}
+        np.savez_compressed(tmp, threshold=np.float32(1.0), **kept)
+        detector = FinishDetector(tmp)
+        tmp.unlink()
+        other = detector.scores(data["other"]) if len(data["other"]) else np.zeros(0)
+        threshold = float(other.max()) + margin if other.size else 0.5
+        taken = int(data["finish_verified"]) + int(
+            np.sum(detector.scores(data["finish"]) >= threshold) if len(data["finish"]) else 0)
+        one_turn = taken / max(1, int(data["finish_items"]))
+        print(f"  networks {'+'.join(chosen)}: threshold {threshold:.4f}, tuning finish in "
+              f"one turn {one_turn:.3f}", file=sys.stderr)
+        if not best or one_turn > best["tuning_finish_one_turn"]:
+            best = {"networks": chosen, "threshold": threshold,
+                    "tuning_finish_one_turn": one_turn, "weights": kept,
+                    "highest_distractor": float(other.max()) if other.size else None}
+    np.savez_compressed(out, threshold=np.float32(best["threshold"]), **best.pop("weights"))
+    return {**best, "tuning_finish": int(data["finish_items"]),
+            "tuning_distractors": int(data["other_items"]),
+            "distractors_scored": int(len(data["other"])), "weights": str(out)}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--samples", type=int, default=30000, help="about this many utterances")
+    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--models", type=int, default=2, help="networks to average")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--margin", type=float, default=0.01,
+                        help="added to the highest negative score to make the threshold")
+    parser.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "shopfloor")
+    parser.add_argument("--out", type=Path, default=WEIGHTS)
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    data = training_data(args.samples, args.seed, args.cache)
+    print(f"  {len(data['y'])} utterances, {int((data['y'] == 0).sum())} of them finish",
+          file=sys.stderr)
+    weights, losses = {}, []
+    for k in range(args.models):
+        state, loss = train(data, args.epochs, args.seed + k)
+        weights.update({f"m{k}.{name}": v.astype(np.float16) for name, v in state.items()})
+        losses.append(loss)
+    summary = {"utterances": int(len(data["y"])), "validation_loss": losses,
+               **write_weights(weights, args.out, args.margin,
+                               args.cache / "finish-detector-audio")}
+    print(json.dumps(summary, indent=1) if args.json else
+          "\n".join(f"{k:>24}: {v}" for k, v in summary.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
