@@ -3,6 +3,7 @@ anything else ever does.
 
     .venv/bin/python -m benchmarks.asr [--set test|v1|...|v5|held-out|enrolment-test|enrolment|all]
                                        [--limit N] [--audio-dir DIR] [--json]
+                                       [--finish-detector]
 
 Every trial is a real dialogue: the real `SpeechResponder` (its confirmation policy from the
 phrasebook) hears synthesized audio through the real recognizer. The simulated worker says
@@ -10,6 +11,7 @@ the trial's text; asked "did you say finish?" they answer "yes" for a finish tri
 for a distractor; asked to say it again (or told what to say) they repeat the trial's text.
 Each answer is the same voice under the same condition with a fresh noise draw. Spoken
 orders are not rendered (the transcript is kept): what is measured is hearing.
+`--finish-detector` measures the recognizer with the learned detector (off by default).
 
 Sets:
 - `test`: the tuning corpus (tests/support/speechgen.py: the tests' and the issue's voices,
@@ -190,8 +192,9 @@ def summarize(label: str, trials: list[Trial]) -> dict:
 
 
 def enrolled_rows(finish: list[speechgen.Item], distractors: list[speechgen.Item],
-                  audio: Path, offset: int, label: str) -> dict:
-    """A set's trials, each voice enrolled first with samples of its own."""
+                  audio: Path, offset: int, label: str, detector: bool = False) -> dict:
+    """A set's trials, each voice enrolled first with samples of its own (`detector`: with
+    the learned finish detector)."""
     from hmi.asr.enrolment import enrol
 
     trials = []
@@ -205,7 +208,7 @@ def enrolled_rows(finish: list[speechgen.Item], distractors: list[speechgen.Item
                                                 ENROL_SEED_OFFSET + 10 * k)
                 item = speechgen.Item(word, voice, condition)
                 samples.setdefault(word, []).append(read_wav(item.render(audio)))
-        recognizer = make_recognizer()
+        recognizer = make_recognizer(finish_detector=detector)
         recognizer.profile = enrol(voice.label, samples)
         for item in [i for i in finish if i.voice == voice]:
             recognizer.new_stream()
@@ -226,7 +229,12 @@ def main() -> int:
                         help="at most N trials of each kind per set (a quick look)")
     parser.add_argument("--audio-dir", default=None, help="keep/reuse generated audio here")
     parser.add_argument("--json", action="store_true", help="print rows as JSON")
+    parser.add_argument("--finish-detector", action="store_true",
+                        help="with the learned finish detector (off by default, as in the "
+                             "phrasebook)")
     args = parser.parse_args()
+    detector = args.finish_detector
+    tag = " +detector" if detector else ""
 
     held = speechgen.held_out_set()
     earlier = {name: speechgen.held_out_set(manifest)
@@ -242,27 +250,28 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         audio = Path(args.audio_dir or tmp)
         if args.set in ("test", *earlier, "held-out", "all"):
-            recognizer = make_recognizer()
+            recognizer = make_recognizer(finish_detector=detector)
         if args.set in ("test", "all"):
             finish = speechgen.tuning_finish_items()[cut]
             other = speechgen.tuning_items(speechgen.TUNING_DISTRACTORS)[cut]
             rows.append(measure(recognizer, finish, other, audio, speechgen.ANSWER_SEED_OFFSET,
-                                "test (tuning corpus)"))
+                                f"test (tuning corpus){tag}"))
         for name, old in earlier.items():
             if args.set in (name, "all"):
                 rows.append(measure(recognizer, old.finish[cut], old.distractors[cut], audio,
-                                    old.answer_offset, f"{name} (now tuning data)"))
+                                    old.answer_offset, f"{name} (now tuning data){tag}"))
         if args.set in ("held-out", "all"):
             rows.append(measure(recognizer, held.finish[cut], held.distractors[cut], audio,
-                                held.answer_offset, "held-out v6 (frozen)"))
+                                held.answer_offset, f"held-out v6 (frozen){tag}"))
         if args.set in ("enrolment-test", "all"):
             rows.append(enrolled_rows(speechgen.tuning_finish_items()[cut],
                                       speechgen.tuning_items(speechgen.TUNING_DISTRACTORS)[cut],
                                       audio, speechgen.ANSWER_SEED_OFFSET,
-                                      "enrolment (tuning voices)"))
+                                      f"enrolment (tuning voices){tag}", detector))
         if args.set in ("enrolment", "all"):
             rows.append(enrolled_rows(held.finish[cut], held.distractors[cut], audio,
-                                      held.answer_offset, "enrolment (held-out voices)"))
+                                      held.answer_offset, f"enrolment (held-out voices){tag}",
+                                      detector))
     if args.json:
         print(json.dumps(rows, indent=2))
     else:

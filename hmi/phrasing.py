@@ -148,10 +148,13 @@ def _section(origin: str, key: str, value: Any) -> dict[str, Any]:
                 raise ShopfloorError(f"{field_}.turns must be a whole number from 1 to 5")
         return {c: {"confirm": p.get("confirm", "yes-no"), "turns": p.get("turns", 2)}
                 for c, p in value.items()}
-    for name, setting in value.items():  # speech: backend, model, voice: plain strings
-        if name not in ("backend", "model", "voice") or not isinstance(setting, str):
+    for name, setting in value.items():  # backend, model, voice: text; finish_detector: bool
+        if name == "finish_detector":
+            if not isinstance(setting, bool):
+                raise ShopfloorError(f"{origin}: speech.finish_detector: expected true or false")
+        elif name not in ("backend", "model", "voice") or not isinstance(setting, str):
             raise ShopfloorError(f"{origin}: speech.{name}: expected backend, model or voice "
-                                 "as text")
+                                 "as text, or finish_detector as true or false")
     return dict(value)
 
 
@@ -213,8 +216,9 @@ class Phrasebook:
         speech decodes as them instead of as the nearest command."""
         return self.settings.get("background", {}).get("words", [])
 
-    def speech(self, name: str) -> str | None:
-        """A speech setting (`backend`, `model`, `voice`), or None when not set."""
+    def speech(self, name: str) -> str | bool | None:
+        """A speech setting (`backend`, `model`, `voice`, `finish_detector`), or None when
+        not set."""
         return self.settings.get("speech", {}).get(name)
 
     def confirmation(self, command: str) -> Confirmation:

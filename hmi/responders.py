@@ -50,7 +50,7 @@ def build_responder(phrasebook: Phrasebook, *, console: bool = False,
     sink = DirectorySink(audio_out) if audio_out else DeviceSink()
     recognizer = make_recognizer(backend or phrasebook.speech("backend") or "pocketsphinx",
                                  vosk_model or phrasebook.speech("model"), phrasebook.commands,
-                                 phrasebook.background)
+                                 phrasebook.background, phrasebook.speech("finish_detector") is True)
     if worker is not None and profile_path(worker).exists():
         recognizer.profile = VoiceProfile.load(profile_path(worker), worker)
     speaker = Pyttsx3Speaker(sink, voice=phrasebook.speech("voice") or DEFAULT_VOICE)

@@ -55,6 +55,10 @@ fallback: "I cannot hear you well. Please answer on the screen or the console."
 dialogue:
   finish: {confirm: yes-no, turns: 2}
   problem: {confirm: yes-no, turns: 2}
+# finish_detector: let the learned detector take a "finish" the decoder's checks leave in
+# doubt, in one turn (docs/speech.md, 8.). Off: on held-out set v6 it took 8 of 16
+# "thinnish" for finish, a word with no /f/-/th/ pair in its training.
 speech:
   backend: pocketsphinx
   voice: gmw/en-us
+  finish_detector: false

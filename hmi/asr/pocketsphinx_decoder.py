@@ -105,10 +105,11 @@ class PocketsphinxDecoder:
     The other commands keep the lighter check, which misses fewer of them; a false
     "repeat" or "problem" costs only a repetition or a replan.
 
-    A "finish" those checks leave in doubt (a rival won the verification, pass 1 heard
-    another word, too much noise) is taken after all when the learned `detector`
-    (`hmi.asr.detector`) scores the utterance over its threshold and pass 1 heard no more
-    than a word or two; otherwise it stays a candidate, and the HMI asks back.
+    With a learned `detector` (`hmi.asr.detector`; none by default), a "finish" those
+    checks leave in doubt (a rival won the verification, pass 1 heard another word, too
+    much noise) is taken after all when the detector scores the utterance over its
+    threshold and pass 1 heard no more than a word or two; otherwise it stays a candidate,
+    and the HMI asks back.
     """
 
     def __init__(self, background_words: int = 3000, command_prior: float = 0.07,
@@ -159,7 +160,7 @@ class PocketsphinxDecoder:
         self._decoder.add_jsgf_string(
             "verify_answer",
             f"#JSGF V1.0;\ngrammar a;\npublic <w> = {' | '.join(ANSWER_GRAMMAR)};\n")
-        self._detector = detector or FinishDetector()
+        self._detector = detector
         self._expect: frozenset[str] = frozenset()
         self._pcm = bytearray()
         self._shape: _Contour | None = None  # of self._pcm, made once it is asked for
@@ -230,7 +231,7 @@ class PocketsphinxDecoder:
     def _detected(self, verdict: Hypothesis, words: int) -> Hypothesis:
         """A "finish" candidate of at most DETECT_WORDS pass-1 words, taken when the
         learned detector scores it over its threshold; any other verdict as it is."""
-        if verdict.candidate != AWAITED or words > DETECT_WORDS:
+        if self._detector is None or verdict.candidate != AWAITED or words > DETECT_WORDS:
             return verdict
         score = self._detector.score(bytes(self._pcm))
         if score < self._detector.threshold:

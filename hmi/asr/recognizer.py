@@ -191,20 +191,23 @@ class Recognizer:
 
 
 def make_recognizer(backend: str = "pocketsphinx", vosk_model: str | Path | None = None,
-                    phrases: Mapping[str, str] | None = None, background: Sequence[str] = ()
-                    ) -> Recognizer:
+                    phrases: Mapping[str, str] | None = None, background: Sequence[str] = (),
+                    finish_detector: bool = False) -> Recognizer:
     """The recognizer for a backend name, as chosen by config or `--backend`. `phrases`
     (spoken phrase -> command, from the phrasebook) and `background` (its words that are no
     command) make the vosk grammar; pocketsphinx ships an en-us model only and hears the
-    English phrases against its own background vocabulary."""
+    English phrases against its own background vocabulary. `finish_detector` lets the
+    learned English "finish" detector take what the pocketsphinx checks leave in doubt."""
     # Each backend module loads its engine and model tables: import only the one asked for.
     if backend == "pocketsphinx":
         if phrases is not None and dict(phrases) != PHRASES:
             raise ShopfloorError("pocketsphinx hears the English command phrases only; use "
                                  "the vosk backend with a model of the phrasebook's language")
+        from hmi.asr.detector import FinishDetector
         from hmi.asr.pocketsphinx_decoder import PocketsphinxDecoder
 
-        return Recognizer(PocketsphinxDecoder())
+        return Recognizer(PocketsphinxDecoder(
+            detector=FinishDetector() if finish_detector else None))
     if backend == "vosk":
         from hmi.asr.vosk_decoder import VoskDecoder
 

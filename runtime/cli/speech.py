@@ -143,7 +143,7 @@ def _hear(args: argparse.Namespace) -> int:
         source = PcmSource.from_wav(sys.stdin.buffer if args.wav == "-" else args.wav)
     recognizer = make_recognizer(args.backend or book.speech("backend") or "pocketsphinx",
                                  args.vosk_model or book.speech("model"), book.commands,
-                                 book.background)
+                                 book.background, book.speech("finish_detector") is True)
     if args.worker:
         from hmi.asr.enrolment import VoiceProfile, profile_path
 

@@ -11,9 +11,7 @@ from pathlib import Path
 import pytest
 
 from agents.human import ScriptedResponder
-from hmi.asr.detector import FinishDetector
-from hmi.asr.pocketsphinx_decoder import PocketsphinxDecoder
-from hmi.asr.recognizer import Recognizer, make_recognizer
+from hmi.asr.recognizer import make_recognizer
 from hmi.audio import DirectorySink, PcmSource
 from hmi.node import SpeechResponder, directory_input
 from hmi.phrasing import Phrasebook
@@ -42,15 +40,6 @@ def recognizer():
     return make_recognizer("pocketsphinx")
 
 
-@pytest.fixture(scope="module")
-def undetected():
-    """The recognizer with a learned detector that vouches for nothing (a threshold it
-    cannot reach): what the HMI does with a "finish" nothing verified."""
-    doubtful = FinishDetector()
-    doubtful.threshold = 1.01
-    return Recognizer(PocketsphinxDecoder(detector=doubtful))
-
-
 def node(tmp_path: Path, recognizer, fallback=None) -> SpeechResponder:
     speaker = Pyttsx3Speaker(DirectorySink(tmp_path / "headset"), rate=220)
     return SpeechResponder(speaker, recognizer, directory_input(str(tmp_path / "answers")),
@@ -62,12 +51,11 @@ def order() -> Command:
                    args=["worker"], details={"kind": "ring", "location": "storage_1"})
 
 
-def test_a_finish_in_machine_noise_is_asked_back_and_confirmed(tmp_path, undetected):
-    """At 16 dB SNR the decoder's checks do not take "finish" on their own (the cohort check
-    is not safe there); where the learned detector does not vouch for it either, the HMI
-    asks, and a verified "yes" settles it in the second turn."""
+def test_a_finish_in_machine_noise_is_asked_back_and_confirmed(tmp_path, recognizer):
+    """At 16 dB SNR "finish" is never taken on its own (its cohort check is not safe
+    there): the HMI asks, and a verified "yes" settles it in the second turn."""
     answers(tmp_path, speechgen.Item("finish", SLT, NOISY), speechgen.Item("yes", SLT, QUIET))
-    hmi = node(tmp_path, undetected)
+    hmi = node(tmp_path, recognizer)
     assert hmi.order(order()).succeeded
     book = Phrasebook()
     said = [e.text for e in hmi.dialogue if e.speaker == "hmi"]
@@ -134,12 +122,11 @@ def test_not_yet_is_never_a_yes(tmp_path, recognizer):
     assert sum(h.command == "no" for h in heard) >= len(heard) // 3  # the rest: asked again
 
 
-def test_a_finish_pass_one_did_not_place_is_asked_about(tmp_path, undetected):
+def test_a_finish_pass_one_did_not_place_is_asked_about(tmp_path, recognizer):
     """At 11 dB SNR pass 1 hears this "finish" as "did": a word-length answer it cannot
-    place, during an order, is asked about instead of answered with the help text (unless
-    the detector vouches for it)."""
+    place, during an order, is asked about instead of answered with the help text."""
     item = speechgen.Item("finish.", speechgen.Voice("espeak", "en-gb", 200),
                           speechgen.Condition(11.0, 50.0, "click", 3))
-    heard = hear(undetected, item, tmp_path)
+    heard = hear(recognizer, item, tmp_path)
     assert heard.command is None and heard.candidate == "finish", heard
     assert heard.doubt.startswith("first pass heard")

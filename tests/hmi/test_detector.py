@@ -83,7 +83,8 @@ def test_training_leaves_the_held_out_set_alone() -> None:
 def test_the_decoder_takes_a_noisy_finish_the_detector_vouches_for(tmp_path) -> None:
     """In machine noise the decoder alone asks back about every "finish"; with the
     detector a clear one is taken in one turn, and "finished" in the same noise is not."""
-    recognizer = make_recognizer()
+    assert make_recognizer().decoder._detector is None  # off unless the phrasebook says so
+    recognizer = make_recognizer(finish_detector=True)
     voice = speechgen.Voice("espeak", "en-us", 150)
     heard = recognizer.recognize(PcmSource.from_wav(
         speechgen.Item("finish", voice, NOISY).render(tmp_path)))

@@ -149,6 +149,7 @@ def test_korean_phrasebook_brings_its_commands_dialogue_and_recognizer() -> None
     assert text.startswith("Worker님") and "the ring" not in text  # no English article
     assert Phrasebook().confirmation("finish").turns == 2
     assert Phrasebook().confirmation("repeat").mode == "off"
+    assert Phrasebook().speech("finish_detector") is False  # the safe default
 
 
 @pytest.mark.parametrize(
@@ -157,6 +158,7 @@ def test_korean_phrasebook_brings_its_commands_dialogue_and_recognizer() -> None
      ("dialogue: {finish: {turns: 9}}", "dialogue.finish.turns"),
      ("commands: {ja: yes}", "in quotes"),
      ("speech: {engine: x}", "speech.engine"),
+     ("speech: {finish_detector: sometimes}", "speech.finish_detector: expected true or false"),
      ("background: {a: b}", "background must be a list")],
 )
 def test_bad_phrasebook_settings_name_the_field(tmp_path, text, message) -> None:
