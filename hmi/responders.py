@@ -10,7 +10,7 @@ from typing import Any
 
 from agents.human import Responder
 from hmi.asr.enrolment import VoiceProfile, profile_path
-from hmi.asr.recognizer import make_recognizer
+from hmi.asr.recognizer import recognizer_for
 from hmi.audio import DeviceSink, DirectorySink, find_input_device
 from hmi.console import ConsoleResponder
 from hmi.node import SpeechResponder, directory_input, microphone_input
@@ -48,9 +48,7 @@ def build_responder(phrasebook: Phrasebook, *, console: bool = False,
             return ConsoleResponder(phrasebook, stdout=console_out)
         next_audio = microphone_input(found)
     sink = DirectorySink(audio_out) if audio_out else DeviceSink()
-    recognizer = make_recognizer(backend or phrasebook.speech("backend") or "pocketsphinx",
-                                 vosk_model or phrasebook.speech("model"), phrasebook.commands,
-                                 phrasebook.background, phrasebook.speech("finish_detector") is True)
+    recognizer = recognizer_for(phrasebook, backend, vosk_model)
     if worker is not None and profile_path(worker).exists():
         recognizer.profile = VoiceProfile.load(profile_path(worker), worker)
     speaker = Pyttsx3Speaker(sink, voice=phrasebook.speech("voice") or DEFAULT_VOICE)

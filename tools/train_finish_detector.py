@@ -32,15 +32,17 @@ import argparse
 import json
 import multiprocessing
 import random
+import subprocess
 import sys
 import time
 import zlib
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from hmi.asr import Hypothesis
-from hmi.asr.detector import CLASSES, MELS, WEIGHTS, FinishDetector, features
+from hmi.asr.detector import CLASSES, FRAMES, MELS, WEIGHTS, FinishDetector, features
 from hmi.asr.recognizer import Recognizer
 from hmi.audio import PcmSource, read_wav
 from tests.support import speechgen
@@ -121,13 +123,12 @@ def noise(samples: int, rng: np.random.Generator) -> np.ndarray:
 
 def mix(speech: np.ndarray, rng: np.random.Generator) -> bytes:
     """One microphone recording of `speech`: lead, tail sound, trailing room, noise."""
-    voiced = speechgen._voiced(speech)
-    rms = np.sqrt(np.mean(voiced**2))
+    rms = speechgen.speech_rms(speech)
     parts = [np.zeros(int(rng.uniform(0.3, 0.5) * 16000)), speech]
     tail = rng.choice(("none", "none", "breath", "click"))
     if tail != "none":
         parts.append(np.zeros(int(rng.uniform(0.1, 0.25) * 16000)))
-        parts.append(speechgen._tail(tail, rms, np.abs(speech).max(), rng))
+        parts.append(speechgen.tail_sound(tail, rms, np.abs(speech).max(), rng))
     parts.append(np.zeros(int(0.7 * 16000)))
     signal = np.concatenate(parts)
     if rng.random() < 0.25:
@@ -138,17 +139,15 @@ def mix(speech: np.ndarray, rng: np.random.Generator) -> bytes:
     return np.clip(np.round(signal), -32768, 32767).astype(np.int16).tobytes()
 
 
-class _Keep:
-    """A decoder that keeps the utterance's audio: the endpointer's cut, nothing decoded."""
-
-    def __init__(self) -> None:
-        self.pcm = bytearray()
+class _Cut:
+    """A decoder that decodes nothing: the recognizer's endpointer still cuts the
+    utterance (`Recognizer.last_utterance`), at a fraction of a decode's cost."""
 
     def start(self) -> None:
-        self.pcm.clear()
+        pass
 
     def feed(self, pcm: bytes) -> None:
-        self.pcm += pcm
+        pass
 
     def finish(self) -> Hypothesis:
         return Hypothesis("")
@@ -159,19 +158,18 @@ class _Keep:
 
 def utterance(recognizer: Recognizer, pcm: bytes) -> bytes | None:
     """What the decoder would get of a recording: its first utterance."""
-    keep = recognizer.decoder
     recognizer.new_stream()
     if recognizer.listen(PcmSource(pcm).chunks()) is None:
         return None
-    return bytes(keep.pcm)
+    return recognizer.last_utterance
 
 
 def _render(job: tuple[int, speechgen.Voice, str, int]) -> list[tuple[int, str, np.ndarray]]:
     index, voice, text, copies = job
-    recognizer = Recognizer(_Keep())
+    recognizer = Recognizer(_Cut())
     try:
-        speech = speechgen._speech(text, voice)
-    except Exception:  # an engine that cannot say it: the sample is skipped
+        speech = speechgen.speak(text, voice)
+    except subprocess.CalledProcessError:  # an engine that cannot say it: skipped
         return []
     rng = np.random.default_rng(zlib.crc32(f"{index}|{text}|{voice.label}".encode()))
     out = []
@@ -215,12 +213,11 @@ def training_data(samples: int, seed: int, cache: Path) -> dict[str, np.ndarray]
 
 
 class _Watched(FinishDetector):
-    """A detector that takes nothing and keeps the features of what it was asked about:
-    the decoder's own question, on the decoder's own audio."""
+    """A detector that takes nothing and keeps what it was asked about: the decoder's own
+    question, on the decoder's own audio."""
 
-    def __init__(self, path: Path) -> None:
-        super().__init__(path)
-        self.threshold = float("inf")
+    def __init__(self, weights: dict[str, np.ndarray]) -> None:
+        super().__init__(weights, float("inf"))
         self.asked: bytes | None = None
 
     def score(self, pcm: bytes) -> float:
@@ -228,38 +225,46 @@ class _Watched(FinishDetector):
         return 0.0
 
 
-def calibration(weights: Path, audio: Path) -> dict[str, np.ndarray]:
-    """The tuning corpora (speechgen's test set and v1-v5) through the real recognizer:
-    per kind ("finish", "other") the features of each utterance the decoder would hand to
-    the detector (a "finish" candidate of at most DETECT_WORDS pass-1 words), and how many
-    the decoder verified on its own ("finish_verified", "other_verified")."""
+@dataclass
+class Calibration:
+    """The tuning corpora as the decoder hands them to the detector: features of the
+    "finish" trials and of the distractors it asks about, of how many trials in all, and
+    how many finish trials the decoder verified on its own."""
+
+    finish: np.ndarray
+    other: np.ndarray
+    finish_items: int
+    other_items: int
+    finish_verified: int
+
+
+def calibration(audio: Path) -> Calibration:
+    """The tuning corpora (`speechgen.tuning_sets`: the test set and v1-v5) through the
+    real recognizer: what the decoder would hand to the detector (a "finish" candidate of
+    at most DETECT_WORDS pass-1 words)."""
     from hmi.asr.pocketsphinx_decoder import AWAITED, PocketsphinxDecoder
 
-    detector = _Watched(weights)
+    detector = _Watched({})
     recognizer = Recognizer(PocketsphinxDecoder(detector=detector))
-    finish = speechgen.tuning_finish_items()
-    other = speechgen.tuning_items(speechgen.TUNING_DISTRACTORS)
-    for manifest in speechgen.EARLIER_MANIFESTS.values():
-        held = speechgen.held_out_set(manifest)
-        finish, other = finish + held.finish, other + held.distractors
+    finish, other = speechgen.tuning_sets()
     asked: dict[str, list[np.ndarray]] = {"finish": [], "other": []}
-    verified = {"finish": 0, "other": 0}
+    verified = 0
     items = [*(("finish", i) for i in finish), *(("other", i) for i in other)]
     t0 = time.perf_counter()
     for n, (kind, item) in enumerate(items, 1):
         detector.asked = None
         heard = recognizer.recognize(PcmSource(read_wav(item.render(audio))))
         if heard.command == AWAITED:
-            verified[kind] += 1
+            verified += kind == "finish"
         elif detector.asked is not None and heard.candidate == AWAITED:
             asked[kind].append(features(detector.asked))
         if n % 200 == 0:
             print(f"  calibration: {n}/{len(items)} ({time.perf_counter() - t0:.0f} s)",
                   file=sys.stderr)
-    return {"finish": np.array(asked["finish"]), "other": np.array(asked["other"]),
-            "finish_items": np.array(len(finish)), "other_items": np.array(len(other)),
-            "finish_verified": np.array(verified["finish"]),
-            "other_verified": np.array(verified["other"])}
+    empty = np.zeros((0, MELS, FRAMES), np.float32)
+    return Calibration(np.array(asked["finish"]) if asked["finish"] else empty,
+                       np.array(asked["other"]) if asked["other"] else empty,
+                       len(finish), len(other), verified)
 
 
 def train(data: dict[str, np.ndarray], epochs: int, seed: int) -> tuple[dict, float]:
@@ -299,7 +304,7 @@ def train(data: dict[str, np.ndarray], epochs: int, seed: int) -> tuple[dict, fl
         for start in range(0, len(order), 64):
             idx = torch.tensor(order[start : start + 64])
             batch = x[idx]
-            # Time shifts of up to 80 ms: the onset is found from energy, not exactly.
+            # Time shifts of up to 80 ms: the endpointer's cut moves with the noise.
             shift = int(np.random.default_rng(seed * 1000 + start).integers(-8, 9))
             batch = torch.roll(batch, shift, dims=3)
             # A few mel bands masked: no voice is heard the same in every band.
@@ -333,23 +338,17 @@ def write_weights(weights: dict[str, np.ndarray], out: Path, margin: float, audi
     """Calibrate on the tuning corpora, keep the networks that take the most tuning
     "finish" trials in one turn (each alone, or all averaged), and write them to `out` with
     their threshold; the calibration's figures."""
-    tmp = out.with_suffix(".tmp.npz")
-    np.savez_compressed(tmp, threshold=np.float32(1.0), **weights)
-    data = calibration(tmp, audio)
-    tmp.unlink()
+    data = calibration(audio)
     models = sorted({k.split(".", 1)[0] for k in weights})
     choices = [[m] for m in models] + ([models] if len(models) > 1 else [])
     best: dict = {}
     for chosen in choices:
         kept = {k: v for k, v in weights.items() if k.split(".", 1)[0] in chosen}
-        np.savez_compressed(tmp, threshold=np.float32(1.0), **kept)
-        detector = FinishDetector(tmp)
-        tmp.unlink()
-        other = detector.scores(data["other"]) if len(data["other"]) else np.zeros(0)
+        detector = FinishDetector(kept, 1.0)
+        other = detector.scores(data.other)
         threshold = float(other.max()) + margin if other.size else 0.5
-        taken = int(data["finish_verified"]) + int(
-            np.sum(detector.scores(data["finish"]) >= threshold) if len(data["finish"]) else 0)
-        one_turn = taken / max(1, int(data["finish_items"]))
+        taken = data.finish_verified + int(np.sum(detector.scores(data.finish) >= threshold))
+        one_turn = taken / max(1, data.finish_items)
         print(f"  networks {'+'.join(chosen)}: threshold {threshold:.4f}, tuning finish in "
               f"one turn {one_turn:.3f}", file=sys.stderr)
         if not best or one_turn > best["tuning_finish_one_turn"]:
@@ -357,9 +356,8 @@ def write_weights(weights: dict[str, np.ndarray], out: Path, margin: float, audi
                     "tuning_finish_one_turn": one_turn, "weights": kept,
                     "highest_distractor": float(other.max()) if other.size else None}
     np.savez_compressed(out, threshold=np.float32(best["threshold"]), **best.pop("weights"))
-    return {**best, "tuning_finish": int(data["finish_items"]),
-            "tuning_distractors": int(data["other_items"]),
-            "distractors_scored": int(len(data["other"])), "weights": str(out)}
+    return {**best, "tuning_finish": data.finish_items, "tuning_distractors": data.other_items,
+            "distractors_scored": int(len(data.other)), "weights": str(out)}
 
 
 def main(argv: list[str] | None = None) -> int:

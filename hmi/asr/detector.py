@@ -19,6 +19,7 @@ float16).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from functools import lru_cache
 from pathlib import Path
 
@@ -74,22 +75,16 @@ def _mel_bank() -> np.ndarray:
 
 
 class FinishDetector:
-    """The trained network: `score(pcm)` is its probability that the utterance is "finish"
-    alone (class 0 of CLASSES). Accepting takes `score >= threshold`; the threshold is
-    stored with the weights, chosen at training time above every negative of the
-    calibration data."""
+    """The trained networks (`weights`: arrays named "m0.conv0.w" ... one prefix per
+    network): `score(pcm)` is their probability that the utterance is "finish" alone
+    (class 0 of CLASSES). Accepting takes `score >= threshold`, which is stored with the
+    weights, chosen at training time above every negative of the calibration data.
+    `load_detector` reads the shipped file."""
 
-    def __init__(self, path: Path = WEIGHTS) -> None:
-        try:
-            with np.load(path) as data:
-                weights = {k: data[k].astype(np.float32) for k in data.files}
-            self.threshold = float(weights.pop("threshold"))
-        except (OSError, ValueError, KeyError) as err:
-            raise ShopfloorError(f"{path}: cannot read the finish detector's weights: {err}"
-                                 ) from err
-        # One network per prefix ("m0.", "m1.", ...).
+    def __init__(self, weights: Mapping[str, np.ndarray], threshold: float) -> None:
+        self.threshold = threshold
         prefixes = sorted({k.split(".", 1)[0] for k in weights})
-        self._models = [{k.split(".", 1)[1]: v for k, v in weights.items()
+        self._models = [{k.split(".", 1)[1]: v.astype(np.float32) for k, v in weights.items()
                          if k.startswith(f"{p}.")} for p in prefixes]
 
     def score(self, pcm: bytes) -> float:
@@ -98,9 +93,23 @@ class FinishDetector:
     def scores(self, batch: np.ndarray) -> np.ndarray:
         """Probabilities for a batch of `features` (N x MELS x FRAMES): the mean over the
         networks and the SHIFTS."""
+        if not len(batch):
+            return np.zeros(0)
         shifted = np.concatenate([np.roll(batch, s, axis=2) for s in SHIFTS])
         p = np.mean([_probability(w, shifted) for w in self._models], axis=0)
         return p.reshape(len(SHIFTS), len(batch)).mean(0)
+
+
+def load_detector(path: Path = WEIGHTS) -> FinishDetector:
+    """The detector stored in `path` (its weights and threshold); a clear error naming the
+    file if it cannot be read."""
+    try:
+        with np.load(path) as data:
+            weights = {k: data[k] for k in data.files}
+        threshold = float(weights.pop("threshold"))
+    except (OSError, ValueError, KeyError) as err:
+        raise ShopfloorError(f"{path}: cannot read the finish detector's weights: {err}") from err
+    return FinishDetector(weights, threshold)
 
 
 def _probability(w: dict[str, np.ndarray], batch: np.ndarray) -> np.ndarray:

@@ -18,12 +18,15 @@ from collections import deque
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import TYPE_CHECKING, Protocol
 
 from hmi.asr import BACKENDS, NOISE_DOUBT, PHRASES, Hypothesis
 from hmi.asr.frontend import NoiseSuppressor, voiced
 from hmi.audio import CHUNK_SECONDS, SAMPLE_RATE, AudioSource
 from runtime.errors import ShopfloorError
+
+if TYPE_CHECKING:
+    from hmi.phrasing import Phrasebook
 
 MIN_VOICED_FRAMES = 6  # 60 ms of voice: less is not a word
 
@@ -203,13 +206,22 @@ def make_recognizer(backend: str = "pocketsphinx", vosk_model: str | Path | None
         if phrases is not None and dict(phrases) != PHRASES:
             raise ShopfloorError("pocketsphinx hears the English command phrases only; use "
                                  "the vosk backend with a model of the phrasebook's language")
-        from hmi.asr.detector import FinishDetector
+        from hmi.asr.detector import load_detector
         from hmi.asr.pocketsphinx_decoder import PocketsphinxDecoder
 
         return Recognizer(PocketsphinxDecoder(
-            detector=FinishDetector() if finish_detector else None))
+            detector=load_detector() if finish_detector else None))
     if backend == "vosk":
         from hmi.asr.vosk_decoder import VoskDecoder
 
         return Recognizer(VoskDecoder(vosk_model, phrases or PHRASES, background))
     raise ShopfloorError(f"unknown speech backend {backend!r}; choose {' or '.join(BACKENDS)}")
+
+
+def recognizer_for(book: Phrasebook, backend: str | None = None,
+                   vosk_model: str | Path | None = None) -> Recognizer:
+    """The recognizer a phrasebook's `speech` settings ask for, with its phrases and
+    background words; a `backend` or `vosk_model` given on the command line wins."""
+    return make_recognizer(backend or book.speech("backend") or "pocketsphinx",
+                           vosk_model or book.speech("model"), book.commands, book.background,
+                           book.speech("finish_detector") is True)

@@ -126,7 +126,7 @@ def _say(args: argparse.Namespace) -> int:
 
 
 def _hear(args: argparse.Namespace) -> int:
-    from hmi.asr.recognizer import make_recognizer
+    from hmi.asr.recognizer import recognizer_for
     from hmi.audio import MicrophoneSource, PcmSource, find_input_device
     from hmi.phrasing import Phrasebook
 
@@ -141,9 +141,7 @@ def _hear(args: argparse.Namespace) -> int:
         source = MicrophoneSource(found, max_seconds=args.timeout + 5.0)
     else:
         source = PcmSource.from_wav(sys.stdin.buffer if args.wav == "-" else args.wav)
-    recognizer = make_recognizer(args.backend or book.speech("backend") or "pocketsphinx",
-                                 args.vosk_model or book.speech("model"), book.commands,
-                                 book.background, book.speech("finish_detector") is True)
+    recognizer = recognizer_for(book, args.backend, args.vosk_model)
     if args.worker:
         from hmi.asr.enrolment import VoiceProfile, profile_path
 

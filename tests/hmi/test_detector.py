@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from hmi.asr.detector import FinishDetector, features
+from hmi.asr.detector import FinishDetector, features, load_detector
 from hmi.asr.recognizer import Recognizer, make_recognizer
 from hmi.audio import PcmSource, read_wav
 from runtime.errors import ShopfloorError
@@ -22,20 +22,25 @@ NOISY = speechgen.Condition(16.0, 50.0, "none", 2)
 
 @pytest.fixture(scope="module")
 def detector() -> FinishDetector:
-    return FinishDetector()
+    return load_detector()
 
 
-def cut(item: speechgen.Item, tmp_path: Path) -> bytes:
-    """The utterance as the decoder gets it: the recognizer's front end and endpointer."""
-    pcm = training.utterance(Recognizer(training._Keep()), read_wav(item.render(tmp_path)))
+@pytest.fixture(scope="module")
+def sphinx() -> Recognizer:
+    return make_recognizer()
+
+
+def cut(recognizer: Recognizer, item: speechgen.Item, tmp_path: Path) -> bytes:
+    """The utterance as the decoder got it: the recognizer's front end and endpointer."""
+    pcm = training.utterance(recognizer, read_wav(item.render(tmp_path)))
     assert pcm is not None, f"no utterance in {item.label}"
     return pcm
 
 
-def test_features_do_not_depend_on_the_level(tmp_path) -> None:
+def test_features_do_not_depend_on_the_level(sphinx, tmp_path) -> None:
     slt = speechgen.Voice("flite", "slt", 1.0)
     for condition in (speechgen.Condition(), NOISY):
-        pcm = cut(speechgen.Item("finish", slt, condition), tmp_path)
+        pcm = cut(sphinx, speechgen.Item("finish", slt, condition), tmp_path)
         base = features(pcm)
         quieter = (np.frombuffer(pcm, dtype=np.int16) * 0.3).astype(np.int16).tobytes()
         assert np.abs(features(quieter) - base).mean() < 0.01
@@ -43,26 +48,28 @@ def test_features_do_not_depend_on_the_level(tmp_path) -> None:
 
 
 @pytest.mark.slow
-def test_no_tuning_distractor_reaches_the_threshold(detector, tmp_path) -> None:
+def test_no_tuning_distractor_reaches_the_threshold(detector, sphinx, tmp_path) -> None:
     """The threshold was set above every negative of the tuning corpus: the shipped weights
     and this numpy network must still agree with that calibration, and "finish" must
     still score above what sounds like it."""
     words = ("finished", "finishing", "punish", "finish it")
     voices = speechgen.TUNING_VOICES[::3]
     for voice in voices:
-        for i, condition in enumerate(speechgen.TUNING_CONDITIONS[:3]):
-            finish = detector.score(cut(speechgen.Item("finish", voice, condition), tmp_path))
-            others = [detector.score(cut(speechgen.Item(w, voice, condition), tmp_path))
+        for condition in speechgen.TUNING_CONDITIONS[:3]:
+            finish = detector.score(cut(sphinx, speechgen.Item("finish", voice, condition),
+                                        tmp_path))
+            others = [detector.score(cut(sphinx, speechgen.Item(w, voice, condition), tmp_path))
                       for w in words]
             assert max(others) < detector.threshold, (voice.label, condition.label, others)
-            assert finish > max(others) or i, (voice.label, finish, others)
+            if condition.snr_db is None:  # in the quiet room "finish" stands out
+                assert finish > max(others), (voice.label, finish, others)
 
 
 def test_damaged_weights_name_the_file(tmp_path) -> None:
     bad = tmp_path / "weights.npz"
     bad.write_bytes(b"not a numpy archive")
     with pytest.raises(ShopfloorError, match=str(bad)):
-        FinishDetector(bad)
+        load_detector(bad)
 
 
 def test_training_leaves_the_held_out_set_alone() -> None:

@@ -26,10 +26,8 @@ def test_held_out_manifest_is_the_frozen_one() -> None:
     assert HELD_OUT_SHA256 in (REPO / "docs" / "speech.md").read_text(encoding="utf-8")
     # Nothing of set v6 was tuned on: not the tuning corpus, not the earlier sets (tuning
     # data since), except the two distractors the issue names.
-    tuning = speechgen.tuning_finish_items() + speechgen.tuning_items(speechgen.TUNING_DISTRACTORS)
-    for manifest in speechgen.EARLIER_MANIFESTS.values():
-        old = speechgen.held_out_set(manifest)
-        tuning += old.finish + old.distractors
+    finish, other = speechgen.tuning_sets()
+    tuning = finish + other
     tuning_voices = {i.voice.label for i in tuning} | {v.label for v in speechgen.all_voices()}
     assert not {i.voice.label for i in held.finish + held.distractors} & tuning_voices
     # espeak-ng ignores some variants and accents (en-gb+f3 speaks as en-gb, en-us-nyc as

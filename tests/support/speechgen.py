@@ -72,7 +72,7 @@ def synthesize(text: str, voice: Voice, out: Path, noise_level: float = 0.003,
                seed: int = 0) -> Path:
     """Speak `text` with `voice` into `out` as a 16 kHz mono 16-bit WAV with noise padding.
     The noise depends on `seed`, the text and the voice only."""
-    pcm = _speech(text, voice, pad=("pad", "0.5", "0.7"))
+    pcm = speak(text, voice, pad=("pad", "0.5", "0.7"))
     key = zlib.crc32(f"{seed}|{text}|{voice.label}".encode())
     _write(out, pcm + _noise(len(pcm), noise_level, key))
     return out
@@ -107,12 +107,12 @@ def render(text: str, voice: Voice, condition: Condition, out: Path) -> Path:
     18 dB under the speech, a click a 4 ms burst 12 dB under its peak. The SNR compares the
     speech's power over its voiced frames with the noise's over the whole file."""
     rng = np.random.default_rng(zlib.crc32(f"{condition.seed}|{text}|{voice.label}".encode()))
-    speech = _speech(text, voice)
-    rms = np.sqrt(np.mean(_voiced(speech) ** 2))
+    speech = speak(text, voice)
+    rms = speech_rms(speech)
     parts = [np.zeros(int(condition.lead_s * 16000)), speech]
     if condition.tail != "none":
         parts.append(np.zeros(int(rng.uniform(0.12, 0.2) * 16000)))
-        parts.append(_tail(condition.tail, rms, np.abs(speech).max(), rng))
+        parts.append(tail_sound(condition.tail, rms, np.abs(speech).max(), rng))
     parts.append(np.zeros(int(condition.trail_s * 16000)))
     signal = np.concatenate(parts)
     if condition.snr_db is None:
@@ -124,7 +124,7 @@ def render(text: str, voice: Voice, condition: Condition, out: Path) -> Path:
     return out
 
 
-def _speech(text: str, voice: Voice, pad: tuple[str, ...] = ()) -> np.ndarray:
+def speak(text: str, voice: Voice, pad: tuple[str, ...] = ()) -> np.ndarray:
     """The voice's rendering of `text` at 16 kHz, peak-normalised to -6 dBFS, then `pad`
     (sox effect arguments)."""
     with tempfile.TemporaryDirectory() as tmp:
@@ -151,14 +151,16 @@ def _speech(text: str, voice: Voice, pad: tuple[str, ...] = ()) -> np.ndarray:
         return np.frombuffer(read_wav(speech), dtype=np.int16).astype(np.float64)
 
 
-def _voiced(speech: np.ndarray) -> np.ndarray:
-    """The 10 ms frames within 30 dB of the loudest: the speech, not its pauses."""
+def speech_rms(speech: np.ndarray) -> float:
+    """The RMS level of the speech over its 10 ms frames within 30 dB of the loudest (not
+    its pauses): what an SNR is measured against."""
     frames = speech[: len(speech) // 160 * 160].reshape(-1, 160)
     power = (frames**2).mean(1)
-    return frames[power > power.max() / 1000].ravel()
+    return float(np.sqrt(np.mean(frames[power > power.max() / 1000] ** 2)))
 
 
-def _tail(kind: str, rms: float, peak: float, rng: np.random.Generator) -> np.ndarray:
+def tail_sound(kind: str, rms: float, peak: float, rng: np.random.Generator) -> np.ndarray:
+    """A breath or click (see `render`) for speech of level `rms` and peak `peak`."""
     if kind == "breath":
         n = 4000
         white = rng.normal(0.0, 1.0, n)
@@ -291,7 +293,7 @@ def tuning_finish_items() -> list[Item]:
 
 
 CORPORA = Path(__file__).resolve().parents[1] / "corpora"
-HELD_OUT_MANIFEST = CORPORA / "held_out_v6.json"  # frozen, not yet looked at
+HELD_OUT_MANIFEST = CORPORA / "held_out_v6.json"  # frozen; reported once (docs/speech.md)
 # The earlier held-out sets, tuning data now: v1, v3, v4 and v5 were reported once each, v2
 # was looked at during tuning.
 EARLIER_MANIFESTS = {f"v{n}": CORPORA / f"held_out_v{n}.json" for n in (1, 2, 3, 4, 5)}
@@ -321,3 +323,14 @@ def held_out_set(path: Path = HELD_OUT_MANIFEST) -> HeldOut:
 
     return HeldOut(items(data["finish"]), items(data["distractors"]),
                    data["answer_seed_offset"], hashlib.sha256(raw).hexdigest())
+
+
+def tuning_sets() -> tuple[list[Item], list[Item]]:
+    """Every "finish" trial and every distractor that tuning may use: the tuning corpus and
+    the earlier held-out sets."""
+    finish = tuning_finish_items()
+    other = tuning_items(TUNING_DISTRACTORS)
+    for manifest in EARLIER_MANIFESTS.values():
+        held = held_out_set(manifest)
+        finish, other = finish + held.finish, other + held.distractors
+    return finish, other
