@@ -78,10 +78,12 @@ def test_training_leaves_the_held_out_set_alone() -> None:
     held = speechgen.held_out_set()
     held_voices = {i.voice for i in held.finish + held.distractors}
     variants = {v.name.split("+")[1] for v in held_voices if "+" in v.name}
-    others = {(v.engine, v.name) for v in held_voices if v.engine != "espeak"}
+    others = [v for v in held_voices if v.engine != "espeak"]
     drawn = training.voices(random.Random(1), 5000)
     assert not {v.name.split("+")[1] for v in drawn if v.engine == "espeak"} & variants
-    assert not {(v.engine, v.name) for v in drawn} & others
+    # The other engines' voices are the training tool's too, but shifted further in pitch
+    # (sox moves the formants with it: another vocal tract) than it ever shifts them.
+    assert max(abs(v.pitch) for v in drawn) < min(abs(v.pitch) for v in others)
     words = {*training.FINISH, *training.HARD, *training.PHRASES_WITH, *training.OTHER}
     assert words & {i.text for i in held.distractors} == {"finished", "finishing"}
 
