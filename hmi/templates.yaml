@@ -56,8 +56,9 @@ dialogue:
   finish: {confirm: yes-no, turns: 2}
   problem: {confirm: yes-no, turns: 2}
 # finish_detector: let the learned detector take a "finish" the decoder's checks leave in
-# doubt, in one turn (docs/speech.md, 8.). Off: on held-out set v6 it took 8 of 16
-# "thinnish" for finish, a word with no /f/-/th/ pair in its training.
+# doubt, in one turn, and a doubted "yes" to "did you say finish?" (docs/speech.md, 8.).
+# Off: it was to become the default only if held-out set v7 saw no false finish, and one
+# "finished" got through there (by the decoder's own checks, with or without it).
 speech:
   backend: pocketsphinx
   voice: gmw/en-us

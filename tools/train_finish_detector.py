@@ -5,23 +5,28 @@
 
 1. *Voices*: espeak-ng accent+variant pairs at 110-230 wpm (English accents, and a few
    other languages' voices speaking English, as a worker with an accent would), flite
-   kal/kal16/rms/slt and festival kal, pitch-shifted by sox. Nothing of the frozen
-   held-out set (`tests/corpora/held_out_v6.json`) is used: not its espeak-ng pairs or
-   variants, not festival ked or HTS slt, not flite awb, and none of its distractor words
-   but "finished" and "finishing", which the issue names.
+   kal/kal16/rms/slt/awb and festival kal/ked/HTS slt, pitch-shifted by sox by at most
+   PITCH_LIMIT cents. Nothing of the frozen held-out set (`tests/corpora/held_out_v7.json`)
+   is used: not its espeak-ng variants, not its other voices (shifted further than
+   PITCH_LIMIT), and none of its distractor words but "finished" and "finishing", which
+   the issue names.
 2. *Audio*: each utterance under noise of this tool's own (pink plus a hum of random
    harmonics at 50 or 60 Hz, 6-30 dB SNR, or a quiet room), not the generator the
-   benchmark's sets use, with a breath or click after it now and then; then through the
+   benchmark's sets use, now and then in a reverberant room or through a tilted
+   microphone, with a breath or click after it now and then; then through the
    recognizer's own front end and endpointer, so the network sees what the decoder sees.
-3. *Training*: positives are "finish" alone; negatives are the words that sound like it,
-   "finish" inside a phrase, and other short answers. Voices are split 85/15 into training
-   and validation; the weights with the lowest validation loss are kept.
-   `--models` networks are trained from successive seeds.
-4. *Threshold and choice*: the tuning corpora (`speechgen`'s test set and sets v1-v5) go
-   through the real recognizer. For each network alone, and for all of them averaged,
-   the threshold is the highest score of a distractor the decoder would hand to the
-   detector, plus a margin: on that data it takes nothing for "finish". The choice that
-   then takes the most tuning "finish" trials in one turn is written.
+3. *Training*: the classes are "finish" alone, the words that sound like it and "finish"
+   inside a phrase, other short answers, "yes" and "no" (the answer to "did you say
+   finish?"), with words a yes may be taken for. Voices are split 85/15 into training and
+   validation; the weights with the lowest validation loss are kept. `--models` networks
+   are trained from successive seeds.
+4. *Thresholds and choice*: the tuning corpora (`speechgen`'s test set and sets v1-v6),
+   and each trial's answer, go through the real recognizer. For each network alone, and
+   for all of them averaged, the finish threshold is the highest score of a distractor the
+   decoder would hand to the detector, plus a margin; the yes threshold the highest yes
+   score of anything else it would hand over (the noes, the trials). On that data it
+   takes nothing for "finish" or "yes". The choice that then takes the most tuning
+   "finish" trials in one turn (then the most yeses) is written.
 
 Progress goes to stderr; `--json` prints the summary as JSON.
 """
@@ -40,14 +45,27 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from scipy.signal import fftconvolve, lfilter
 
 from hmi.asr import Hypothesis
-from hmi.asr.detector import CLASSES, FRAMES, MELS, WEIGHTS, FinishDetector, features
+from hmi.asr.detector import (
+    CLASSES,
+    FINISH_CLASS,
+    FRAMES,
+    MELS,
+    NO_CLASS,
+    WEIGHTS,
+    YES_CLASS,
+    FinishDetector,
+    features,
+)
 from hmi.asr.recognizer import Recognizer
 from hmi.audio import PcmSource, read_wav
 from tests.support import speechgen
 
-HELD_OUT_VARIANTS = {"Alex", "anika", "m1", "Lee", "Alicia", "Hugo"}  # set v6's espeak-ng
+# Set v7's espeak-ng variants; its other voices are shifted beyond PITCH_LIMIT.
+HELD_OUT_VARIANTS = {"klatt5", "announcer", "RicishayMax3", "AnxiousAndy", "croak", "RicishayMax"}
+PITCH_LIMIT = 400  # cents, either way
 ACCENTS = ("en-us", "en-gb", "en-gb-scotland", "en-gb-x-rp", "en-029", "en-us-nyc",
            "en-gb-x-gbclan", "en-gb-x-gbcwmd")
 FOREIGN = ("de", "fr", "es", "it", "nl", "pl", "sv", "pt", "hi", "ru")
@@ -57,31 +75,43 @@ VARIANTS = tuple(v for v in (
     "edward edward2 f1 f2 f3 f4 f5 grandma grandpa gustave iven iven2 iven3 iven4 john "
     "kaukovalta klatt klatt2 klatt3 klatt4 linda m2 m3 m4 m5 m6 m7 m8 marcelo max michel "
     "miguel norbert pablo paul pedro quincy rob robert sandro shelby steph steph2 steph3 "
-    "travis victor zac").split() if v not in HELD_OUT_VARIANTS)
+    "travis victor zac Alex anika m1 Lee Alicia Hugo").split() if v not in HELD_OUT_VARIANTS)
+RECIPE = 2  # the version of the data recipe below: a cache of another is not reused
 FINISH = ("finish", "finish.")
-# Negatives: the cohort and rhymes, "finish" with more, and other short answers. None of
-# set v6's distractors (mannish, varnish, tarnish, garnish, ravish, feverish, thinnish,
-# "finished already", "not finished yet", "finish it now") but finished and finishing.
+YES = ("yes", "yes.")  # the answer to "did you say finish?" that settles it
+NO = ("no", "no.")
+# Negatives: the cohort and rhymes (set v6's among them: "thinnish" differs from "finish"
+# in one weak fricative), "finish" with more, other short answers, and words a "yes" may
+# be taken for. None of set v7's distractors but finished and finishing.
 HARD = ("finished", "finishing", "finishes", "finisher", "finished?", "unfinished",
         "refinish", "punish", "punished", "spanish", "danish", "banish", "vanish", "vanished",
         "furnish", "furnished", "perish", "parish", "polish", "relish", "radish", "lavish",
         "famished", "abolish", "brandish", "blemish", "cherish", "fetish", "skirmish",
         "british", "english", "foolish", "selfish", "skittish", "childish", "swedish",
         "impish", "peevish", "spinach", "finesse", "fission", "flourish", "phoenix",
-        "fishing", "fish", "finland", "fin", "fitness", "finalist", "diminish")
+        "fishing", "fish", "finland", "fin", "fitness", "finalist", "diminish",
+        "mannish", "varnish", "tarnish", "garnish", "ravish", "feverish", "thinnish", "thin",
+        "thinner", "thinking", "vanishing", "finishing touch")
 PHRASES_WITH = ("are you finished", "finish soon", "finish later", "finish it",
                 "finish it tomorrow", "i'm finished", "is it finished", "did you finish",
                 "we finish at five", "don't finish yet", "finish line", "finish the box",
-                "i will finish it later", "please finish the job", "finish first")
-OTHER = ("yes", "no", "not yet", "repeat", "help", "problem", "i cannot", "okay", "done",
-         "wait", "fine", "finally", "fifty", "fifteen", "fiction", "vision", "mission")
+                "i will finish it later", "please finish the job", "finish first",
+                "finished already", "not finished yet", "finish it now")
+OTHER = ("not yet", "repeat", "help", "problem", "i cannot", "okay", "done", "wait", "fine",
+         "finally", "fifty", "fifteen", "fiction", "vision", "mission")
+YES_LIKE = ("yet", "less", "guess", "mess", "this", "use", "chess", "yell", "yellow", "ask",
+            "test", "just", "s", "bless", "address")
 
 
 def label(text: str) -> int:
-    """The training class: 0 "finish" alone, 1 "finish" with more sound (finished,
-    finishing, "finish it"), 2 anything else. Only class 0 is taken."""
+    """The training class (`detector.CLASSES`): 0 "finish" alone, 1 "finish" with more
+    sound (finished, finishing, "finish it"), 2 anything else, 3 "yes", 4 "no"."""
     if text in FINISH:
-        return 0
+        return FINISH_CLASS
+    if text in YES:
+        return YES_CLASS
+    if text in NO:
+        return NO_CLASS
     return 1 if "finish" in text else 2
 
 
@@ -90,19 +120,19 @@ def voices(rng: random.Random, n: int) -> list[speechgen.Voice]:
     out = []
     for _ in range(n):
         kind = rng.random()
-        pitch = rng.choice((0, 0, *range(-400, 401, 50)))
+        pitch = rng.choice((0, 0, *range(-PITCH_LIMIT, PITCH_LIMIT + 1, 50)))
         if kind < 0.62:
             out.append(speechgen.Voice("espeak", f"{rng.choice(ACCENTS)}+{rng.choice(VARIANTS)}",
                                        rng.randrange(110, 235, 5), pitch))
         elif kind < 0.72:
             out.append(speechgen.Voice("espeak", f"{rng.choice(FOREIGN)}+{rng.choice(VARIANTS)}",
                                        rng.randrange(120, 200, 5), pitch))
-        elif kind < 0.92:
-            out.append(speechgen.Voice("flite", rng.choice(("kal", "kal16", "rms", "slt")),
+        elif kind < 0.9:
+            out.append(speechgen.Voice("flite", rng.choice(("kal", "kal16", "rms", "slt", "awb")),
                                        round(rng.uniform(0.8, 1.35), 2), pitch))
         else:
-            out.append(speechgen.Voice("festival", "kal_diphone",
-                                       round(rng.uniform(0.8, 1.3), 2), pitch))
+            name = rng.choice(("kal_diphone", "ked_diphone", "cmu_us_slt_arctic_hts"))
+            out.append(speechgen.Voice("festival", name, round(rng.uniform(0.8, 1.3), 2), pitch))
     return out
 
 
@@ -121,8 +151,27 @@ def noise(samples: int, rng: np.random.Generator) -> np.ndarray:
     return mix * pink / pink.std() + (1 - mix) * hum / (np.std(hum) + 1e-9)
 
 
+def channel(signal: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Now and then a room and a microphone of their own: a reverberant tail (RT60 0.15-0.6
+    s) and a tilt of the spectrum either way, so no synthesizer's channel is the lesson."""
+    if rng.random() < 0.3:
+        rt60 = rng.uniform(0.15, 0.6)
+        t = np.arange(int(rt60 * 16000)) / 16000
+        ir = rng.normal(0, 1, t.size) * np.exp(-6.9 * t / rt60)
+        ir[0] = 0.0
+        wet = fftconvolve(signal, ir)[: signal.size]
+        ratio = rng.uniform(3, 15)  # direct to reverberant, dB
+        signal = signal + wet * np.std(signal) / (np.std(wet) + 1e-9) / 10 ** (ratio / 20)
+    if rng.random() < 0.3:
+        a = rng.uniform(0.2, 0.9)
+        signal = lfilter([1.0, -a], [1.0], signal) if rng.random() < 0.5 else lfilter(
+            [1.0 - a * 0.7], [1.0, -a * 0.7], signal)
+    return signal
+
+
 def mix(speech: np.ndarray, rng: np.random.Generator) -> bytes:
-    """One microphone recording of `speech`: lead, tail sound, trailing room, noise."""
+    """One microphone recording of `speech`: lead, tail sound, trailing room, a channel of
+    its own, noise."""
     rms = speechgen.speech_rms(speech)
     parts = [np.zeros(int(rng.uniform(0.3, 0.5) * 16000)), speech]
     tail = rng.choice(("none", "none", "breath", "click"))
@@ -131,6 +180,9 @@ def mix(speech: np.ndarray, rng: np.random.Generator) -> bytes:
         parts.append(speechgen.tail_sound(tail, rms, np.abs(speech).max(), rng))
     parts.append(np.zeros(int(0.7 * 16000)))
     signal = np.concatenate(parts)
+    level = speechgen.speech_rms(signal)
+    signal = channel(signal, rng)
+    signal *= level / max(speechgen.speech_rms(signal), 1e-9)
     if rng.random() < 0.25:
         signal = signal + rng.normal(0, rng.uniform(5, 40), signal.size)
     else:
@@ -182,19 +234,20 @@ def _render(job: tuple[int, speechgen.Voice, str, int]) -> list[tuple[int, str, 
 
 def training_data(samples: int, seed: int, cache: Path) -> dict[str, np.ndarray]:
     """Features, labels and voice ids of about `samples` utterances (cached per seed)."""
-    path = cache / f"finish-detector-data-{samples}-{seed}.npz"
+    path = cache / f"finish-detector-data-{RECIPE}-{samples}-{seed}.npz"
     if path.exists():
         with np.load(path) as data:
             return dict(data)
     rng = random.Random(seed)
-    pool = voices(rng, max(1, samples // 13))
+    pool = voices(rng, max(1, samples // 17))
     jobs = []
     for i, voice in enumerate(pool):
         # The same voice saying "finish" and "finished": the difference is the lesson.
         jobs += [(i, voice, rng.choice(FINISH), 2) for _ in range(2)]
         jobs += [(i, voice, "finished", 2), (i, voice, "finishing", 1)]
         jobs += [(i, voice, w, 1) for w in rng.sample(HARD[2:], 4)]
-        jobs += [(i, voice, w, 1) for w in rng.sample(PHRASES_WITH + OTHER, 2)]
+        jobs += [(i, voice, w, 1) for w in rng.sample(PHRASES_WITH + OTHER + YES_LIKE, 2)]
+        jobs += [(i, voice, rng.choice(YES), 2), (i, voice, rng.choice(NO), 1)]
     rows: list[tuple[int, str, np.ndarray]] = []
     t0 = time.perf_counter()
     with multiprocessing.Pool() as workers:
@@ -216,55 +269,86 @@ class _Watched(FinishDetector):
     """A detector that takes nothing and keeps what it was asked about: the decoder's own
     question, on the decoder's own audio."""
 
-    def __init__(self, weights: dict[str, np.ndarray]) -> None:
-        super().__init__(weights, float("inf"))
+    def __init__(self) -> None:
+        super().__init__({}, float("inf"))
         self.asked: bytes | None = None
 
     def score(self, pcm: bytes) -> float:
         self.asked = pcm
         return 0.0
 
+    def yes_score(self, pcm: bytes) -> float:
+        return self.score(pcm)
+
 
 @dataclass
 class Calibration:
     """The tuning corpora as the decoder hands them to the detector: features of the
-    "finish" trials and of the distractors it asks about, of how many trials in all, and
-    how many finish trials the decoder verified on its own."""
+    "finish" trials, of the distractors, of the yeses that answer a finish trial's question
+    and of the noes that answer a distractor's, each where the decoder asks the detector;
+    how many trials in all, and how many finishes and yeses the decoder verified alone."""
 
     finish: np.ndarray
     other: np.ndarray
+    yes: np.ndarray
+    no: np.ndarray
     finish_items: int
     other_items: int
     finish_verified: int
+    yes_verified: int
+
+
+_WATCHED: tuple[Recognizer, _Watched] | None = None  # one per calibration process
+
+
+def _asked(job: tuple[str, speechgen.Item, Path]) -> tuple[str, bool, np.ndarray | None]:
+    """One tuning utterance through the real recognizer (asked "did you say finish?" first
+    if it is an answer): whether the decoder verified it alone, and the features of what it
+    handed to the detector, if anything."""
+    from hmi.asr.pocketsphinx_decoder import ANSWERS, AWAITED, PocketsphinxDecoder
+
+    global _WATCHED
+    if _WATCHED is None:
+        watched = _Watched()
+        _WATCHED = Recognizer(PocketsphinxDecoder(detector=watched)), watched
+    recognizer, detector = _WATCHED
+    kind, item, audio = job
+    answer = kind in ("yes", "no")
+    detector.asked = None
+    recognizer.new_stream()
+    heard = recognizer.recognize(PcmSource(read_wav(item.render(audio))),
+                                 expect=ANSWERS | {AWAITED} if answer else frozenset())
+    verified = heard.command == ("yes" if answer else AWAITED)
+    taken = detector.asked is not None and (answer or heard.candidate == AWAITED)
+    return kind, verified, features(detector.asked) if taken else None
 
 
 def calibration(audio: Path) -> Calibration:
-    """The tuning corpora (`speechgen.tuning_sets`: the test set and v1-v5) through the
+    """The tuning corpora (`speechgen.tuning_sets`: the test set and v1-v6) through the
     real recognizer: what the decoder would hand to the detector (a "finish" candidate of
-    at most DETECT_WORDS pass-1 words)."""
-    from hmi.asr.pocketsphinx_decoder import AWAITED, PocketsphinxDecoder
-
-    detector = _Watched({})
-    recognizer = Recognizer(PocketsphinxDecoder(detector=detector))
+    at most DETECT_WORDS pass-1 words, an answer it left in doubt). Each trial's answer is
+    its voice under its condition with a fresh seed, as the benchmark's worker answers."""
     finish, other = speechgen.tuning_sets()
-    asked: dict[str, list[np.ndarray]] = {"finish": [], "other": []}
-    verified = 0
-    items = [*(("finish", i) for i in finish), *(("other", i) for i in other)]
+    offset = speechgen.ANSWER_SEED_OFFSET
+    jobs = [*(("finish", i, audio) for i in finish), *(("other", i, audio) for i in other),
+            *(("yes", i.answer("yes", offset), audio) for i in finish),
+            *(("no", i.answer("no", offset), audio) for i in other)]
+    asked: dict[str, list[np.ndarray]] = {k: [] for k in ("finish", "other", "yes", "no")}
+    verified = {"finish": 0, "yes": 0}
     t0 = time.perf_counter()
-    for n, (kind, item) in enumerate(items, 1):
-        detector.asked = None
-        heard = recognizer.recognize(PcmSource(read_wav(item.render(audio))))
-        if heard.command == AWAITED:
-            verified += kind == "finish"
-        elif detector.asked is not None and heard.candidate == AWAITED:
-            asked[kind].append(features(detector.asked))
-        if n % 200 == 0:
-            print(f"  calibration: {n}/{len(items)} ({time.perf_counter() - t0:.0f} s)",
-                  file=sys.stderr)
+    with multiprocessing.Pool() as workers:
+        for n, (kind, ok, x) in enumerate(workers.imap_unordered(_asked, jobs, chunksize=8), 1):
+            if ok and kind in verified:
+                verified[kind] += 1
+            elif x is not None:
+                asked[kind].append(x)
+            if n % 400 == 0:
+                print(f"  calibration: {n}/{len(jobs)} ({time.perf_counter() - t0:.0f} s)",
+                      file=sys.stderr)
     empty = np.zeros((0, MELS, FRAMES), np.float32)
-    return Calibration(np.array(asked["finish"]) if asked["finish"] else empty,
-                       np.array(asked["other"]) if asked["other"] else empty,
-                       len(finish), len(other), verified)
+    arrays = {k: np.array(v) if v else empty for k, v in asked.items()}
+    return Calibration(**arrays, finish_items=len(finish), other_items=len(other),
+                       finish_verified=verified["finish"], yes_verified=verified["yes"])
 
 
 def train(data: dict[str, np.ndarray], epochs: int, seed: int) -> tuple[dict, float]:
@@ -337,10 +421,12 @@ def write_weights(weights: dict[str, np.ndarray], out: Path, margin: float, audi
                   ) -> dict:
     """Calibrate on the tuning corpora, keep the networks that take the most tuning
     "finish" trials in one turn (each alone, or all averaged), and write them to `out` with
-    their threshold; the calibration's figures."""
+    their thresholds; the calibration's figures. The yes threshold sits over every
+    tuning utterance that is not a yes (the noes, and the trials themselves)."""
     data = calibration(audio)
     models = sorted({k.split(".", 1)[0] for k in weights})
     choices = [[m] for m in models] + ([models] if len(models) > 1 else [])
+    not_yes = np.concatenate([data.no, data.finish, data.other])
     best: dict = {}
     for chosen in choices:
         kept = {k: v for k, v in weights.items() if k.split(".", 1)[0] in chosen}
@@ -349,22 +435,34 @@ def write_weights(weights: dict[str, np.ndarray], out: Path, margin: float, audi
         threshold = float(other.max()) + margin if other.size else 0.5
         taken = data.finish_verified + int(np.sum(detector.scores(data.finish) >= threshold))
         one_turn = taken / max(1, data.finish_items)
+        negatives = detector.scores(not_yes, YES_CLASS)
+        yes_threshold = float(negatives.max()) + margin if negatives.size else 0.5
+        yeses = data.yes_verified + int(np.sum(detector.scores(data.yes, YES_CLASS)
+                                               >= yes_threshold))
+        yes_rate = yeses / max(1, data.finish_items)
         print(f"  networks {'+'.join(chosen)}: threshold {threshold:.4f}, tuning finish in "
-              f"one turn {one_turn:.3f}", file=sys.stderr)
-        if not best or one_turn > best["tuning_finish_one_turn"]:
+              f"one turn {one_turn:.3f}; yes threshold {yes_threshold:.4f}, tuning yes "
+              f"{yes_rate:.3f} (decoder alone {data.yes_verified / max(1, data.finish_items):.3f})",
+              file=sys.stderr)
+        if not best or (one_turn, yes_rate) > (best["tuning_finish_one_turn"],
+                                               best["tuning_yes"]):
             best = {"networks": chosen, "threshold": threshold,
-                    "tuning_finish_one_turn": one_turn, "weights": kept,
+                    "tuning_finish_one_turn": one_turn, "yes_threshold": yes_threshold,
+                    "tuning_yes": yes_rate, "weights": kept,
                     "highest_distractor": float(other.max()) if other.size else None}
-    np.savez_compressed(out, threshold=np.float32(best["threshold"]), **best.pop("weights"))
+    np.savez_compressed(out, threshold=np.float32(best["threshold"]),
+                        yes_threshold=np.float32(best["yes_threshold"]), **best.pop("weights"))
     return {**best, "tuning_finish": data.finish_items, "tuning_distractors": data.other_items,
-            "distractors_scored": int(len(data.other)), "weights": str(out)}
+            "distractors_scored": int(len(data.other)), "noes_scored": int(len(data.no)),
+            "tuning_yes_decoder_alone": data.yes_verified / max(1, data.finish_items),
+            "weights": str(out)}
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--samples", type=int, default=30000, help="about this many utterances")
-    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--samples", type=int, default=34000, help="about this many utterances")
+    parser.add_argument("--epochs", type=int, default=20)
     parser.add_argument("--models", type=int, default=2, help="networks to average")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--margin", type=float, default=0.01,

@@ -1,12 +1,16 @@
 """A learned check of "finish": a small convolutional network over the utterance's log-mel
-spectrogram that says whether the utterance is the word "finish" and nothing else.
+spectrogram that says whether the utterance is the word "finish" and nothing else, and
+whether the answer to "did you say finish?" is "yes".
 
 pocketsphinx's en-us model scores "finish" against "finished", "punish" or "vanished" with
 margins that overlap in factory noise, so on its own the decoder asks back about nearly
 every "finish" it hears in noise. The detector is trained (`tools/train_finish_detector.py`)
 on synthetic voices under noise of its own, with those words as the negatives, and only
 ever *adds* a way to take a "finish" in one turn: the decoder still decides what is a
-finish-like utterance at all, and a low score leaves the question the HMI asks back.
+finish-like utterance at all, and a low score leaves the question the HMI asks back. The
+same network hears that question's answer: a "yes" the decoder's own checks left in doubt
+("yes" with its /s/ lost in noise, "use", "what") may be taken when it scores over a
+threshold of its own; it never turns a verified "no" into a yes.
 
 Inference is plain numpy (no torch at run time): three 3x3 convolutions with ReLU and 2x2
 max pooling, a mean over frequency, then two dense layers over the time map, so the
@@ -38,8 +42,9 @@ WINDOW = 400  # 25 ms
 FLOOR_DB = 50.0  # the spectrogram is in dB under its loudest bin, clipped here
 SHIFTS = (-3, 0, 3)  # frames; the endpointer's cut moves by about that much with the noise
 # The network's classes: "finish" alone, "finish" with more (finished, finishing, "finish
-# it"), anything else. Telling the first two apart is most of its job.
-CLASSES = 3
+# it"), anything else, "yes", "no". Telling the first two apart is most of its job.
+CLASSES = 5
+FINISH_CLASS, YES_CLASS, NO_CLASS = 0, 3, 4
 
 
 def features(pcm: bytes) -> np.ndarray:
@@ -76,13 +81,14 @@ def _mel_bank() -> np.ndarray:
 
 class FinishDetector:
     """The trained networks (`weights`: arrays named "m0.conv0.w" ... one prefix per
-    network): `score(pcm)` is their probability that the utterance is "finish" alone
-    (class 0 of CLASSES). Accepting takes `score >= threshold`, which is stored with the
-    weights, chosen at training time above every negative of the calibration data.
-    `load_detector` reads the shipped file."""
+    network): `score(pcm)` is their probability that the utterance is "finish" alone,
+    `yes_score(pcm)` that it is "yes". Accepting takes a score at or over `threshold`
+    (finish) or `yes_threshold`, which are stored with the weights, chosen at training time
+    above every negative of the calibration data. `load_detector` reads the shipped file."""
 
-    def __init__(self, weights: Mapping[str, np.ndarray], threshold: float) -> None:
-        self.threshold = threshold
+    def __init__(self, weights: Mapping[str, np.ndarray], threshold: float,
+                 yes_threshold: float = float("inf")) -> None:
+        self.threshold, self.yes_threshold = threshold, yes_threshold
         prefixes = sorted({k.split(".", 1)[0] for k in weights})
         self._models = [{k.split(".", 1)[1]: v.astype(np.float32) for k, v in weights.items()
                          if k.startswith(f"{p}.")} for p in prefixes]
@@ -90,30 +96,34 @@ class FinishDetector:
     def score(self, pcm: bytes) -> float:
         return float(self.scores(features(pcm)[None])[0])
 
-    def scores(self, batch: np.ndarray) -> np.ndarray:
-        """Probabilities for a batch of `features` (N x MELS x FRAMES): the mean over the
-        networks and the SHIFTS."""
+    def yes_score(self, pcm: bytes) -> float:
+        return float(self.scores(features(pcm)[None], YES_CLASS)[0])
+
+    def scores(self, batch: np.ndarray, cls: int = FINISH_CLASS) -> np.ndarray:
+        """Probabilities of class `cls` for a batch of `features` (N x MELS x FRAMES): the
+        mean over the networks and the SHIFTS."""
         if not len(batch):
             return np.zeros(0)
         shifted = np.concatenate([np.roll(batch, s, axis=2) for s in SHIFTS])
-        p = np.mean([_probability(w, shifted) for w in self._models], axis=0)
+        p = np.mean([_probability(w, shifted)[:, cls] for w in self._models], axis=0)
         return p.reshape(len(SHIFTS), len(batch)).mean(0)
 
 
 def load_detector(path: Path = WEIGHTS) -> FinishDetector:
-    """The detector stored in `path` (its weights and threshold); a clear error naming the
+    """The detector stored in `path` (its weights and thresholds); a clear error naming the
     file if it cannot be read."""
     try:
         with np.load(path) as data:
             weights = {k: data[k] for k in data.files}
         threshold = float(weights.pop("threshold"))
+        yes_threshold = float(weights.pop("yes_threshold"))
     except (OSError, ValueError, KeyError) as err:
         raise ShopfloorError(f"{path}: cannot read the finish detector's weights: {err}") from err
-    return FinishDetector(weights, threshold)
+    return FinishDetector(weights, threshold, yes_threshold)
 
 
 def _probability(w: dict[str, np.ndarray], batch: np.ndarray) -> np.ndarray:
-    """One network's probability of class 0 for each item of `batch`."""
+    """One network's class probabilities (N x CLASSES) for each item of `batch`."""
     h = batch[:, None]
     for i in range(3):
         h = _pool(np.maximum(_conv(h, w[f"conv{i}.w"], w[f"conv{i}.b"]), 0))
@@ -121,7 +131,7 @@ def _probability(w: dict[str, np.ndarray], batch: np.ndarray) -> np.ndarray:
     h = np.maximum(h @ w["fc0.w"].T + w["fc0.b"], 0)
     logits = h @ w["fc1.w"].T + w["fc1.b"]
     odds = np.exp(logits - logits.max(1, keepdims=True))
-    return odds[:, 0] / odds.sum(1)
+    return odds / odds.sum(1, keepdims=True)
 
 
 def _conv(x: np.ndarray, w: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -201,7 +201,7 @@ class PocketsphinxDecoder:
             # Asked "did you say finish?", a short answer that is no other command is heard
             # with the answer grammar: a no whatever pass 1 made of it, a yes only if pass
             # 1 heard one too.
-            return self._answer(text, end_frame)
+            return self._answered(self._answer(text, end_frame))
         triggered = [self._trigger[w] for w in words if w in self._trigger]
         if len(words) > CANDIDATE_WORDS:
             return Hypothesis(text)
@@ -238,6 +238,17 @@ class PocketsphinxDecoder:
             return verdict
         return Hypothesis(verdict.text, AWAITED, None,
                           f"{verdict.doubt}; taken by the detector ({score:.2f})")
+
+    def _answered(self, verdict: Hypothesis) -> Hypothesis:
+        """An answer the decoder left in doubt, taken as yes when the learned detector
+        scores it over its yes threshold; a verified answer as it is."""
+        if self._detector is None or verdict.command is not None:
+            return verdict
+        score = self._detector.yes_score(bytes(self._pcm))
+        if score < self._detector.yes_threshold:
+            return verdict
+        return Hypothesis(verdict.text, "yes", None,
+                          f"{verdict.doubt}; yes by the detector ({score:.2f})")
 
     def _scan(self, text: str) -> Hypothesis:
         """A short utterance in which pass 1 found no command ("feed each", "huge" or "and"

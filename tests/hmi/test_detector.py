@@ -84,7 +84,8 @@ def test_training_leaves_the_held_out_set_alone() -> None:
     # The other engines' voices are the training tool's too, but shifted further in pitch
     # (sox moves the formants with it: another vocal tract) than it ever shifts them.
     assert max(abs(v.pitch) for v in drawn) < min(abs(v.pitch) for v in others)
-    words = {*training.FINISH, *training.HARD, *training.PHRASES_WITH, *training.OTHER}
+    words = {*training.FINISH, *training.HARD, *training.PHRASES_WITH, *training.OTHER,
+             *training.YES_LIKE, *training.YES, *training.NO}
     assert words & {i.text for i in held.distractors} == {"finished", "finishing"}
 
 
@@ -101,3 +102,24 @@ def test_the_decoder_takes_a_noisy_finish_the_detector_vouches_for(tmp_path) -> 
     finished = recognizer.recognize(PcmSource.from_wav(
         speechgen.Item("finished", voice, NOISY).render(tmp_path)))
     assert finished.command != "finish", finished
+
+
+@pytest.mark.slow
+def test_the_detector_hears_a_yes_the_decoder_doubts(tmp_path) -> None:
+    """flite kal's "yes" ends without the /s/ the decoder's own check wants, so alone it
+    asks again; the detector takes it. A "no" in the same voice is never a yes."""
+    kal = speechgen.Voice("flite", "kal", 1.0)
+    asked = frozenset({"yes", "no", "finish"})
+    alone, detecting = make_recognizer(), make_recognizer(finish_detector=True)
+
+    def heard(recognizer: Recognizer, text: str, condition: speechgen.Condition):
+        wav = speechgen.Item(text, kal, condition).render(tmp_path)
+        recognizer.new_stream()
+        return recognizer.recognize(PcmSource.from_wav(wav), expect=asked)
+
+    for condition in (speechgen.Condition(), speechgen.TUNING_CONDITIONS[3]):
+        doubted = heard(alone, "yes", condition)
+        assert doubted.command is None and "no /s/" in doubted.doubt, doubted
+        taken = heard(detecting, "yes", condition)
+        assert taken.command == "yes" and "yes by the detector" in taken.doubt, taken
+        assert heard(detecting, "no", condition).command != "yes"
