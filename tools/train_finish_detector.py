@@ -63,8 +63,10 @@ from hmi.asr.recognizer import Recognizer
 from hmi.audio import PcmSource, read_wav
 from tests.support import speechgen
 
-# Set v7's espeak-ng variants; its other voices are shifted beyond PITCH_LIMIT.
-HELD_OUT_VARIANTS = {"klatt5", "announcer", "RicishayMax3", "AnxiousAndy", "croak", "RicishayMax"}
+# The frozen held-out set's espeak-ng variants, never drawn; its other voices are shifted
+# beyond PITCH_LIMIT.
+HELD_OUT_VARIANTS = {i.voice.name.split("+")[1] for i in speechgen.held_out_set().finish
+                     if "+" in i.voice.name}
 PITCH_LIMIT = 400  # cents, either way
 ACCENTS = ("en-us", "en-gb", "en-gb-scotland", "en-gb-x-rp", "en-029", "en-us-nyc",
            "en-gb-x-gbclan", "en-gb-x-gbcwmd")

@@ -233,22 +233,25 @@ class PocketsphinxDecoder:
         learned detector scores it over its threshold; any other verdict as it is."""
         if self._detector is None or verdict.candidate != AWAITED or words > DETECT_WORDS:
             return verdict
-        score = self._detector.score(bytes(self._pcm))
-        if score < self._detector.threshold:
-            return verdict
-        return Hypothesis(verdict.text, AWAITED, None,
-                          f"{verdict.doubt}; taken by the detector ({score:.2f})")
+        return self._vouched(verdict, AWAITED, self._detector.score(bytes(self._pcm)),
+                             self._detector.threshold, "taken by the detector")
 
     def _answered(self, verdict: Hypothesis) -> Hypothesis:
         """An answer the decoder left in doubt, taken as yes when the learned detector
         scores it over its yes threshold; a verified answer as it is."""
         if self._detector is None or verdict.command is not None:
             return verdict
-        score = self._detector.yes_score(bytes(self._pcm))
-        if score < self._detector.yes_threshold:
+        return self._vouched(verdict, "yes", self._detector.yes_score(bytes(self._pcm)),
+                             self._detector.yes_threshold, "yes by the detector")
+
+    @staticmethod
+    def _vouched(verdict: Hypothesis, command: str, score: float, threshold: float,
+                 how: str) -> Hypothesis:
+        """`verdict` as `command` when the detector's `score` reaches `threshold` (the
+        score goes into the doubt, for `shopfloor hear --json`); else as it is."""
+        if score < threshold:
             return verdict
-        return Hypothesis(verdict.text, "yes", None,
-                          f"{verdict.doubt}; yes by the detector ({score:.2f})")
+        return Hypothesis(verdict.text, command, None, f"{verdict.doubt}; {how} ({score:.2f})")
 
     def _scan(self, text: str) -> Hypothesis:
         """A short utterance in which pass 1 found no command ("feed each", "huge" or "and"
