@@ -1,7 +1,7 @@
 """Voice confirmations: how often "finish" gets through, in how many turns, and whether
 anything else ever does.
 
-    .venv/bin/python -m benchmarks.asr [--set test|v1|...|v6|held-out|enrolment-test|enrolment|all]
+    .venv/bin/python -m benchmarks.asr [--set test|v1|...|v7|held-out|enrolment-test|enrolment|all]
                                        [--limit N] [--audio-dir DIR] [--json]
                                        [--finish-detector]
 
@@ -16,9 +16,9 @@ orders are not rendered (the transcript is kept): what is measured is hearing.
 Sets:
 - `test`: the tuning corpus (tests/support/speechgen.py: the tests' and the issue's voices,
   quiet and 50 Hz factory noise) - the numbers the thresholds were tuned on;
-- `v1` ... `v6`: earlier held-out sets (tests/corpora/held_out_v1.json, v3-v6, each
+- `v1` ... `v7`: earlier held-out sets (tests/corpora/held_out_v1.json, v3-v7, each
   reported once; v2, looked at during tuning): tuning data since;
-- `held-out`: the frozen set v7, tests/corpora/held_out_v7.json (other voices, speeds and
+- `held-out`: the frozen set v8, tests/corpora/held_out_v8.json (other voices, speeds and
   distractors), checked against HELD_OUT_SHA256 so a changed set cannot be reported;
 - `enrolment`: the held-out trials again, each voice first enrolled (`shopfloor enroll`'s
   code) with three samples of each command under conditions of its own;
@@ -48,7 +48,7 @@ from hmi.phrasing import Phrasebook
 from runtime.bus.messages import Command
 from tests.support import speechgen  # the corpus generator, shared with the tests
 
-HELD_OUT_SHA256 = "3d4554f9182b5484dcd4182fb0084e879a1b53a6a4702b93297d7e49dab61d73"  # v7
+HELD_OUT_SHA256 = "417e438f8fd1b9a584e9e4cb0e43daaaf7adf73c73c345ecebd516b746e70951"  # v8
 EARLIER_SHA256 = {  # the sets in speechgen.EARLIER_MANIFESTS, as they were frozen
     "v1": "e5ac9b64749512bbd2d466f6a29f60153f54c109b25ff0a22297b15827aa9911",
     "v2": "35af501b98d7d0a46def01a42b9042c398d99cd6f1b250c88506f4b96dd7ba41",
@@ -56,6 +56,7 @@ EARLIER_SHA256 = {  # the sets in speechgen.EARLIER_MANIFESTS, as they were froz
     "v4": "cc47e95e776793cc8d183cceacf4f15a7eedca0300f9193a1f5b81581774720a",
     "v5": "944e0f4b99f44e54fcdce82d5da06a1ed21715d790a28e0d849c0609d7ca99cf",
     "v6": "83ce21b43602e45535eb66208091228716af32c16a4c72da2b60dcc8766c9df4",
+    "v7": "3d4554f9182b5484dcd4182fb0084e879a1b53a6a4702b93297d7e49dab61d73",
 }
 TARGETS = {"within_two": 0.95, "within_one": 0.85, "latency_p95_ms": 300.0}
 ENROL_SAMPLES = 3
@@ -263,7 +264,7 @@ def main() -> int:
                                     old.answer_offset, f"{name} (now tuning data){tag}"))
         if args.set in ("held-out", "all"):
             rows.append(measure(recognizer, held.finish[cut], held.distractors[cut], audio,
-                                held.answer_offset, f"held-out v7 (frozen){tag}"))
+                                held.answer_offset, f"held-out v8 (frozen){tag}"))
         if args.set in ("enrolment-test", "all"):
             rows.append(enrolled_rows(speechgen.tuning_finish_items()[cut],
                                       speechgen.tuning_items(speechgen.TUNING_DISTRACTORS)[cut],

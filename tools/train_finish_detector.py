@@ -6,7 +6,7 @@
 1. *Voices*: espeak-ng accent+variant pairs at 110-230 wpm (English accents, and a few
    other languages' voices speaking English, as a worker with an accent would), flite
    kal/kal16/rms/slt/awb and festival kal/ked/HTS slt, pitch-shifted by sox by at most
-   PITCH_LIMIT cents. Nothing of the frozen held-out set (`tests/corpora/held_out_v7.json`)
+   PITCH_LIMIT cents. Nothing of the frozen held-out set (`tests/corpora/held_out_v8.json`)
    is used: not its espeak-ng variants, not its other voices (shifted further than
    PITCH_LIMIT), and none of its distractor words but "finished" and "finishing", which
    the issue names.
@@ -20,7 +20,7 @@
    finish?"), with words a yes may be taken for. Voices are split 85/15 into training and
    validation; the weights with the lowest validation loss are kept. `--models` networks
    are trained from successive seeds.
-4. *Thresholds and choice*: the tuning corpora (`speechgen`'s test set and sets v1-v6),
+4. *Thresholds and choice*: the tuning corpora (`speechgen`'s test set and sets v1-v7),
    and each trial's answer, go through the real recognizer. For each network alone, and
    for all of them averaged, the finish threshold is the highest score of a distractor the
    decoder would hand to the detector, plus a margin; the yes threshold the highest yes
@@ -84,7 +84,7 @@ YES = ("yes", "yes.")  # the answer to "did you say finish?" that settles it
 NO = ("no", "no.")
 # Negatives: the cohort and rhymes (set v6's among them: "thinnish" differs from "finish"
 # in one weak fricative), "finish" with more, other short answers, and words a "yes" may
-# be taken for. None of set v7's distractors but finished and finishing.
+# be taken for. None of set v8's distractors but finished and finishing.
 HARD = ("finished", "finishing", "finishes", "finisher", "finished?", "unfinished",
         "refinish", "punish", "punished", "spanish", "danish", "banish", "vanish", "vanished",
         "furnish", "furnished", "perish", "parish", "polish", "relish", "radish", "lavish",
@@ -326,7 +326,7 @@ def _asked(job: tuple[str, speechgen.Item, Path]) -> tuple[str, bool, np.ndarray
 
 
 def calibration(audio: Path) -> Calibration:
-    """The tuning corpora (`speechgen.tuning_sets`: the test set and v1-v6) through the
+    """The tuning corpora (`speechgen.tuning_sets`: the test set and v1-v7) through the
     real recognizer: what the decoder would hand to the detector (a "finish" candidate of
     at most DETECT_WORDS pass-1 words, an answer it left in doubt). Each trial's answer is
     its voice under its condition with a fresh seed, as the benchmark's worker answers."""

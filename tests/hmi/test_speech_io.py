@@ -24,7 +24,7 @@ def test_held_out_manifest_is_the_frozen_one() -> None:
     held = speechgen.held_out_set()
     assert held.sha256 == HELD_OUT_SHA256
     assert HELD_OUT_SHA256 in (REPO / "docs" / "speech.md").read_text(encoding="utf-8")
-    # Nothing of set v7 was tuned on: not the tuning corpus, not the earlier sets (tuning
+    # Nothing of set v8 was tuned on: not the tuning corpus, not the earlier sets (tuning
     # data since), except the two distractors the issue names.
     finish, other = speechgen.tuning_sets()
     tuning = finish + other
