@@ -3,7 +3,7 @@ anything else ever does.
 
     .venv/bin/python -m benchmarks.asr [--set test|v1|...|v7|held-out|enrolment-test|enrolment|all]
                                        [--limit N] [--audio-dir DIR] [--json]
-                                       [--finish-detector]
+                                       [--no-finish-detector]
 
 Every trial is a real dialogue: the real `SpeechResponder` (its confirmation policy from the
 phrasebook) hears synthesized audio through the real recognizer. The simulated worker says
@@ -11,7 +11,8 @@ the trial's text; asked "did you say finish?" they answer "yes" for a finish tri
 for a distractor; asked to say it again (or told what to say) they repeat the trial's text.
 Each answer is the same voice under the same condition with a fresh noise draw. Spoken
 orders are not rendered (the transcript is kept): what is measured is hearing.
-`--finish-detector` measures the recognizer with the learned detector (off by default).
+`--no-finish-detector` measures the recognizer without the learned detector (on by default,
+as in the phrasebook).
 
 Sets:
 - `test`: the tuning corpus (tests/support/speechgen.py: the tests' and the issue's voices,
@@ -231,12 +232,13 @@ def main() -> int:
                         help="at most N trials of each kind per set (a quick look)")
     parser.add_argument("--audio-dir", default=None, help="keep/reuse generated audio here")
     parser.add_argument("--json", action="store_true", help="print rows as JSON")
-    parser.add_argument("--finish-detector", action="store_true",
-                        help="with the learned finish detector (off by default, as in the "
-                             "phrasebook)")
+    parser.add_argument("--finish-detector", action=argparse.BooleanOptionalAction,
+                        default=Phrasebook().speech("finish_detector") is True,
+                        help="with the learned finish detector (default: as the phrasebook "
+                             "says, on)")
     args = parser.parse_args()
     detector = args.finish_detector
-    tag = " +detector" if detector else ""
+    tag = "" if detector else " -detector"
 
     held = speechgen.held_out_set()
     earlier = {name: speechgen.held_out_set(manifest)

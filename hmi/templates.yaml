@@ -57,9 +57,9 @@ dialogue:
   problem: {confirm: yes-no, turns: 2}
 # finish_detector: let the learned detector take a "finish" the decoder's checks leave in
 # doubt, in one turn, and a doubted "yes" to "did you say finish?" (docs/speech.md, 8.).
-# Off: it was to become the default only if held-out set v7 saw no false finish, and one
-# "finished" got through there (by the decoder's own checks, with or without it).
+# On since held-out set v8 saw no false finish with it (one turn 3.8 -> 33.8 %); false
+# leaves only the decoder's own checks.
 speech:
   backend: pocketsphinx
   voice: gmw/en-us
-  finish_detector: false
+  finish_detector: true

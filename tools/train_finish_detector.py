@@ -2,6 +2,7 @@
 
     .venv/bin/pip install torch        # training only; the runtime is numpy
     .venv/bin/python -m tools.train_finish_detector [--samples N] [--epochs E] [--out PATH]
+    .venv/bin/python -m tools.train_finish_detector --recalibrate   # thresholds only
 
 1. *Voices*: espeak-ng accent+variant pairs at 110-230 wpm (English accents, and a few
    other languages' voices speaking English, as a worker with an accent would), flite
@@ -22,11 +23,16 @@
    are trained from successive seeds.
 4. *Thresholds and choice*: the tuning corpora (`speechgen`'s test set and sets v1-v7),
    and each trial's answer, go through the real recognizer. For each network alone, and
-   for all of them averaged, the finish threshold is the highest score of a distractor the
-   decoder would hand to the detector, plus a margin; the yes threshold the highest yes
-   score of anything else it would hand over (the noes, the trials). On that data it
-   takes nothing for "finish" or "yes". The choice that then takes the most tuning
-   "finish" trials in one turn (then the most yeses) is written.
+   for all of them averaged, the finish threshold is the highest score of any distractor,
+   plus a margin; the yes threshold the highest yes score of anything that is not a yes
+   (every "no", the trials). Every negative counts, not only those the decoder handed to
+   the detector in this noise draw: in another draw, or a later turn, the decoder may
+   doubt what it verified here (a "no" with a hiss of noise after it; set v1's "did you
+   finish the box" was taken so in its fourth turn, by a yes threshold set over the
+   doubted noes alone). On that data it takes nothing for "finish" or "yes". The choice
+   that then takes the most tuning "finish" trials in one turn (then the most yeses) is
+   written. `--recalibrate` sets the thresholds of the shipped networks anew (after the
+   tuning data grew) without training.
 
 Progress goes to stderr; `--json` prints the summary as JSON.
 """
@@ -286,8 +292,9 @@ class _Watched(FinishDetector):
 @dataclass
 class Calibration:
     """The tuning corpora as the decoder hands them to the detector: features of the
-    "finish" trials, of the distractors, of the yeses that answer a finish trial's question
-    and of the noes that answer a distractor's, each where the decoder asks the detector;
+    "finish" trials and of the yeses that answer a finish trial's question where the
+    decoder asks the detector, of every distractor and every no that answers a
+    distractor's question as the decoder heard it;
     how many trials in all, and how many finishes and yeses the decoder verified alone."""
 
     finish: np.ndarray
@@ -306,7 +313,8 @@ _WATCHED: tuple[Recognizer, _Watched] | None = None  # one per calibration proce
 def _asked(job: tuple[str, speechgen.Item, Path]) -> tuple[str, bool, np.ndarray | None]:
     """One tuning utterance through the real recognizer (asked "did you say finish?" first
     if it is an answer): whether the decoder verified it alone, and the features of what it
-    handed to the detector, if anything."""
+    handed to the detector; of a negative (a distractor, a "no"), the features of what the
+    decoder heard, whether it asked the detector or not."""
     from hmi.asr.pocketsphinx_decoder import ANSWERS, AWAITED, PocketsphinxDecoder
 
     global _WATCHED
@@ -318,9 +326,13 @@ def _asked(job: tuple[str, speechgen.Item, Path]) -> tuple[str, bool, np.ndarray
     answer = kind in ("yes", "no")
     detector.asked = None
     recognizer.new_stream()
-    heard = recognizer.recognize(PcmSource(read_wav(item.render(audio))),
-                                 expect=ANSWERS | {AWAITED} if answer else frozenset())
+    heard = recognizer.listen(PcmSource(read_wav(item.render(audio))).chunks(),
+                              expect=ANSWERS | {AWAITED} if answer else frozenset())
+    if heard is None:  # nothing heard: nothing to hand over
+        return kind, False, None
     verified = heard.command == ("yes" if answer else AWAITED)
+    if kind in ("other", "no"):
+        return kind, verified, features(detector.asked or recognizer.last_utterance)
     taken = detector.asked is not None and (answer or heard.candidate == AWAITED)
     return kind, verified, features(detector.asked) if taken else None
 
@@ -328,8 +340,9 @@ def _asked(job: tuple[str, speechgen.Item, Path]) -> tuple[str, bool, np.ndarray
 def calibration(audio: Path) -> Calibration:
     """The tuning corpora (`speechgen.tuning_sets`: the test set and v1-v7) through the
     real recognizer: what the decoder would hand to the detector (a "finish" candidate of
-    at most DETECT_WORDS pass-1 words, an answer it left in doubt). Each trial's answer is
-    its voice under its condition with a fresh seed, as the benchmark's worker answers."""
+    at most DETECT_WORDS pass-1 words, an answer it left in doubt), and every negative as
+    the decoder heard it. Each trial's answer is its voice under its condition with a fresh
+    seed, as the benchmark's worker answers."""
     finish, other = speechgen.tuning_sets()
     offset = speechgen.ANSWER_SEED_OFFSET
     jobs = [*(("finish", i, audio) for i in finish), *(("other", i, audio) for i in other),
@@ -472,7 +485,17 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache", type=Path, default=Path.home() / ".cache" / "shopfloor")
     parser.add_argument("--out", type=Path, default=WEIGHTS)
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--recalibrate", action="store_true",
+                        help="keep the networks in --out, set only their thresholds anew")
     args = parser.parse_args(argv)
+    audio = args.cache / "finish-detector-audio"
+    if args.recalibrate:
+        with np.load(args.out) as stored:
+            weights = {k: stored[k] for k in stored.files if "." in k}
+        summary = write_weights(weights, args.out, args.margin, audio)
+        print(json.dumps(summary, indent=1) if args.json else
+              "\n".join(f"{k:>24}: {v}" for k, v in summary.items()))
+        return 0
     data = training_data(args.samples, args.seed, args.cache)
     print(f"  {len(data['y'])} utterances, {int((data['y'] == 0).sum())} of them finish",
           file=sys.stderr)
@@ -482,8 +505,7 @@ def main(argv: list[str] | None = None) -> int:
         weights.update({f"m{k}.{name}": v.astype(np.float16) for name, v in state.items()})
         losses.append(loss)
     summary = {"utterances": int(len(data["y"])), "validation_loss": losses,
-               **write_weights(weights, args.out, args.margin,
-                               args.cache / "finish-detector-audio")}
+               **write_weights(weights, args.out, args.margin, audio)}
     print(json.dumps(summary, indent=1) if args.json else
           "\n".join(f"{k:>24}: {v}" for k, v in summary.items()))
     return 0

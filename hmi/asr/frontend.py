@@ -93,11 +93,12 @@ class NoiseSuppressor:
 
 VOICING = 0.35  # normalised autocorrelation at the pitch period: breath and noise stay
 # under 0.3 here, the least periodic voice (espeak-ng en-gb-scotland) reaches 0.4-0.6
+PITCH_FLOOR_HZ = 50  # deep voices go under 80 Hz (espeak-ng's announcer: 37-83 Hz)
 
 
 def voiced(pcm: bytes) -> np.ndarray:
     """For each 10 ms frame of `pcm`, whether it is voiced: periodic at a voice's pitch
-    (80-400 Hz, normalised autocorrelation over VOICING, over a 40 ms window starting at
+    (PITCH_FLOOR_HZ-400 Hz, normalised autocorrelation over VOICING, over a 40 ms window starting at
     the frame) and within 30 dB of the loudest frame. A breath, a click or a stop's
     release has no voice; every command word has a vowel of 100 ms or more."""
     x = np.frombuffer(pcm, dtype=np.int16).astype(np.float64)
@@ -110,5 +111,5 @@ def voiced(pcm: bytes) -> np.ndarray:
     energy = (frames**2).sum(1)
     loud = energy > energy.max() / 1000
     corr = np.fft.irfft(np.abs(np.fft.rfft(frames, 1280)) ** 2, 1280)[:, :640]
-    lags = corr[:, SAMPLE_RATE // 400 : SAMPLE_RATE // 80 + 1]
+    lags = corr[:, SAMPLE_RATE // 400 : SAMPLE_RATE // PITCH_FLOOR_HZ + 1]
     return loud & (lags.max(1) > VOICING * np.maximum(corr[:, 0], 1e-9))

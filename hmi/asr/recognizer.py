@@ -195,12 +195,13 @@ class Recognizer:
 
 def make_recognizer(backend: str = "pocketsphinx", vosk_model: str | Path | None = None,
                     phrases: Mapping[str, str] | None = None, background: Sequence[str] = (),
-                    finish_detector: bool = False) -> Recognizer:
+                    finish_detector: bool = True) -> Recognizer:
     """The recognizer for a backend name, as chosen by config or `--backend`. `phrases`
     (spoken phrase -> command, from the phrasebook) and `background` (its words that are no
     command) make the vosk grammar; pocketsphinx ships an en-us model only and hears the
-    English phrases against its own background vocabulary. `finish_detector` lets the
-    learned English "finish" detector take what the pocketsphinx checks leave in doubt."""
+    English phrases against its own background vocabulary. `finish_detector` (on, as in
+    the shipped phrasebook) lets the learned English "finish" detector take what the
+    pocketsphinx checks leave in doubt."""
     # Each backend module loads its engine and model tables: import only the one asked for.
     if backend == "pocketsphinx":
         if phrases is not None and dict(phrases) != PHRASES:

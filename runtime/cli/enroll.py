@@ -89,7 +89,7 @@ def _from_mic(commands: list[str], count: int, device: str | None) -> dict[str, 
     found = find_input_device(spec)
     if found is None:
         raise ShopfloorError(f"no audio input device {device or '(default)'}")
-    recognizer = make_recognizer()  # its endpointer cuts each sample from the stream
+    recognizer = make_recognizer(finish_detector=False)  # its endpointer cuts each sample
     chunks = MicrophoneSource(found, max_seconds=30.0 * count * len(commands)).chunks()
     samples: dict[str, list[bytes]] = {}
     for command in commands:

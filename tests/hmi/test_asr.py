@@ -118,6 +118,15 @@ def test_silence_yields_no_utterance(sphinx, tmp_path) -> None:
     assert recognize(sphinx, quiet).command is None
 
 
+def test_a_deep_voice_is_heard_not_dropped_as_a_breath(sphinx, tmp_path) -> None:
+    """espeak-ng's announcer speaks at 37-83 Hz: under a pitch floor of 80 Hz its words had
+    too few voiced frames and were dropped like breaths."""
+    voice = speechgen.Voice("espeak", "en-gb-x-gbcwmd+announcer", 125)
+    wav = speechgen.Item("finish", voice, speechgen.Condition()).render(tmp_path)
+    sphinx.new_stream()
+    assert sphinx.listen(PcmSource.from_wav(wav).chunks()) is not None
+
+
 def test_tts_output_is_understood(tmp_path) -> None:
     """The HMI's own voice (a 22.05 kHz pyttsx3 WAV from `shopfloor say`) is resampled and
     understood. Rendered in a fresh process and heard by a fresh recognizer: the decoder's

@@ -37,7 +37,8 @@ def answers(tmp_path: Path, *items: speechgen.Item) -> None:
 
 @pytest.fixture(scope="module")
 def recognizer():
-    return make_recognizer("pocketsphinx")
+    # The decoder's own doubts and questions; what the detector adds is test_detector's.
+    return make_recognizer("pocketsphinx", finish_detector=False)
 
 
 def node(tmp_path: Path, recognizer, fallback=None) -> SpeechResponder:

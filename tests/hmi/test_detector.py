@@ -65,6 +65,21 @@ def test_no_tuning_distractor_reaches_the_threshold(detector, sphinx, tmp_path) 
                 assert finish > max(others), (voice.label, finish, others)
 
 
+@pytest.mark.slow
+def test_no_tuning_no_reaches_the_yes_threshold(detector, sphinx, tmp_path) -> None:
+    """The yes threshold sits over every tuning "no" as the decoder heard it, not only
+    over those it doubted in one noise draw: in another draw or a later turn it may doubt
+    one (set v1, fourth turn: a "no" with a hiss of noise after it, 0.32 against the
+    old 0.27)."""
+    for voice in speechgen.TUNING_VOICES[::2]:
+        for condition in speechgen.TUNING_CONDITIONS:
+            fresh = speechgen.Condition(condition.snr_db, condition.hum_hz, condition.tail,
+                                        condition.seed + 77)  # a noise draw of its own
+            item = speechgen.Item("no", voice, fresh)
+            score = detector.yes_score(cut(sphinx, item, tmp_path))
+            assert score < detector.yes_threshold, (voice.label, condition.label, score)
+
+
 def test_damaged_weights_name_the_file(tmp_path) -> None:
     bad = tmp_path / "weights.npz"
     bad.write_bytes(b"not a numpy archive")
@@ -93,8 +108,8 @@ def test_training_leaves_the_held_out_set_alone() -> None:
 def test_the_decoder_takes_a_noisy_finish_the_detector_vouches_for(tmp_path) -> None:
     """In machine noise the decoder alone asks back about every "finish"; with the
     detector a clear one is taken in one turn, and "finished" in the same noise is not."""
-    assert make_recognizer().decoder._detector is None  # off unless the phrasebook says so
-    recognizer = make_recognizer(finish_detector=True)
+    assert make_recognizer(finish_detector=False).decoder._detector is None
+    recognizer = make_recognizer()  # on, as in the phrasebook
     voice = speechgen.Voice("espeak", "en-us", 150)
     heard = recognizer.recognize(PcmSource.from_wav(
         speechgen.Item("finish", voice, NOISY).render(tmp_path)))
@@ -110,7 +125,7 @@ def test_the_detector_hears_a_yes_the_decoder_doubts(tmp_path) -> None:
     asks again; the detector takes it. A "no" in the same voice is never a yes."""
     kal = speechgen.Voice("flite", "kal", 1.0)
     asked = frozenset({"yes", "no", "finish"})
-    alone, detecting = make_recognizer(), make_recognizer(finish_detector=True)
+    alone, detecting = make_recognizer(finish_detector=False), make_recognizer()
 
     def heard(recognizer: Recognizer, text: str, condition: speechgen.Condition):
         wav = speechgen.Item(text, kal, condition).render(tmp_path)

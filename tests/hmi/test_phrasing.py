@@ -149,7 +149,7 @@ def test_korean_phrasebook_brings_its_commands_dialogue_and_recognizer() -> None
     assert text.startswith("Worker님") and "the ring" not in text  # no English article
     assert Phrasebook().confirmation("finish").turns == 2
     assert Phrasebook().confirmation("repeat").mode == "off"
-    assert Phrasebook().speech("finish_detector") is False  # the safe default
+    assert Phrasebook().speech("finish_detector") is True  # on since set v8 (docs/speech.md)
 
 
 @pytest.mark.parametrize(
