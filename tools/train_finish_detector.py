@@ -491,21 +491,19 @@ def main(argv: list[str] | None = None) -> int:
     audio = args.cache / "finish-detector-audio"
     if args.recalibrate:
         with np.load(args.out) as stored:
-            weights = {k: stored[k] for k in stored.files if "." in k}
+            weights = {k: stored[k] for k in stored.files if "." in k}  # not the thresholds
         summary = write_weights(weights, args.out, args.margin, audio)
-        print(json.dumps(summary, indent=1) if args.json else
-              "\n".join(f"{k:>24}: {v}" for k, v in summary.items()))
-        return 0
-    data = training_data(args.samples, args.seed, args.cache)
-    print(f"  {len(data['y'])} utterances, {int((data['y'] == 0).sum())} of them finish",
-          file=sys.stderr)
-    weights, losses = {}, []
-    for k in range(args.models):
-        state, loss = train(data, args.epochs, args.seed + k)
-        weights.update({f"m{k}.{name}": v.astype(np.float16) for name, v in state.items()})
-        losses.append(loss)
-    summary = {"utterances": int(len(data["y"])), "validation_loss": losses,
-               **write_weights(weights, args.out, args.margin, audio)}
+    else:
+        data = training_data(args.samples, args.seed, args.cache)
+        print(f"  {len(data['y'])} utterances, {int((data['y'] == 0).sum())} of them finish",
+              file=sys.stderr)
+        weights, losses = {}, []
+        for k in range(args.models):
+            state, loss = train(data, args.epochs, args.seed + k)
+            weights.update({f"m{k}.{name}": v.astype(np.float16) for name, v in state.items()})
+            losses.append(loss)
+        summary = {"utterances": int(len(data["y"])), "validation_loss": losses,
+                   **write_weights(weights, args.out, args.margin, audio)}
     print(json.dumps(summary, indent=1) if args.json else
           "\n".join(f"{k:>24}: {v}" for k, v in summary.items()))
     return 0

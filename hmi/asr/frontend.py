@@ -98,8 +98,8 @@ PITCH_FLOOR_HZ = 50  # deep voices go under 80 Hz (espeak-ng's announcer: 37-83 
 
 def voiced(pcm: bytes) -> np.ndarray:
     """For each 10 ms frame of `pcm`, whether it is voiced: periodic at a voice's pitch
-    (PITCH_FLOOR_HZ-400 Hz, normalised autocorrelation over VOICING, over a 40 ms window starting at
-    the frame) and within 30 dB of the loudest frame. A breath, a click or a stop's
+    (PITCH_FLOOR_HZ-400 Hz, normalised autocorrelation over VOICING, over a 40 ms window
+    starting at the frame) and within 30 dB of the loudest frame. A breath, a click or a stop's
     release has no voice; every command word has a vowel of 100 ms or more."""
     x = np.frombuffer(pcm, dtype=np.int16).astype(np.float64)
     frames_10ms = x.size // 160
