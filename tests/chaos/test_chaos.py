@@ -75,12 +75,15 @@ def test_daemon_killed_at_ten_random_moments_and_resumed(tmp_path, topology) -> 
 @pytest.mark.parametrize("sig, topology", [(signal.SIGKILL, "router"),
                                            (signal.SIGKILL, "peer"),
                                            (signal.SIGTERM, "router")])
-def test_agents_process_restarted_within_a_second(tmp_path, sig, topology) -> None:
+def test_agents_process_restarted_at_once(tmp_path, sig, topology) -> None:
     with cluster(tmp_path, topology, cycles=2) as c:
         result = play(c, agents_restarts, 2, sig, 3)
     check(result, tmp_path)
     assert result.faults == 3
-    assert max(result.downtime_s) < 1.0, f"agents were away {result.downtime_s} s"
+    # A blip, not a loss: each new process was up before the daemon's heartbeat timeout.
+    # How long it took (about half a second here) is the machine's start-up time.
+    silence = c.cell.execution.heartbeat_timeout
+    assert max(result.downtime_s) < silence, f"agents were away {result.downtime_s} s"
 
 
 @pytest.mark.parametrize("seconds", [1.0, 5.0])

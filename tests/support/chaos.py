@@ -352,14 +352,20 @@ def _done(records: list[dict[str, Any]]) -> int:
 def daemon_kills(c: Cluster, rng: random.Random, kills: int = 10) -> Result:
     """kill -9 the daemon at `kills` seeded moments, restarting it with `--resume auto` each
     time: a quarter of them while it starts up (planning, resuming, asking the agents), the
-    rest within 0.8 s of its first journal record (dispatching and running)."""
+    rest within 0.8 s of its next journal record (dispatching) or of the next action it
+    counts done (running). Waiting for progress, not for a time, keeps the mix the same on
+    a slow machine, where a restart may take longer than 0.8 s to get an action done."""
     c.start()
     d, stamps, notes = c.daemon(), [], []
     for _ in range(kills):
-        before = len(c.records())
-        if rng.random() >= 0.25:
+        records = c.records()
+        moment = rng.random()
+        if moment >= 0.25:
+            what, measure = ("a journal record", len) if moment < 0.55 else \
+                ("one more action done", _done)
+            was = measure(records)
             try:
-                c.wait_records(lambda r, n=before: len(r) > n, 60, "a journal record", d)
+                c.wait_records(lambda r, m=measure, n=was: m(r) > n, 60, what, d)
             except ChaosError:
                 if d.alive:
                     raise
@@ -379,7 +385,7 @@ def daemon_kills(c: Cluster, rng: random.Random, kills: int = 10) -> Result:
 def agents_restarts(c: Cluster, rng: random.Random, sig: int = signal.SIGKILL,
                     restarts: int = 3) -> Result:
     """Kill the agents' process with `sig` at seeded moments during the run and start it
-    again at once (within a second)."""
+    again at once; `downtime_s` holds how long each new process took to be ready."""
     c.start()
     d = c.daemon()
     c.wait_records(lambda r: _done(r) >= 1, 60, "a first action done", d)

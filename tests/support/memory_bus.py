@@ -9,15 +9,19 @@ each subscriber, as on the real bus, so what cannot cross the wire fails here to
 Delivery is synchronous: `publish` returns once every subscriber's callback has run, on
 the publisher's thread, in subscription order. A test therefore sees a fixed order of
 events with no sleeps; the dispatcher's queue still decouples its loop from publishers.
+Within `MemoryNetwork.held()` messages are screened as they are sent but reach their
+subscribers only when the block ends, all in one go: a burst that arrives at once, however
+the threads happen to be scheduled.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import queue
 import threading
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -75,10 +79,24 @@ class MemoryNetwork:
         self._subscriptions: list[_Subscription] = []
         self._queryables: list[_Queryable] = []
         self._tokens: list[_Token] = []
+        self._held: list[tuple[_Subscription, Message | Rejected]] | None = None
 
     def bus(self, cell: str) -> MemoryBus:
         """A new bus of `cell` on this network."""
         return MemoryBus(self, cell)
+
+    @contextlib.contextmanager
+    def held(self) -> Iterator[None]:
+        """Hold every delivery until the block ends, then make them all, in the order sent.
+        Screening (the slow part) happens as each message is sent, so the release is a
+        tight loop of callbacks that a consumer thread cannot overtake."""
+        self._held = []
+        try:
+            yield
+        finally:
+            held, self._held = self._held, None
+            for sub, msg in held:
+                sub.bus._call(sub, msg)
 
     def _entities(self, entity: _Entity) -> list:
         if isinstance(entity, _Subscription):
@@ -210,9 +228,17 @@ class MemoryBus:
         self.network._add(entity)
 
     def _deliver(self, sub: _Subscription, key: str, payload: bytes) -> None:
-        """Screen for one subscriber and call it, as ZenohBus does: refused messages go to
-        `on_reject` (or are only logged), and a failing callback is only logged."""
+        """Screen for one subscriber and call it (at once, or when the network's hold ends),
+        as ZenohBus does: refused messages go to `on_reject` (or are only logged), and a
+        failing callback is only logged."""
         msg = screen(self.keys, key, payload, MAX_MESSAGE_BYTES)
+        held = self.network._held
+        if held is not None:
+            held.append((sub, msg))
+        else:
+            self._call(sub, msg)
+
+    def _call(self, sub: _Subscription, msg: Message | Rejected) -> None:
         try:
             if isinstance(msg, Rejected):
                 self._refusals(msg)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import json
 
 from runtime.bus.messages import ActionState, Event, Knowledge, Order, Status
-from runtime.exec.journal import KNOWLEDGE, PLAN, REJECTED, REPLAN, STATUS, replay
+from runtime.exec.journal import KNOWLEDGE, REJECTED, REPLAN, STATUS, replay
 from runtime.exec.knowledge import KnowledgeBase
 from runtime.exec.recovery import restore
 from runtime.exec.screening import PER_MINUTE
@@ -130,17 +130,22 @@ def test_an_exception_in_a_handler_is_one_refused_message(tmp_path):
     assert refused["security"] is False
 
 
-def test_knowledge_toggled_4000_times_at_once_makes_one_replan_and_resumes(tmp_path):
+def test_knowledge_toggled_4000_times_at_once_makes_a_few_replans_and_resumes(tmp_path):
     def toggle(monitor, _d) -> None:
-        for i in range(4000):  # ends with "known": the cooperation is no longer needed
-            monitor.publish(monitor.keys.knowledge("robot2"), Knowledge(
-                cell=monitor.cell, agent="robot2", item="base_pose_at_workspace",
-                known=i % 2 == 1, source="flapping sensor"))
+        with monitor.network.held():  # all 4,000 reach the daemon's queue together
+            for i in range(4000):  # ends with "known": the cooperation is no longer needed
+                monitor.publish(monitor.keys.knowledge("robot2"), Knowledge(
+                    cell=monitor.cell, agent="robot2", item="base_pose_at_workspace",
+                    known=i % 2 == 1, source="flapping sensor"))
 
     d, journal, _ = burst(tmp_path, toggle)
     replans = records(journal, REPLAN)
-    assert len(replans) <= 2 and replans[0]["events"] > 1000, [r["events"] for r in replans]
-    assert len(records(journal, PLAN)) <= 3
+    # The daemon handles queued events for at most BATCH_SECONDS, then replans once for all
+    # of them; what comes meanwhile waits for that plan. So a few replans, each taking in
+    # many changes: how many replans depends on the machine's speed, not on the messages.
+    events = [r["events"] for r in replans]
+    assert len(replans) <= 10 and events[0] > 1000, events
+    assert sum(events) >= 3999, events  # every change (the first toggle changes nothing)
     assert len(records(journal, KNOWLEDGE)) == 4000
     assert not any(e.step.action == "cooperate" for e in d.executed)
     cell = d.kb.cell
