@@ -7,8 +7,8 @@
 1. *Voices*: espeak-ng accent+variant pairs at 110-230 wpm (English accents, and a few
    other languages' voices speaking English, as a worker with an accent would), flite
    kal/kal16/rms/slt/awb and festival kal/ked/HTS slt, pitch-shifted by sox by at most
-   PITCH_LIMIT cents. Nothing of the frozen held-out set (`tests/corpora/held_out_v8.json`)
-   is used: not its espeak-ng variants, not its other voices (shifted further than
+   PITCH_LIMIT cents. Nothing of the frozen held-out set (`tests/corpora/held_out_v9.json`)
+   is used: not its espeak-ng variants or languages, not its other voices (shifted further than
    PITCH_LIMIT), and none of its distractor words but "finished" and "finishing", which
    the issue names.
 2. *Audio*: each utterance under noise of this tool's own (pink plus a hum of random
@@ -21,7 +21,7 @@
    finish?"), with words a yes may be taken for. Voices are split 85/15 into training and
    validation; the weights with the lowest validation loss are kept. `--models` networks
    are trained from successive seeds.
-4. *Thresholds and choice*: the tuning corpora (`speechgen`'s test set and sets v1-v7),
+4. *Thresholds and choice*: the tuning corpora (`speechgen`'s test set and sets v1-v8),
    and each trial's answer, go through the real recognizer. For each network alone, and
    for all of them averaged, the finish threshold is the highest score of any distractor,
    plus a margin; the yes threshold the highest yes score of anything that is not a yes
@@ -69,14 +69,18 @@ from hmi.asr.recognizer import Recognizer
 from hmi.audio import PcmSource, read_wav
 from tests.support import speechgen
 
-# The frozen held-out set's espeak-ng variants, never drawn; its other voices are shifted
-# beyond PITCH_LIMIT.
-HELD_OUT_VARIANTS = {i.voice.name.split("+")[1] for i in speechgen.held_out_set().finish
-                     if "+" in i.voice.name}
+# The frozen held-out set's espeak-ng variants and languages, never drawn; its other
+# voices are shifted beyond PITCH_LIMIT.
+_HELD_OUT_ESPEAK = [i.voice.name.split("+") for i in speechgen.held_out_set().finish
+                    if i.voice.engine == "espeak"]
+HELD_OUT_VARIANTS = {parts[1] for parts in _HELD_OUT_ESPEAK if len(parts) > 1}
+HELD_OUT_LANGUAGES = {parts[0] for parts in _HELD_OUT_ESPEAK}
 PITCH_LIMIT = 400  # cents, either way
-ACCENTS = ("en-us", "en-gb", "en-gb-scotland", "en-gb-x-rp", "en-029", "en-us-nyc",
-           "en-gb-x-gbclan", "en-gb-x-gbcwmd")
-FOREIGN = ("de", "fr", "es", "it", "nl", "pl", "sv", "pt", "hi", "ru")
+ACCENTS = tuple(a for a in ("en-us", "en-gb", "en-gb-scotland", "en-gb-x-rp", "en-029",
+                            "en-us-nyc", "en-gb-x-gbclan", "en-gb-x-gbcwmd")
+                if a not in HELD_OUT_LANGUAGES)
+FOREIGN = tuple(f for f in ("de", "fr", "es", "it", "nl", "pl", "sv", "pt", "hi", "ru")
+                if f not in HELD_OUT_LANGUAGES)
 VARIANTS = tuple(v for v in (
     "Andrea Andy Annie Demonic Denis Diogo Gene Gene2 Henrique Jacky Marco Mario Michael "
     "Mike Nguyen Storm Tweaky adam antonio aunty belinda benjamin boris caleb david ed "
@@ -338,7 +342,7 @@ def _asked(job: tuple[str, speechgen.Item, Path]) -> tuple[str, bool, np.ndarray
 
 
 def calibration(audio: Path) -> Calibration:
-    """The tuning corpora (`speechgen.tuning_sets`: the test set and v1-v7) through the
+    """The tuning corpora (`speechgen.tuning_sets`: the test set and v1-v8) through the
     real recognizer: what the decoder would hand to the detector (a "finish" candidate of
     at most DETECT_WORDS pass-1 words, an answer it left in doubt), and every negative as
     the decoder heard it. Each trial's answer is its voice under its condition with a fresh

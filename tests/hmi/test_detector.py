@@ -93,9 +93,12 @@ def test_training_leaves_the_held_out_set_alone() -> None:
     held = speechgen.held_out_set()
     held_voices = {i.voice for i in held.finish + held.distractors}
     variants = {v.name.split("+")[1] for v in held_voices if "+" in v.name}
+    languages = {v.name.split("+")[0] for v in held_voices if v.engine == "espeak"}
     others = [v for v in held_voices if v.engine != "espeak"]
     drawn = training.voices(random.Random(1), 5000)
-    assert not {v.name.split("+")[1] for v in drawn if v.engine == "espeak"} & variants
+    espeak = [v.name.split("+") for v in drawn if v.engine == "espeak"]
+    assert not {parts[-1] for parts in espeak if len(parts) > 1} & variants
+    assert not {parts[0] for parts in espeak} & languages
     # The other engines' voices are the training tool's too, but shifted further in pitch
     # (sox moves the formants with it: another vocal tract) than it ever shifts them.
     assert max(abs(v.pitch) for v in drawn) < min(abs(v.pitch) for v in others)

@@ -8,8 +8,8 @@ Used by the ASR tests and by benchmarks/asr.py, so both measure the same audio.
 
 `render` makes the harder audio of a shop floor: mains hum plus broadband noise at a given
 signal-to-noise ratio, and a breath or a click after the word. The frozen held-out corpus
-(`tests/corpora/held_out_v8.json`, read by `held_out_set`) is described in those terms, so
-it is a few kilobytes of manifest instead of megabytes of WAVs. Sets v1-v7 are tuning data
+(`tests/corpora/held_out_v9.json`, read by `held_out_set`) is described in those terms, so
+it is a few kilobytes of manifest instead of megabytes of WAVs. Sets v1-v8 are tuning data
 now (see docs/speech.md).
 """
 
@@ -293,10 +293,10 @@ def tuning_finish_items() -> list[Item]:
 
 
 CORPORA = Path(__file__).resolve().parents[1] / "corpora"
-HELD_OUT_MANIFEST = CORPORA / "held_out_v8.json"  # frozen; reported once (docs/speech.md)
-# The earlier held-out sets, tuning data now: v1 and v3-v7 were reported once each, v2 was
+HELD_OUT_MANIFEST = CORPORA / "held_out_v9.json"  # frozen; reported once (docs/speech.md)
+# The earlier held-out sets, tuning data now: v1 and v3-v8 were reported once each, v2 was
 # looked at during tuning.
-EARLIER_MANIFESTS = {f"v{n}": CORPORA / f"held_out_v{n}.json" for n in (1, 2, 3, 4, 5, 6, 7)}
+EARLIER_MANIFESTS = {f"v{n}": CORPORA / f"held_out_v{n}.json" for n in range(1, 9)}
 
 
 @dataclass(frozen=True)
