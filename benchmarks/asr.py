@@ -242,6 +242,7 @@ def main() -> int:
     tag = "" if detector else " -detector"
 
     held = speechgen.held_out_set()
+    version = speechgen.HELD_OUT_MANIFEST.stem.removeprefix("held_out_")  # in the row's name
     earlier = {name: speechgen.held_out_set(manifest)
                for name, manifest in speechgen.EARLIER_MANIFESTS.items()}
     frozen = {"held-out": HELD_OUT_SHA256, **EARLIER_SHA256}
@@ -267,7 +268,7 @@ def main() -> int:
                                     old.answer_offset, f"{name} (now tuning data){tag}"))
         if args.set in ("held-out", "all"):
             rows.append(measure(recognizer, held.finish[cut], held.distractors[cut], audio,
-                                held.answer_offset, f"held-out v8 (frozen){tag}"))
+                                held.answer_offset, f"held-out {version} (frozen){tag}"))
         if args.set in ("enrolment-test", "all"):
             rows.append(enrolled_rows(speechgen.tuning_finish_items()[cut],
                                       speechgen.tuning_items(speechgen.TUNING_DISTRACTORS)[cut],
