@@ -7,10 +7,11 @@
 1. *Voices*: espeak-ng accent+variant pairs at 110-230 wpm (English accents, and a few
    other languages' voices speaking English, as a worker with an accent would), flite
    kal/kal16/rms/slt/awb and festival kal/ked/HTS slt, pitch-shifted by sox by at most
-   PITCH_LIMIT cents. Nothing of the frozen held-out set (`tests/corpora/held_out_v9.json`)
-   is used: not its espeak-ng variants or languages, not its other voices (shifted further than
-   PITCH_LIMIT), and none of its distractor words but "finished" and "finishing", which
-   the issue names.
+   PITCH_LIMIT cents. Nothing of the frozen held-out set (`tests/corpora/held_out_v10.json`)
+   is used: not its engines (v10's neural voices are none of this tool's), not its
+   espeak-ng variants or languages nor its other voices shifted further than PITCH_LIMIT
+   (where a set has them), and none of its distractor words but "finished" and
+   "finishing", which the issue names.
 2. *Audio*: each utterance under noise of this tool's own (pink plus a hum of random
    harmonics at 50 or 60 Hz, 6-30 dB SNR, or a quiet room), not the generator the
    benchmark's sets use, now and then in a reverberant room or through a tilted

@@ -94,14 +94,17 @@ def test_training_leaves_the_held_out_set_alone() -> None:
     held_voices = {i.voice for i in held.finish + held.distractors}
     variants = {v.name.split("+")[1] for v in held_voices if "+" in v.name}
     languages = {v.name.split("+")[0] for v in held_voices if v.engine == "espeak"}
-    others = [v for v in held_voices if v.engine != "espeak"]
     drawn = training.voices(random.Random(1), 5000)
+    engines = {v.engine for v in drawn}
+    others = [v for v in held_voices if v.engine != "espeak" and v.engine in engines]
     espeak = [v.name.split("+") for v in drawn if v.engine == "espeak"]
     assert not {parts[-1] for parts in espeak if len(parts) > 1} & variants
     assert not {parts[0] for parts in espeak} & languages
-    # The other engines' voices are the training tool's too, but shifted further in pitch
-    # (sox moves the formants with it: another vocal tract) than it ever shifts them.
-    assert max(abs(v.pitch) for v in drawn) < min(abs(v.pitch) for v in others)
+    # Set v10's neural voices are of engines the tool never draws from; a held-out voice of
+    # an engine it does draw from is shifted further in pitch (sox moves the formants with
+    # it: another vocal tract) than it ever shifts one.
+    assert not engines & set(speechgen.NEURAL_ENGINES)
+    assert all(abs(v.pitch) > training.PITCH_LIMIT for v in others)
     words = {*training.FINISH, *training.HARD, *training.PHRASES_WITH, *training.OTHER,
              *training.YES_LIKE, *training.YES, *training.NO}
     assert words & {i.text for i in held.distractors} == {"finished", "finishing"}
