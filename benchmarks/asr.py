@@ -19,8 +19,8 @@ Sets:
   quiet and 50 Hz factory noise) - the numbers the thresholds were tuned on;
 - `v1` ... `v9`: earlier held-out sets (tests/corpora/held_out_v1.json, v3-v9, each
   reported once; v2, looked at during tuning): tuning data since;
-- `held-out`: the frozen set v10, tests/corpora/held_out_v10.json (neural voices, no set
-  before had, and other distractors), checked against HELD_OUT_SHA256 so a changed set
+- `held-out`: the frozen set v10, tests/corpora/held_out_v10.json (neural voices, a kind
+  no set before had, and other distractors), checked against HELD_OUT_SHA256 so a changed set
   cannot be reported;
 - `enrolment`: the held-out trials again, each voice first enrolled (`shopfloor enroll`'s
   code) with three samples of each command under conditions of its own;

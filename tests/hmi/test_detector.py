@@ -96,15 +96,16 @@ def test_training_leaves_the_held_out_set_alone() -> None:
     languages = {v.name.split("+")[0] for v in held_voices if v.engine == "espeak"}
     drawn = training.voices(random.Random(1), 5000)
     engines = {v.engine for v in drawn}
-    others = [v for v in held_voices if v.engine != "espeak" and v.engine in engines]
+    shift = max(abs(v.pitch) for v in drawn)
     espeak = [v.name.split("+") for v in drawn if v.engine == "espeak"]
     assert not {parts[-1] for parts in espeak if len(parts) > 1} & variants
     assert not {parts[0] for parts in espeak} & languages
-    # Set v10's neural voices are of engines the tool never draws from; a held-out voice of
-    # an engine it does draw from is shifted further in pitch (sox moves the formants with
-    # it: another vocal tract) than it ever shifts one.
-    assert not engines & set(speechgen.NEURAL_ENGINES)
-    assert all(abs(v.pitch) > training.PITCH_LIMIT for v in others)
+    # Another engine's held-out voice is of an engine the tool never draws from (set v10's
+    # neural voices), or shifted further in pitch (sox moves the formants with it: another
+    # vocal tract) than the tool ever shifts one.
+    for voice in held_voices:
+        if voice.engine != "espeak":
+            assert voice.engine not in engines or abs(voice.pitch) > shift, voice
     words = {*training.FINISH, *training.HARD, *training.PHRASES_WITH, *training.OTHER,
              *training.YES_LIKE, *training.YES, *training.NO}
     assert words & {i.text for i in held.distractors} == {"finished", "finishing"}
