@@ -48,6 +48,7 @@ ACTIONS_KEPT = 5000
 REPLANS_KEPT = 500
 PLANS_WITH_STEPS = 20
 PACES_KEPT = 50  # recent actions the run's pace is taken from
+RUNS_KEPT = 10  # earlier runs kept whole as read-only history (one daemon may run many)
 # action durations (wall-clock s) for the /metrics histogram
 DURATION_BUCKETS = (0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 120.0, 300.0)
 Listener = Callable[[int, str], None]  # (revision, the delta as JSON)
@@ -61,6 +62,7 @@ class DaemonStatus:
     NOT_ANSWERING = "not answering"  # its token is there but it answers no state query
     GONE = "gone"  # its token vanished: stopped, crashed or killed
     FINISHED = "finished"  # it said the run is over
+    EXITED = "exited"  # it said the run is over, then left the bus: a calm end, not a loss
 
 
 class CellView:
@@ -72,17 +74,24 @@ class CellView:
         self._lock = threading.Lock()
         self._listeners: list[Listener] = []
         self._rev = 0
+        self._daemon: dict[str, Any] = {"status": DaemonStatus.WAITING, "since": clock(),
+                                        "detail": "no daemon seen yet"}
+        self._history: deque[dict[str, Any]] = deque(maxlen=RUNS_KEPT)
+        self._given_scale: float | None = None
+        self._daemon_planning_s: float | None = None
+        self._new_run()
+
+    def _new_run(self) -> None:
+        """Forget the run followed so far (kept in the history): a new run starts empty."""
         self._agents: dict[str, dict[str, Any]] = {
             name: {"name": name, "kind": str(a.kind), "state": "unknown", "action": None,
                    "what": None, "progress": None, "beat_at": None, "heartbeat_age": None,
                    "out_of_service": False, "location": a.at, "holding": None}
-            for name, a in cell.agents.items()}
+            for name, a in self.cell.agents.items()}
         self._plans: dict[int, dict[str, Any]] = {}
         self._actions: dict[str, dict[str, Any]] = {}
         self._replans: list[dict[str, Any]] = []
         self._events: deque[dict[str, Any]] = deque(maxlen=EVENTS_KEPT)
-        self._daemon: dict[str, Any] = {"status": DaemonStatus.WAITING, "since": clock(),
-                                        "detail": "no daemon seen yet"}
         self._run: dict[str, Any] = {"run_id": None, "plan_version": 0, "done": 0, "total": 0,
                                      "cost_so_far": 0.0, "parts_done": 0, "parts_total": 0,
                                      "cycle_time": None, "paused": False, "no_plan": None,
@@ -90,14 +99,15 @@ class CellView:
         self._orders: list[dict[str, Any]] = []
         self._part_times: list[float] = []  # when each part was seen done
         self._first_dispatch: float | None = None
-        self._given_scale: float | None = None
         self._shown_scale = 1.0  # the scale the last snapshot or delta said
         self._paces: deque[float] = deque(maxlen=PACES_KEPT)  # took / nominal, recent actions
-        # for /metrics
+        self._v1_heard: set[str] = set()  # how plan v1 of this run was heard (see _first_plan)
+        # for /metrics: the run's own (a new run starts the counters again, as a restarted
+        # exporter would; Prometheus reads a counter that went down as a reset)
         self.actions_by: Counter[tuple[str, str]] = Counter()  # (agent, result)
         self.replans_by: Counter[str] = Counter()  # trigger
         self._replan_seconds = 0.0
-        self._daemon_planning_s: float | None = None
+        self._daemon_planning_s = None
         self.durations: dict[str, list[int]] = {}  # action -> counts per bucket (+Inf last)
         self.duration_sums: Counter[str] = Counter()
 
@@ -151,15 +161,16 @@ class CellView:
                 self._daemon["token"] = tokens[0]
             # a finished run's daemon stays finished until it exits; another daemon (a
             # restart, a new run) has another token
-            if tokens and (status in (DaemonStatus.WAITING, DaemonStatus.GONE) or (
+            if tokens and (status in (DaemonStatus.WAITING, DaemonStatus.GONE,
+                                      DaemonStatus.EXITED) or (
                     status == DaemonStatus.FINISHED and tokens[0] != seen)):
                 self._set_daemon(DaemonStatus.RUNNING, f"daemon {tokens[0].rpartition('/')[2]}")
             elif not tokens and status in (DaemonStatus.RUNNING, DaemonStatus.NOT_ANSWERING):
                 self._set_daemon(DaemonStatus.GONE, "the daemon's bus session ended: stopped, "
                                  "crashed or killed; nothing is being dispatched")
             elif not tokens and status == DaemonStatus.FINISHED:
-                self._daemon["detail"] += "; the daemon has exited"
-                self._set_daemon(DaemonStatus.GONE, self._daemon["detail"])
+                self._set_daemon(DaemonStatus.EXITED,
+                                 self._daemon["detail"] + "; the daemon has exited")
 
     def apply_state(self, state: dict[str, Any] | None) -> None:
         """The daemon's answer to a state query (None: no answer in time)."""
@@ -170,6 +181,12 @@ class CellView:
                                      "the daemon is on the bus but answers no state query")
                 return
             delta: dict[str, Any] = {}
+            run_id = state.get("run_id")
+            if isinstance(run_id, str):
+                if run_id in self._past_ids():
+                    return  # a late answer from a run already over
+                if self._run["run_id"] not in (None, run_id):
+                    self._start_run(run_id)
             if self._daemon["status"] in (DaemonStatus.NOT_ANSWERING, DaemonStatus.WAITING):
                 self._set_daemon(DaemonStatus.RUNNING, "answering")
             who = state.get("daemon") if isinstance(state.get("daemon"), dict) else {}
@@ -195,17 +212,75 @@ class CellView:
     def snapshot(self) -> dict[str, Any]:
         """Everything the page shows, as JSON data (the cell's layout included)."""
         with self._lock:
-            self._refresh_ages()
-            return copy.deepcopy({"cell": self.cell.name, "description": self.cell.description,
-                    "rev": self._rev, "now": self._clock(), "layout": self._layout(),
-                    "daemon": dict(self._daemon), "run": dict(self._run),
-                    "agents": {n: dict(a) for n, a in self._agents.items()},
-                    "plans": {str(v): p for v, p in self._plans.items()},
-                    "actions": {i: dict(a) for i, a in self._actions.items()},
-                    "replans": {str(i): r for i, r in enumerate(self._replans)
-                                if not r.get("dropped")},
-                    "events": list(self._events),
-                    "orders": list(self._orders), "scale": self._snapshot_scale()})
+            return self._whole()
+
+    def past_run(self, run_id: str) -> dict[str, Any] | None:
+        """An earlier run as it was when the next one began (the snapshot's shape, with
+        `past: true`), or None when it is not kept."""
+        with self._lock:
+            for run in self._history:
+                if run["run"]["run_id"] == run_id:
+                    return copy.deepcopy({**run, "layout": self._layout(), "now": self._clock(),
+                                          "history": self._runs_list()})
+        return None
+
+    def _whole(self) -> dict[str, Any]:
+        """The view as one JSON document (the lock is held)."""
+        self._refresh_ages()
+        return copy.deepcopy({
+            "cell": self.cell.name, "description": self.cell.description, "rev": self._rev,
+            "now": self._clock(), "layout": self._layout(), "past": False,
+            "daemon": dict(self._daemon), "run": dict(self._run),
+            "agents": {n: dict(a) for n, a in self._agents.items()},
+            "plans": {str(v): p for v, p in self._plans.items()},
+            "actions": {i: dict(a) for i, a in self._actions.items()},
+            "replans": {str(i): r for i, r in enumerate(self._replans) if not r.get("dropped")},
+            "events": list(self._events), "orders": list(self._orders),
+            "scale": self._snapshot_scale(), "history": self._runs_list()})
+
+    # -- runs ------------------------------------------------------------------------
+
+    def _start_run(self, run_id: str | None) -> None:
+        """Another run begins (a new run id, or a first plan once more): the run followed
+        so far goes to the history, read-only, and every page gets the new, empty view
+        whole (a `snapshot` delta), so nothing of one run is shown as another's."""
+        if self._plans or self._actions or self._run["run_id"]:
+            past = self._whole()
+            del past["layout"], past["history"]
+            over = self._run["finished"]
+            past.update(past=True, ended=over["at"] if over else self._clock(), daemon={
+                "status": DaemonStatus.EXITED if over else DaemonStatus.GONE,
+                "since": over["at"] if over else self._clock(),
+                "detail": over["said"] if over else "no end heard: the next run began"})
+            self._history.append(past)
+        self._new_run()
+        self._run["run_id"] = run_id
+        if self._daemon["status"] in (DaemonStatus.FINISHED, DaemonStatus.EXITED,
+                                      DaemonStatus.GONE):
+            self._daemon.update(status=DaemonStatus.RUNNING, detail="a new run",
+                                since=self._clock())
+        self._emit({"snapshot": self._whole()})
+
+    def _past_ids(self) -> set[str]:
+        return {r["run"]["run_id"] for r in self._history if r["run"]["run_id"]}
+
+    def _runs_list(self) -> list[dict[str, Any]]:
+        """The earlier runs kept, newest first: id, when it ended, how, parts done."""
+        return [{"run_id": r["run"]["run_id"], "ended": r["ended"],
+                 "outcome": r["daemon"]["detail"],
+                 "goal_reached": (r["run"].get("finished") or {}).get("goal_reached"),
+                 "parts": f"{r['run']['parts_done']}/{r['run']['parts_total']}"}
+                for r in reversed(self._history)]
+
+    def _same_run(self, aid: str, delta: dict[str, Any]) -> None:
+        """An action id names its run: another run than the one followed starts anew."""
+        m = ACTION_ID.fullmatch(aid)
+        if m is None or m["run"] == self._run["run_id"] or m["run"] in self._past_ids():
+            return
+        if self._run["run_id"] is not None:
+            self._start_run(m["run"])
+        self._run["run_id"] = m["run"]
+        delta["run"] = dict(self._run)
 
     def metrics(self) -> dict[str, Any]:
         """The counters /metrics exposes, read in one go."""
@@ -240,7 +315,7 @@ class CellView:
         if handler is not None:
             handler(ev, data, delta)
         if ev.kind not in ("finished",) and self._daemon["status"] in (
-                DaemonStatus.WAITING, DaemonStatus.GONE):
+                DaemonStatus.WAITING, DaemonStatus.GONE, DaemonStatus.EXITED):
             self._set_daemon(DaemonStatus.RUNNING, "sending events", delta)
         return delta
 
@@ -248,6 +323,7 @@ class CellView:
         aid = data.get("action_id")
         if not isinstance(aid, str):
             return
+        self._same_run(aid, delta)
         version, index = _version_step(aid, ev.plan_version, data.get("step"))
         step = self._step(version, index)
         action = {"id": aid, "version": version, "index": index, "what": data.get("what"),
@@ -320,6 +396,7 @@ class CellView:
         version = data.get("plan_version", ev.plan_version)
         if not isinstance(version, int):
             return
+        self._first_plan(version, "event")
         plan = self._plans.setdefault(version, {"version": version})
         plan.update({k: data[k] for k in ("trigger", "cost_before", "cost", "proven", "lower_bound")
                      if k in data})
@@ -327,11 +404,13 @@ class CellView:
 
     def _event_finished(self, ev: Event, data: dict, delta: dict) -> None:
         reached = data.get("goal_reached")
-        self._run["finished"] = {"reason": data.get("reason"), "goal_reached": reached}
+        reason = str(data.get("reason") or "the run is over")
+        said = "" if reached is None or reason == ("goal reached" if reached else "") else (
+            "; goal reached" if reached else "; goal NOT reached")
+        self._run["finished"] = {"reason": reason, "goal_reached": reached, "at": ev.stamp,
+                                 "said": f"finished: {reason}{said}"}
         delta["run"] = dict(self._run)
-        self._set_daemon(DaemonStatus.FINISHED, f"run finished: {data.get('reason')}"
-                         + ("" if reached is None else
-                            ("; goal reached" if reached else "; goal NOT reached")), delta)
+        self._set_daemon(DaemonStatus.FINISHED, self._run["finished"]["said"], delta)
 
     def _event_paused(self, ev: Event, data: dict, delta: dict) -> None:
         self._run["paused"] = True
@@ -376,10 +455,21 @@ class CellView:
             a["state"] = self._agent_state(agent)
             delta.setdefault("agents", {})[agent] = dict(a)
 
+    def _first_plan(self, version: int, via: str) -> None:
+        """A run makes plan v1 once, said on two keys (the plan, and its `plan` event): a v1
+        heard again on the same key is another run's first plan (a resumed run goes on
+        from its last version)."""
+        if version != 1:
+            return
+        if via in self._v1_heard:
+            self._start_run(None)
+        self._v1_heard.add(via)
+
     # -- plans, statuses, heartbeats ---------------------------------------------------
 
     def _on_plan(self, msg: PlanUpdate) -> dict[str, Any]:
         version = msg.plan_version or 0
+        self._first_plan(version, "plan")
         plan = self._plans.setdefault(version, {"version": version})
         plan.update(stamp=msg.stamp, cost=msg.cost, steps=_planned(self.cell, msg.steps))
         for old in sorted(self._plans)[:-PLANS_WITH_STEPS]:
@@ -560,10 +650,15 @@ class CellView:
         return "idle" if a["beat_at"] is not None or self._run["run_id"] else "unknown"
 
     def _refresh_ages(self) -> None:
+        """Ages now; once the daemon has left, an agent that beat no more since is aged
+        at the daemon's leaving (its beats stopped with the run, they did not go stale)."""
         now = self._clock()
+        left = self._daemon["since"] if self._daemon["status"] in (
+            DaemonStatus.GONE, DaemonStatus.EXITED) else None
         for a in self._agents.values():
             if a["beat_at"] is not None:
-                a["heartbeat_age"] = round(now - a["beat_at"], 2)
+                until = left if left is not None and a["beat_at"] <= left else now
+                a["heartbeat_age"] = round(max(0.0, until - a["beat_at"]), 2)
 
     def _step(self, version: int | None, index: int | None) -> dict[str, Any]:
         plan = self._plans.get(version) if version is not None else None

@@ -7,6 +7,7 @@ Routes (all on one port):
     /api/cells                 the followed cells
     /api/cell/{cell}/state     the cell's view now (JSON)
     /api/cell/{cell}/stream    server-sent events: `snapshot` once, then a `delta` per change
+    /api/cell/{cell}/runs/{run}  an earlier run, kept read-only (the list is in the state)
     /api/cell/{cell}/control   POST a control (JSON {command, target?, goal?, reason?})
     /metrics                   Prometheus text
     /static/...                the page's files and the vendored libraries (no CDN)
@@ -81,6 +82,16 @@ def build_app(cells: dict[str, FollowedCell], streams: Streams, *, controls: boo
             return _not_followed(request)
         return JSONResponse({**fc.view.snapshot(), "controls": controls})
 
+    async def past_run(request: Request) -> Response:
+        fc = followed(request)
+        if fc is None:
+            return _not_followed(request)
+        past = fc.view.past_run(request.path_params["run"])
+        if past is None:
+            return JSONResponse({"error": f"run {request.path_params['run']!r} is not kept "
+                                 "here"}, 404)
+        return JSONResponse({**past, "controls": False})
+
     async def stream(request: Request) -> Response:
         fc = followed(request)
         if fc is None:
@@ -142,6 +153,7 @@ def build_app(cells: dict[str, FollowedCell], streams: Streams, *, controls: boo
         Route("/api/cells", cell_list),
         Route("/api/cell/{cell}/state", state),
         Route("/api/cell/{cell}/stream", stream),
+        Route("/api/cell/{cell}/runs/{run}", past_run),
         Route("/api/cell/{cell}/control", control, methods=["POST"]),
         Route("/metrics", metrics),
         Mount("/static", app=StaticFiles(directory=STATIC), name="static"),

@@ -4,21 +4,24 @@
 
 const CELL = decodeURIComponent(location.pathname.split("/")[2]);
 const MAP_SCALE = 420; // px per metre on the map
-// "Follow now": the last minute and the next half, in the run's own time (a rehearsal at
-// --time-scale 0.05 shows as many actions as a real run: three cycles of the paper cell,
-// each bar wide enough for its label), at least 5 s.
+// "Follow now": at most the last minute and the next half, in the run's own time (a
+// rehearsal at --time-scale 0.05 shows as many actions as a real run), narrowed so that
+// the shortest action's bar is wide enough for its label.
 const FOLLOW_NOMINAL_S = 60;
+const LABEL_PX = 100; // "Follow now" is narrowed until the shortest action gets this much room
 let view = null, linked = false, follow = "now";
+let live = null, past = null; // the run followed now; an earlier run chosen to look at
 let shownPlan = null; // the plan version whose planned bars are drawn
 
 // -- the Gantt (vis-timeline) -----------------------------------------------------------
 const items = new visTimeline.DataSet();
 const groups = new visTimeline.DataSet();
 const timeline = new visTimeline.Timeline(document.getElementById("gantt"), items, groups, {
-  stack: false, orientation: "top", showCurrentTime: true, groupOrder: "order",
-  margin: { item: { horizontal: 0, vertical: 4 } }, zoomMin: 2000, maxHeight: 520,
+  // stacked: an agent's bars never overlap in time, replan markers close together do
+  stack: true, orientation: "top", showCurrentTime: true, groupOrder: "order",
+  margin: { item: { horizontal: 0, vertical: 4 } }, zoomMin: 100, maxHeight: 520,
   verticalScroll: true, tooltip: { followMouse: true, overflowMethod: "cap" },
-  format: { minorLabels: { second: "HH:mm:ss", millisecond: "HH:mm:ss.SSS" } },
+  format: { minorLabels: { second: "HH:mm:ss", millisecond: "ss.SSS" } },
 });
 timeline.on("rangechange", (props) => { if (props.byUser) follow = null; });
 
@@ -26,7 +29,7 @@ function escapeHtml(text) {
   return String(text ?? "").replace(/[&<>"']/g, (c) => `&#${c.charCodeAt(0)};`);
 }
 
-// A bar's label: the action and its object ("pick base_1", "→ workspace"); the whole
+// A bar's label, short: the action and its object ("pick base_1", "→ workspace"); the whole
 // sentence is in its tooltip. Argument positions are the action schemas' (runtime.cell.actions).
 function shortLabel(step) {
   const a = step.args || [];
@@ -34,7 +37,7 @@ function shortLabel(step) {
     case "pick": case "place": return `${step.action} ${a[1] ?? ""}`;
     case "assemble": return `mount ${a[1] ?? ""}`;
     case "cooperate": return `guide ${a[2] ?? ""}`;
-    case "move": return `→ ${a[4] ?? "?"}${a[1] && a[1] !== "nothing" ? ` (${a[1]})` : ""}`;
+    case "move": return `→ ${a[4] ?? "?"}`; // what it carries is in the tooltip
     default: return step.action || "?";
   }
 }
@@ -52,7 +55,7 @@ function setupGroups() {
 
 function actionItems(action) {
   // a running bar grows until now, or until the daemon went away (nothing runs on then)
-  const now = view.daemon.status === "gone" ? view.daemon.since : serverNow(view);
+  const now = daemonLeft(view) ?? serverNow(view);
   const end = action.end ?? Math.max(now, (action.start ?? now) + 0.05);
   if (action.start == null) return [];
   const cls = RESULT_CLASS[action.result] || "other";
@@ -121,11 +124,28 @@ function updateGantt(delta) {
   moveWindow();
 }
 
+// "Now" for the window: the clock while the run goes on, its last moment once it is over
+// (a short run that ended must not leave an empty window).
+function followedNow() {
+  const over = view.run.finished?.at ?? daemonLeft(view);
+  if (over == null) return serverNow(view);
+  const ends = Object.values(view.actions).map((a) => a.end ?? a.start ?? 0);
+  return Math.max(over, ...ends);
+}
+
+// The span "Follow now" keeps in view, in nominal seconds: a minute, or less when the
+// Gantt is narrow, so that the shortest action's bar still has room for its label.
+function followSpan() {
+  const shortest = Math.min(...Object.values(view.layout.durations).filter((d) => d > 0), 60);
+  const width = document.querySelector("#gantt .vis-panel.vis-center")?.clientWidth || 600;
+  return Math.min(FOLLOW_NOMINAL_S, (width / LABEL_PX) * shortest / 1.5); // window: 1.5 spans
+}
+
 function moveWindow() {
   if (follow === "fit") timeline.fit({ animation: false });
   else if (follow === "now") {
-    const now = serverNow(view) * 1000;
-    const span = Math.max(5, FOLLOW_NOMINAL_S * (view.scale || 1)) * 1000;
+    const now = followedNow() * 1000;
+    const span = followSpan() * (view.scale || 1) * 1000;
     timeline.setWindow(now - span, now + span / 2, { animation: false });
   }
 }
@@ -239,8 +259,10 @@ function renderAgents() {
 }
 
 // Heard here, or else as the daemon last said (a peer bus may not carry agents' beats here).
+// Once the daemon has left, beats that stopped with it are aged at its leaving.
 function heartbeatAge(a, now) {
-  if (a.beat_at != null) return now - a.beat_at;
+  const left = daemonLeft(view);
+  if (a.beat_at != null) return Math.max(0, (left != null && a.beat_at <= left ? left : now) - a.beat_at);
   return a.daemon_heartbeat_age ?? null;
 }
 
@@ -253,7 +275,8 @@ function updateAges() {
     if (!cell) continue;
     const age = heartbeatAge(a, now);
     cell.textContent = ageText(age);
-    cell.classList.toggle("stale", age != null && age > view.layout.heartbeat_timeout);
+    cell.classList.toggle("stale", age != null && age > view.layout.heartbeat_timeout
+                          && daemonLeft(view) == null);
   }
 }
 
@@ -300,10 +323,12 @@ function renderDaemon() {
   if (!view) return;
   const b = daemonBanner(view, linked);
   const node = document.getElementById("daemon");
-  node.className = `banner ${b.cls}`;
-  node.dataset.status = linked ? view.daemon.status : "disconnected";
-  node.textContent = b.text;
-  const off = !view?.controls || !linked || !["running", "not answering"].includes(view.daemon.status);
+  node.className = `banner ${b.cls}${view.past ? " past" : ""}`;
+  node.dataset.status = view.past ? "past" : linked ? view.daemon.status : "disconnected";
+  node.textContent = view.past ? `Earlier run ${view.run.run_id}, read-only: ${view.daemon.detail}`
+    : b.text;
+  const off = view.past || !view?.controls || !linked
+    || !["running", "not answering"].includes(view.daemon.status);
   document.querySelectorAll("#controls button, #agents button").forEach((btn) => { btn.disabled = off; });
 }
 
@@ -347,6 +372,28 @@ function presetOrderForm() {
   orderFormSet = true;
 }
 
+// -- earlier runs: kept by the server, shown read-only ----------------------------------
+function renderRuns() {
+  const runs = live?.history || [];
+  const choice = document.getElementById("run-choice");
+  const label = (r) => `${r.run_id}: ${r.outcome}, ${r.parts} parts, ended ${clock(r.ended)}`;
+  choice.replaceChildren(el("option", { value: "" }, `this run${live?.run.run_id ? ` (${live.run.run_id})` : ""}, live`),
+                         ...runs.map((r) => el("option", { value: r.run_id }, label(r))));
+  choice.value = past ? past.run.run_id : "";
+  document.getElementById("runs").hidden = !runs.length && !past;
+}
+
+document.getElementById("run-choice").onchange = async (e) => {
+  const id = e.target.value;
+  if (!id) { past = null; view = live; follow = "now"; render(null); return; }
+  const reply = await fetch(`/api/cell/${encodeURIComponent(CELL)}/runs/${encodeURIComponent(id)}`);
+  if (!reply.ok) { document.getElementById("control-status").textContent = (await reply.json()).error; return; }
+  past = await reply.json();
+  past.clockOffset = live.clockOffset;
+  view = past; follow = "fit";
+  render(null);
+};
+
 // -- wiring -------------------------------------------------------------------------
 document.getElementById("cell-name").textContent = CELL;
 document.title = `shopfloor ${CELL}`;
@@ -360,7 +407,7 @@ function render(delta) {
     mapNodes.update(agentNodes());
     presetOrderForm();
   }
-  renderDaemon(); renderSummary();
+  renderDaemon(); renderSummary(); renderRuns();
   if (!delta || delta.agents) renderAgents();
   updateAges(); renderOrders(); renderReplans();
   renderEvents(delta); updateGantt(delta);
@@ -370,16 +417,25 @@ function render(delta) {
 // events costs one redraw, so the page keeps up however fast the cell runs.
 let pending = null;
 followCell(CELL, (v, delta) => {
+  live = v;
+  if (past) { if (!delta) renderRuns(); return; } // looking at an earlier run: it stays put
   view = v;
   if (!delta) { pending = null; render(null); return; }
   if (pending) { mergeDelta(pending, delta); return; }
   pending = mergeDelta({}, delta);
   requestAnimationFrame(() => { const all = pending; pending = null; if (all) render(all); });
-}, (ok) => { linked = ok; renderDaemon(); });
+}, (ok) => { linked = ok; if (view) renderDaemon(); });
+
+// A tablet turned, a window resized: the map fits itself again, the Gantt's window too.
+window.addEventListener("resize", () => {
+  if (!view) return;
+  network?.fit({ animation: false });
+  moveWindow();
+});
 
 // Running bars grow and heartbeat ages count up between deltas.
 setInterval(() => {
-  if (!view || !linked) return;
+  if (!view || !linked || past) return;
   updateAges();
   const running = Object.values(view.actions).filter((a) => a.result === "running");
   if (running.length) items.update(running.flatMap(actionItems));

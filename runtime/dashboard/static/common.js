@@ -40,6 +40,12 @@ function followCell(cell, onView, onLink) {
   source.addEventListener("delta", (e) => {
     if (!view) return;
     const delta = JSON.parse(e.data);
+    if (delta.snapshot) { // another run began: its view comes whole, nothing of the last kept
+      view = { ...delta.snapshot, controls: view.controls };
+      view.clockOffset = delta.now - Date.now() / 1000;
+      onView(view, null);
+      return;
+    }
     mergeDelta(view, delta);
     view.clockOffset = delta.now - Date.now() / 1000;
     onView(view, delta);
@@ -51,6 +57,12 @@ function followCell(cell, onView, onLink) {
 // The server's clock now, in seconds (heartbeat ages are counted on it).
 function serverNow(view) {
   return Date.now() / 1000 + (view.clockOffset || 0);
+}
+
+// When the daemon left the bus (gone, or exited after the run), else null: from then on
+// nothing runs, and what stopped with it is aged at that moment (as the server does).
+function daemonLeft(view) {
+  return ["gone", "exited"].includes(view.daemon.status) ? view.daemon.since : null;
 }
 
 function clock(stamp) {
@@ -85,7 +97,9 @@ function daemonBanner(view, linked) {
     case "running": return { cls: "running", text: `Daemon running${d.host ? ` on ${d.host}, pid ${d.pid}` : ""}` };
     case "gone": return { cls: "gone", text: `DAEMON GONE${since}: ${d.detail}` };
     case "not answering": return { cls: "warn", text: `DAEMON NOT ANSWERING${since}: ${d.detail}` };
-    case "finished": return { cls: "finished", text: `${d.detail}${since}` };
+    case "finished": case "exited": // a run that ended well says so calmly
+      return { cls: view.run?.finished?.goal_reached === false ? "warn" : "finished",
+               text: `${d.detail}${since}` };
     default: return { cls: "waiting", text: `Waiting for the daemon: ${d.detail}` };
   }
 }

@@ -146,8 +146,9 @@ def test_a_run_live_in_the_browser_with_replan_pause_and_resume(tmp_path, router
             page.click("#cancel")
             report = json.loads(daemon.communicate(timeout=60)[0])
             assert report["goal_reached"]
-            page.wait_for_selector("#daemon.gone", timeout=WAIT_MS)
-            assert "run finished" in page.inner_text("#daemon")
+            # calmly: the run ended with its goal reached, then its daemon exited
+            page.wait_for_selector("#daemon.finished[data-status='exited']", timeout=WAIT_MS)
+            assert page.inner_text("#daemon").startswith("finished: cancelled; goal reached")
     finally:
         if daemon is not None:
             stop(daemon)
@@ -179,3 +180,131 @@ def test_a_killed_daemon_is_said_plainly(tmp_path, router):
         daemon.wait(10) if daemon.poll() is not None else stop(daemon)
         stop(dashboard)
     wait_until(lambda: daemon.poll() is not None, 10, "the killed daemon reaped")
+
+
+WIDTHS = (1400, 768, 390)  # a desk, a tablet, a phone
+SECTIONS = ("#summary", "#controls", "#map", "#agents", "#gantt", "#orders", "#replans",
+            "#events")
+LAYOUT = """(sections) => {
+    const width = document.documentElement.clientWidth;
+    const box = (node) => node.getBoundingClientRect();
+    const seen = (r) => r.width > 0 && r.height > 0;
+    const rects = sections.map((s) => [s, box(document.querySelector(s))]);
+    const overlaps = [];
+    rects.forEach(([a, r], i) => rects.slice(i + 1).forEach(([b, q]) => {
+        const w = Math.min(r.right, q.right) - Math.max(r.left, q.left);
+        const h = Math.min(r.bottom, q.bottom) - Math.max(r.top, q.top);
+        if (w > 1 && h > 1) overlaps.push(`${a} and ${b}`);
+    }));
+    const off = [...document.querySelectorAll("button, select, input")].filter((n) => seen(box(n)))
+        .filter((n) => box(n).left < 0 || box(n).right > width + 0.5)
+        .map((n) => n.id || n.textContent);
+    const cut = [...document.querySelectorAll("th")].filter((n) => n.scrollWidth > n.clientWidth + 1)
+        .map((n) => n.textContent);
+    return { width, page: document.documentElement.scrollWidth, overlaps, off, cut,
+             gantt: box(document.querySelector("#gantt")).height };
+}"""
+# Gantt bars inside the window now shown whose label does not fit in the bar
+CUT_LABELS = """() => {
+    const panel = document.querySelector("#gantt .vis-panel.vis-center").getBoundingClientRect();
+    const inside = [...document.querySelectorAll("#gantt .vis-item.vis-range")].filter((n) => {
+        const r = n.getBoundingClientRect();
+        return r.left >= panel.left && r.right <= panel.right && r.width > 0; });
+    return { shown: inside.length, cut: inside.filter((n) => {
+        const c = n.querySelector(".vis-item-content");
+        return c && c.scrollWidth > n.clientWidth + 1; }).map((n) => n.textContent) };
+}"""
+# replan markers drawn on top of each other
+MARKERS_OVERLAP = """() => {
+    const r = [...document.querySelectorAll("#gantt .vis-item.replan, #gantt .vis-item.start")]
+        .map((n) => n.getBoundingClientRect());
+    return r.some((a, i) => r.slice(i + 1).some((b) =>
+        Math.min(a.right, b.right) - Math.max(a.left, b.left) > 1
+        && Math.min(a.bottom, b.bottom) - Math.max(a.top, b.top) > 1));
+}"""
+AGES = "[...document.querySelectorAll('#agents td.age')].map((n) => n.textContent)"
+
+
+def test_runs_one_after_another_kept_apart_on_a_desk_a_tablet_and_a_phone(tmp_path, router):
+    """Item by item what a supervisor saw go wrong: a standalone dashboard follows one run
+    at a time and keeps the earlier ones as read-only history; a run that ended well says
+    so calmly and its heartbeat ages stop; the Gantt's "Follow now" is not empty after a
+    short run, its labels are whole and its markers apart; at 1400, 768 and 390 px nothing
+    overlaps and every control is on screen."""
+    bus = ["--bus", client_config(tmp_path, router)]
+    dashboard = spawn([*SHOPFLOOR, "dashboard", CELL, "--http", "127.0.0.1:0", "--json", *bus])
+
+    def run(name: str, *extra: str) -> dict:
+        done = subprocess.run(
+            [*SHOPFLOOR, "run", CELL, "--sim-agents", "--cycles", "2", "--time-scale", "0.05",
+             "--json", "--journal", str(tmp_path / f"{name}.journal"), *extra, *bus],
+            cwd=REPO, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stderr[-2000:]
+        return json.loads(done.stdout)
+
+    def ended(page, report: dict) -> None:
+        page.wait_for_function(f"document.querySelector('#run-id .value').textContent === "
+                               f"{json.dumps(report['run_id'])} && document.querySelector("
+                               "'#daemon').dataset.status === 'exited'", timeout=WAIT_MS)
+
+    try:
+        url = json.loads(read_line(dashboard, 30))["url"]
+        with chromium_page(WIDTHS[0], 1000) as page:
+            page.goto(f"{url}/cell/paper_cell")
+            page.wait_for_selector("#daemon.waiting", timeout=WAIT_MS)
+            first = run("first", "--inject", "robot1:fail:2")
+            ended(page, first)
+            second = run("second", "--inject", "robot1:fail:2", "--inject", "robot2:fail:3")
+            assert len(second["replans"]) >= 2
+            ended(page, second)
+
+            # the second run alone: its plan version, its replans, its planned bars
+            assert card(page, "plan-version") == f"v{second['plan_versions']}"
+            assert page.locator("#replans tbody tr").count() == len(second["replans"])
+            shown(page, ".vis-item.planned")
+            cycle = float(card(page, "cycle-time").split()[0])
+            assert cycle <= second["timing"]["execution_s"] + 1.0  # one run's parts, one run's time
+            banner = page.locator("#daemon")
+            assert banner.inner_text().startswith("finished: goal reached")
+            assert "goal reached; goal reached" not in banner.inner_text()
+            assert "finished" in banner.get_attribute("class")  # calm, not the red "gone"
+            assert "gone" not in banner.get_attribute("class")
+            ages = page.evaluate(AGES)
+            time.sleep(1.5)
+            assert page.evaluate(AGES) == ages  # the run is over: its beats do not go stale
+            assert page.locator("#agents td.stale").count() == 0
+            assert page.is_disabled("#pause")
+
+            for width in WIDTHS:
+                page.set_viewport_size({"width": width, "height": 1000})
+                page.click("#view-follow")
+                page.wait_for_timeout(300)
+                layout = page.evaluate(LAYOUT, list(SECTIONS))
+                assert layout["page"] <= width, layout  # no sideways scrolling
+                assert not layout["overlaps"], layout
+                assert not layout["off"], layout
+                assert not layout["cut"], layout
+                assert layout["gantt"] > 100, layout  # the Gantt is a chart, not a line
+                labels = page.evaluate(CUT_LABELS)
+                assert labels["shown"] > 0, f"{width} px: Follow now shows an empty Gantt"
+                assert not labels["cut"], f"{width} px: labels cut: {labels['cut']}"
+                page.click("#view-fit")
+                page.wait_for_timeout(300)
+                assert not page.evaluate(MARKERS_OVERLAP), f"{width} px: replan markers overlap"
+                page.screenshot(path=str(tmp_path / f"dashboard-{width}.png"), full_page=True)
+
+            # the first run is history: chosen, it shows read-only with its own replan
+            page.set_viewport_size({"width": WIDTHS[0], "height": 1000})
+            page.select_option("#run-choice", first["run_id"])
+            page.wait_for_function("document.querySelector('#daemon').dataset.status === 'past'",
+                                   timeout=WAIT_MS)
+            assert card(page, "run-id") == first["run_id"]
+            assert card(page, "plan-version") == f"v{first['plan_versions']}"
+            assert page.locator("#replans tbody tr").count() == len(first["replans"])
+            assert "read-only" in page.inner_text("#daemon")
+            assert page.is_disabled("#pause") and page.is_disabled("#order-add")
+            page.select_option("#run-choice", "")
+            page.wait_for_function(f"document.querySelector('#run-id .value').textContent === "
+                                   f"{json.dumps(second['run_id'])}", timeout=WAIT_MS)
+    finally:
+        stop(dashboard)

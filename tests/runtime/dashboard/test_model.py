@@ -189,3 +189,83 @@ def test_an_action_seen_before_its_plan_is_filled_in_when_the_plan_comes():
     action = view.snapshot()["actions"][aid]
     assert (action["action"], action["agents"]) == ("move", ["robot1"])
     assert view.snapshot()["agents"]["robot1"]["state"] == "busy"
+
+
+def state_of(run_id: str, version: int = 1) -> dict:
+    return {"cell": CELL.name, "run_id": run_id, "plan_version": version, "done": 1, "total": 2,
+            "goal": [["finished_part", "storage_3"]],
+            "state": [["at", "base_1", "storage_3"], ["kind", "base_1", "finished_part"]]}
+
+
+def test_runs_one_after_another_are_kept_apart_and_earlier_ones_kept_as_history():
+    clock = Clock()
+    view = CellView(CELL, clock)
+    deltas: list[dict] = []
+    view.listen(lambda rev, text: deltas.append(json.loads(text)))
+    first, second = "r00000000a1", "r00000000b2"
+    view.apply_daemon([f"shopfloor/{CELL.name}/daemon/host-1"])
+    view.apply(plan(1, 1000.0))
+    view.apply(event("plan", 1000.0, plan_version=1, trigger="start", cost=1.5, proven=True))
+    view.apply_state(state_of(first))
+    view.apply(Heartbeat(cell=CELL.name, agent="robot1", seq=1))
+    view.apply(event("dispatch", 1001.0, action_id=f"{first}-v1s0", step=0, what="robot1 picks"))
+    view.apply(event("done", 1001.5, action_id=f"{first}-v1s0", result="failed", agents=["robot1"],
+                     reason="injected failure", what="robot1 picks", action_version=1))
+    view.apply(event("replan", 1001.6, trigger="failure", detail="x", outcome="adopted"))
+    view.apply(plan(2, 1001.7))
+    view.apply(event("plan", 1001.7, 2, plan_version=2, trigger="failure", cost=2.0))
+    clock.now = 1010.0
+    view.apply(event("finished", 1010.0, 2, reason="goal reached", goal_reached=True))
+    assert view.snapshot()["daemon"]["detail"] == "finished: goal reached"  # said once
+    clock.now = 1011.0
+    view.apply_daemon([])  # it exited: a calm end, and the heartbeat ages stop there
+    ended = view.snapshot()
+    assert ended["daemon"]["status"] == DaemonStatus.EXITED
+    assert not view.metrics()["daemon_up"]
+    clock.now = 1500.0
+    assert view.snapshot()["agents"]["robot1"]["heartbeat_age"] == 11.0
+    assert view.metrics()["heartbeat_age"]["robot1"] == 11.0
+
+    # the next run: its first plan starts an empty view, sent to the pages whole
+    view.apply_daemon([f"shopfloor/{CELL.name}/daemon/host-2"])
+    view.apply(plan(1, 1501.0))
+    assert "snapshot" in deltas[-2] and deltas[-2]["snapshot"]["replans"] == {}
+    view.apply(event("plan", 1501.0, plan_version=1, trigger="start", cost=1.5, proven=True))
+    view.apply_state(state_of(second))
+    now = view.snapshot()
+    assert now["run"]["run_id"] == second and now["run"]["plan_version"] == 1
+    assert list(now["plans"]) == ["1"] and now["plans"]["1"]["steps"]  # planned bars: its own
+    assert now["actions"] == {} and now["replans"] == {} and now["run"]["finished"] is None
+    assert [e["kind"] for e in now["events"]] == ["plan"]
+    assert now["daemon"]["status"] == DaemonStatus.RUNNING
+    assert view.metrics()["actions"] == {} and view.metrics()["replans"] == {}
+    (past,) = now["history"]
+    assert (past["run_id"], past["outcome"], past["goal_reached"]) == (
+        first, "finished: goal reached", True)
+    kept = view.past_run(first)
+    assert kept["past"] and kept["run"]["plan_version"] == 2 and len(kept["replans"]) == 1
+    assert list(kept["actions"]) == [f"{first}-v1s0"]
+    assert view.past_run("r0000000000") is None
+
+    # a late answer from the run that is over changes nothing
+    view.apply_state(state_of(first, 2))
+    assert view.snapshot()["run"]["run_id"] == second
+
+
+def test_a_run_met_only_by_its_actions_is_told_apart_too():
+    view = CellView(CELL, Clock())
+    first, second = "r00000000a1", "r00000000b2"
+    view.apply(event("dispatch", 1000.0, action_id=f"{first}-v3s0", step=0, version=3, what="a"))
+    assert view.snapshot()["run"]["run_id"] == first
+    view.apply(event("dispatch", 1100.0, action_id=f"{second}-v1s0", step=0, what="b"))
+    snap = view.snapshot()
+    assert snap["run"]["run_id"] == second and list(snap["actions"]) == [f"{second}-v1s0"]
+    assert [r["run_id"] for r in snap["history"]] == [first]
+
+
+def test_a_run_that_did_not_reach_its_goal_says_so():
+    view = CellView(CELL, Clock())
+    view.apply(event("finished", 1000.0, reason="cancelled", goal_reached=False))
+    assert view.snapshot()["daemon"]["detail"] == "finished: cancelled; goal NOT reached"
+    view.apply(event("finished", 1000.0, reason="cancelled", goal_reached=True))
+    assert view.snapshot()["daemon"]["detail"] == "finished: cancelled; goal reached"
