@@ -4,7 +4,8 @@ background, neither of them holding up the dispatcher's loop.
 `QuickJob` runs `replan` on a thread with a short budget (`quick`, about a second): the
 valid plan it finds is adopted at once. When none is found in that budget (which proves
 nothing), it tries again with four times the budget, up to the full one; the planner's
-cache of solved goal units makes each attempt take up where the last stopped.
+cache of solved goal units makes each attempt take up where the last stopped. Cancelling it
+kills the planner process its attempt waits for, and it starts no other.
 
 `Background` continues from the same start state with the full budget when the adopted plan
 is not proven optimal. It runs `solve` in a child process (`python -m runtime.exec.anytime`)
@@ -32,6 +33,7 @@ from runtime.cell.model import Cell
 from runtime.errors import NoPlanError, PlanningError
 from runtime.exec.knowledge import KnowledgeBase
 from runtime.exec.replan import Decision, ReplanOutcome, replan
+from runtime.planning.backends.base import end_planners
 from runtime.planning.plan import Plan, PlanStep
 from runtime.planning.task import State, Unit
 
@@ -90,8 +92,10 @@ class QuickJob:
         return self.decision is not None
 
     def cancel(self) -> None:
-        """Make no further attempt (the one running ends at its own budget)."""
+        """Make no further attempt, and end the running one's planner processes at once (a
+        cancelled plan is moot, and a planner must not outlive the daemon); from any thread."""
         self._cancelled.set()
+        end_planners(self._thread)
 
     def wait(self, timeout: float) -> bool:
         self._thread.join(timeout)

@@ -15,8 +15,6 @@ the earlier journal aside only once the lock, the bus and the token are its own.
 
 from __future__ import annotations
 
-import os
-import signal
 import threading
 import time
 from collections.abc import Callable
@@ -38,6 +36,7 @@ from runtime.signals import Shutdown
 AUTO = "auto"
 # Run-ending reasons that leave the run unfinished in the journal (a restart resumes it).
 INTERRUPTED = ("stopped by signal", "stopped", "dispatcher failed")
+STOP_GRACE = 5.0  # s: a stopped loop ends within a step; past this, close() goes on anyway
 
 
 @dataclass(frozen=True)
@@ -211,8 +210,8 @@ class Daemon:
         worker.start()
         if stop.wait(until=lambda: not worker.is_alive()):
             reason = "stopped by signal"
-            d.stop()
-            _end_planning(worker)
+            d.stop()  # ends the planner processes at once, and the loop at its next step
+            worker.join(STOP_GRACE)  # so that close() comes after the loop's last step
         else:
             reason = outcome.get("reason", "dispatcher failed")
         if reason.startswith(INTERRUPTED):
@@ -292,28 +291,3 @@ def _keep_earlier_run(path: Path) -> None:
     else:
         raise ShopfloorError(f"{path}: cannot find a free name to keep the earlier run under")
     path.rename(kept)
-
-
-def _end_planning(worker: threading.Thread, seconds: float = 2.0) -> None:
-    """After a signal: give the worker a moment to stop; if it is still busy (planning),
-    end the planner processes it started, so nothing outlives the daemon."""
-    worker.join(0.3)
-    end = time.monotonic() + seconds
-    while worker.is_alive() and time.monotonic() < end:
-        for pid in _children():
-            try:
-                os.kill(pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-        worker.join(0.1)
-
-
-def _children() -> set[int]:
-    """This process's child processes (the planner's search, when one runs)."""
-    pids: set[int] = set()
-    for path in Path(f"/proc/{os.getpid()}/task").glob("*/children"):
-        try:
-            pids |= {int(p) for p in path.read_text().split()}
-        except OSError:
-            continue  # the thread ended meanwhile
-    return pids

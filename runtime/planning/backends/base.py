@@ -7,7 +7,9 @@ import os
 import re
 import signal
 import subprocess
+import threading
 import time
+import weakref
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from enum import StrEnum
@@ -72,28 +74,64 @@ class Run:
     killed: bool  # stopped at the deadline
 
 
+# The planner processes `run_until` runs now, each with the thread waiting for it, and the
+# threads whose planning was ended: a thread that is not the planner's (the daemon ending, a
+# quick plan cancelled) ends them at once instead of waiting for their deadline.
+_lock = threading.Lock()
+_running: dict[subprocess.Popen, threading.Thread] = {}
+_ended: weakref.WeakSet[threading.Thread] = weakref.WeakSet()
+_REAP_S = 2.0  # a killed planner is reaped within this (SIGKILL cannot be caught)
+
+
 def run_until(cmd: list[str], deadline: float, cwd: str | os.PathLike, stdin=subprocess.DEVNULL) -> Run:
     """Run `cmd` and kill it, with every process it started, at `deadline` (time.monotonic()).
 
     Planners' own limits count CPU time or apply per sub-process; this one is wall-clock and
     covers the whole process group, so a caller's time limit holds to a fraction of a second.
+    On a thread whose planning `end_planners` ended, it runs nothing and returns killed.
     """
-    proc = subprocess.Popen(cmd, cwd=cwd, stdin=stdin, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, errors="replace",
-                            start_new_session=True)
+    me = threading.current_thread()
+    with _lock:  # so that `end_planners` sees every process started before it
+        if me in _ended:
+            return Run(-signal.SIGKILL, "", "", True)
+        proc = subprocess.Popen(cmd, cwd=cwd, stdin=stdin, stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, errors="replace",
+                                start_new_session=True)
+        _running[proc] = me
     try:
         out, err = proc.communicate(timeout=max(deadline - time.monotonic(), 0.0))
-        return Run(proc.returncode, out, err, False)
+        return Run(proc.returncode, out, err, proc.returncode == -signal.SIGKILL and me in _ended)
     except subprocess.TimeoutExpired:
-        with contextlib.suppress(ProcessLookupError):
-            os.killpg(proc.pid, signal.SIGKILL)
+        _kill(proc)
         out, err = proc.communicate()  # what it printed before the kill
         return Run(proc.returncode, out, err, True)
     finally:
         if proc.poll() is None:  # interrupted (e.g. KeyboardInterrupt): leave nothing behind
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(proc.pid, signal.SIGKILL)
+            _kill(proc)
             proc.wait()
+        with _lock:
+            _running.pop(proc, None)
+
+
+def end_planners(thread: threading.Thread) -> None:
+    """End `thread`'s planning from another thread: kill the planner it waits for (with every
+    process that one started) and refuse it any other. The planner is reaped when this
+    returns (unless reaping takes over two seconds)."""
+    with _lock:
+        _ended.add(thread)
+        procs = [proc for proc, owner in _running.items() if owner is thread]
+    for proc in procs:
+        if proc.returncode is None:  # not reaped yet: its group is still its own
+            _kill(proc)
+    for proc in procs:
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            proc.wait(_REAP_S)
+
+
+def _kill(proc: subprocess.Popen) -> None:
+    """SIGKILL the process group `proc` leads (run_until starts each in a session of its own)."""
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, signal.SIGKILL)
 
 
 _STEP = re.compile(r"^\s*(?:[\d.]+\s*:\s*)?\(([^)]*)\)")

@@ -122,19 +122,40 @@ def running(pid: int) -> bool:
     return state != "Z"
 
 
-def test_sigterm_during_a_long_first_plan_ends_the_daemon_promptly(tmp_path, free_port):
+def searching(pids: set[int]) -> bool:
+    """Whether one of `pids` is Fast Downward's search (after the translator, the long part)."""
+    for pid in pids:
+        try:
+            if Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[0].endswith(b"/downward"):
+                return True
+        except OSError:
+            continue
+    return False
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT], ids=["SIGTERM", "SIGINT"])
+def test_sigterm_during_a_long_first_plan_ends_the_daemon_promptly(tmp_path, free_port, signum):
     journal = tmp_path / "cell.journal"
     # Monolithic A* on three cycles does not finish within its 120 s.
     proc = start_daemon(tmp_path, journal, "--listen", endpoint(free_port()), "--sim-agents",
                         "--cycles", "3", "--planner", "fd-mono", "--time-limit", "120",
                         name="run")
-    planners: set[int] = set()
+    planners: set[int] = set()  # every planner process seen, the translator's and the search's
+
+    def seen() -> set[int]:
+        planners.update(children(proc.pid))
+        return planners
+
+    def ended() -> bool:
+        seen()  # the planners it may start meanwhile count too
+        return proc.poll() is not None
+
     try:
         wait_until(lambda: journal.exists() and replay(journal), 60, "the run's start")
-        wait_until(lambda: children(proc.pid), 30, "the planner process")
-        planners = children(proc.pid)
+        wait_until(lambda: searching(seen()), 60, "the planner's search process")
         began = time.monotonic()
-        proc.send_signal(signal.SIGTERM)
+        proc.send_signal(signum)
+        wait_until(ended, 30, "the daemon to end")
         report = finished(proc, timeout=30)
         took = time.monotonic() - began
     finally:
@@ -142,7 +163,8 @@ def test_sigterm_during_a_long_first_plan_ends_the_daemon_promptly(tmp_path, fre
         for pid in planners:  # had the daemon left one behind, the test must not
             if running(pid):
                 os.kill(pid, signal.SIGKILL)
-    print(f"SIGTERM during planning: exit {proc.returncode} after {took:.2f} s")
+    print(f"{signal.Signals(signum).name} during planning: exit {proc.returncode} after "
+          f"{took:.2f} s, {len(planners)} planner processes seen")
     assert took < 5.0 and report["reason"] == "stopped by signal" and report["executed"] == []
     assert not any(running(pid) for pid in planners), "the planner was left running"
     code, verdict = journal_check(journal)
