@@ -9,7 +9,7 @@ import math
 from pathlib import Path
 
 from runtime.cell.model import Cell
-from runtime.cli._common import open_cell
+from runtime.cli._common import open_cell, positive_int
 from runtime.errors import ShopfloorError
 from runtime.planning.costs import CostModel, cost_table
 from runtime.planning.plan import describe
@@ -22,7 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("validate", help="check a cell file and summarize it",
                        description="Load a cell, check every field, and summarize it. "
                        "Bad input exits with code 2 and names the file, field and problem.")
-    p.add_argument("cell", help="cell directory (holding cell.yaml) or YAML file")
+    p.add_argument("cell")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(handler=cmd_validate)
 
@@ -44,18 +44,26 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "durative actions, fluents).")
     p.add_argument("cell")
     p.add_argument("--out", required=True, help="directory to write into")
-    p.add_argument("--cycles", type=int, default=1, help="production cycles (default 1)")
+    p.add_argument("--cycles", type=positive_int, default=1,
+                   help="production cycles: the cell's goal N times over (default 1)")
     p.add_argument("--computed", action="store_true", help="costs without pinned terms")
     p.set_defaults(handler=cmd_pddl)
 
     p = sub.add_parser("plan", help="find a cost-optimal plan and its schedule",
                        description="Plan the cell's goal for N cycles and lift the plan to a "
-                       "parallel schedule. fd-opt (default) plans unit by unit with optimal A* "
-                       "and proves optimality with a flow lower bound; fd-mono is plain A* on "
-                       "the whole task; lama is anytime; popf needs a popf binary on PATH.")
+                       "parallel schedule. fd-opt (default) is anytime: its first valid plan "
+                       "comes from the flow relaxation's own solution or a greedy search, then "
+                       "unit-by-unit A* improves it within the time limit; the best plan found "
+                       "is printed with its sound lower bound and the gap, 'optimal' only where "
+                       "the bound proves it. fd-mono is plain A* on the whole task; lama is "
+                       "anytime LAMA; popf needs a popf binary on PATH. Exit 3: proven that no "
+                       "plan exists; exit 6: no valid plan found within the time limit.")
     p.add_argument("cell")
-    p.add_argument("--cycles", type=int, default=1, help="production cycles (default 1)")
-    p.add_argument("--planner", choices=PLANNERS, default="fd-opt")
+    p.add_argument("--cycles", type=positive_int, default=1,
+                   help="production cycles: the cell's goal N times over (default 1)")
+    p.add_argument("--planner", choices=PLANNERS, default="fd-opt",
+                   help="fd-opt (default): optimal, proven with a lower bound; fd-mono: plain "
+                   "optimal A*; lama: anytime, not optimal; popf: temporal, needs popf on PATH")
     p.add_argument("--objective", choices=OBJECTIVES, default="cost",
                    help="cost (default): cost-optimal, the shortest schedule among equally "
                    "cheap allocations; makespan: the shortest schedule unit by unit, at any "
@@ -68,12 +76,6 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--gantt", metavar="FILE", help="draw the schedule (.png or .svg)")
     p.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     p.set_defaults(handler=cmd_plan)
-
-
-def _cycles(args: argparse.Namespace) -> int:
-    if args.cycles < 1:
-        raise ShopfloorError(f"--cycles must be at least 1, got {args.cycles}")
-    return args.cycles
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
@@ -94,7 +96,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
     robots = sum(a.is_robot for a in cell.agents.values())
     goal = ", ".join(f"{g.count} {g.kind} at {g.at}" for g in cell.goal)
     print(f"{cell.name}: valid ({cell.source})")
-    print(f"  agents     {len(cell.agents)} ({robots} robots, {len(cell.agents) - robots} humans): "
+    print(f"  agents     {len(cell.agents)} ({_count(robots, 'robot')}, "
+          f"{_count(len(cell.agents) - robots, 'human')}): "
           f"{', '.join(cell.agents)}")
     print(f"  places     {len(cell.locations)} locations, {len(cell.paths)} paths")
     parts = [f"{k} {p.weight:g} kg at {' or '.join(p.supply)}" for k, p in cell.parts.items()]
@@ -103,6 +106,11 @@ def cmd_validate(args: argparse.Namespace) -> int:
     print(f"  goal       {goal} per cycle")
     print(f"  pinned     {len(cell.pins)} term overrides")
     return 0
+
+
+def _count(n: int, thing: str) -> str:
+    """'1 robot', '2 robots'."""
+    return f"{n} {thing}{'' if n == 1 else 's'}"
 
 
 def _fmt(v: float | str, decimals: int = 6) -> str:
@@ -162,7 +170,9 @@ def cmd_costs(args: argparse.Namespace) -> int:
         print(f"  {' guides '.join(t['agents'])} placing {t['kind']} at {t['place']}: "
               f"C_P {_fmt(t['C_P'])} x mean({members}) = {_fmt(t['total'])}")
     print("\nTERMS (* pinned; pick/place rows are merged where they agree)")
-    print(f"  {'agent':<8} {'action':<10} {'place':<10} " +
+    wide = max(len(w) for w in ("agent", *cell.agents))  # columns as wide as their names
+    room = max(len(w) for w in ("place", *cell.locations, *cell.paths))
+    print(f"  {'agent':<{wide}} {'action':<10} {'place':<{room}} " +
           " ".join(f"{t:>7}" for t in ("F_S", "F_I", "F_R", "R_R", "C_I", "C_S")) +
           "    total  D (g: cell file, m: capability map)")
     for e in doc["entries"]:
@@ -176,7 +186,8 @@ def cmd_costs(args: argparse.Namespace) -> int:
         if e["D"]:
             tag = "m" if e["D"]["source"] == "capability map" else "g"
             d = "  " + ",".join(_fmt(v) for v in e["D"]["values"]) + f" {tag}"
-        print(f"  {e['agent']:<8} {action:<10} {e['place']:<10} {terms} {_fmt(e['total']):>8}{d}")
+        print(f"  {e['agent']:<{wide}} {action:<10} {e['place']:<{room}} {terms} "
+              f"{_fmt(e['total']):>8}{d}")
     return 0
 
 
@@ -184,7 +195,7 @@ def cmd_pddl(args: argparse.Namespace) -> int:
     from runtime.planning.pddl import domain, problem, task_scale
 
     cell = open_cell(args.cell)
-    cycles = _cycles(args)
+    cycles = args.cycles
     state, units = initial_state(cell, cycles), goal_units(cell, cycles)
     model = CostModel(cell, computed=args.computed)
     bindings = bind_units(cell, state, units)
@@ -212,7 +223,10 @@ def plan_document(cell: Cell, plan, sched) -> dict:
         "optimal": plan.optimal,
         "total_cost": round(plan.total_cost, 6),
         "lower_bound": None if plan.lower_bound is None else round(plan.lower_bound, 6),
-        "makespan": sched.makespan, "seconds": round(plan.seconds, 3), "detail": plan.detail,
+        "gap": None if plan.gap is None else round(plan.gap, 6),
+        "makespan": sched.makespan, "seconds": round(plan.seconds, 3),
+        "first_plan_seconds": None if plan.first_seconds is None else round(plan.first_seconds, 3),
+        "source": plan.source, "detail": plan.detail,
         "steps": [{"index": s.index, "action": s.action, "paper_action": s.paper_action,
                    "agents": list(s.agents), "args": list(s.args), "cost": round(s.cost, 6),
                    "start": slots[s.index].start, "end": slots[s.index].end,
@@ -222,7 +236,7 @@ def plan_document(cell: Cell, plan, sched) -> dict:
 
 def cmd_plan(args: argparse.Namespace) -> int:
     cell = open_cell(args.cell)
-    cycles = _cycles(args)
+    cycles = args.cycles
 
     log = logging.getLogger("plan")
 
@@ -249,9 +263,11 @@ def cmd_plan(args: argparse.Namespace) -> int:
         print(f"  {s.index:>3}  {','.join(s.agents):<16} {s.action:<10} {_fmt(s.cost):>9} "
               f"{sl.start:>7.1f} {sl.end:>7.1f}  {describe(s)}")
     bound = "none" if plan.lower_bound is None else _fmt(plan.lower_bound)
-    status = "optimal (proven)" if plan.optimal else f"not proven optimal (bound {bound})"
+    status = "optimal (proven)" if plan.optimal else \
+        f"not proven optimal (bound {bound}, gap {'-' if plan.gap is None else _fmt(plan.gap)})"
+    first = "" if plan.first_seconds is None else f", first valid plan at {plan.first_seconds:.2f} s"
     print(f"total cost {_fmt(plan.total_cost)}, {status}; makespan {sched.makespan:g} s "
           f"(sequential {sum(cell.duration(s.action) for s in plan.steps):g} s); "
-          f"planned in {plan.seconds:.2f} s")
+          f"planned in {plan.seconds:.2f} s{first}, by {plan.source or plan.planner}")
     print(f"  {plan.detail}")
     return 0

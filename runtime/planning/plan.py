@@ -47,10 +47,17 @@ class Plan:
     detail: str = ""
     bindings: dict[int, str] = field(default_factory=dict)  # goal unit index -> part
     objective: str = "cost"  # what chose among equally valid plans (see solve.OBJECTIVES)
+    source: str = ""  # the search that found these steps (see solve.py)
+    first_seconds: float | None = None  # when the first valid plan of the call was found
 
     @property
     def total_cost(self) -> float:
         return sum(s.cost for s in self.steps)
+
+    @property
+    def gap(self) -> float | None:
+        """How far the cost may be above the optimum: cost less the sound lower bound."""
+        return None if self.lower_bound is None else max(0.0, self.total_cost - self.lower_bound)
 
 
 def validate(task: Task, steps: Iterable[Step]) -> tuple[list[PlanStep], State]:

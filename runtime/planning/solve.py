@@ -83,15 +83,17 @@ def solve(cell: Cell, state: State, units: list[Unit], *, planner: str = "fd-opt
           progress: Progress | None = None, objective: str = "cost",
           relaxation_first: bool = False) -> Plan:
     """Plan from `state` to every unit of `units` within `time_limit` seconds of wall-clock
-    time, every sub-call included. Raises NoPlanError when no plan exists, PlanningError when
-    none was found in time or the planner cannot run.
+    time, every sub-call included: the best valid plan found by then, with its sound lower
+    bound (`Plan.lower_bound`, `Plan.gap`) and `optimal` only where the bound proves it.
+    Raises NoPlanError when a proof says no plan exists, PlanningError when no valid plan was
+    found in time or the planner cannot run.
 
     `objective` (fd-opt only): `cost` finds a cost-optimal plan and breaks ties by makespan;
     `makespan` and `balanced` trade cost for a shorter schedule (see `_choose`).
 
-    `relaxation_first` (fd-opt, `cost`): try the flow relaxation's own solution before any
-    search; where it can be carried out it is proven optimal in a fraction of a second (what a
-    replan on a running floor wants), though without the makespan tie-break."""
+    `relaxation_first` (fd-opt, `cost`): return the flow relaxation's own solution as soon as
+    it is proven optimal, without the makespan tie-break (what a replan on a running floor
+    wants: a proven plan in a fraction of a second)."""
     start = time.monotonic()
     deadline = start + time_limit
     if planner not in PLANNERS:
@@ -109,14 +111,12 @@ def solve(cell: Cell, state: State, units: list[Unit], *, planner: str = "fd-opt
     if cause:
         raise NoPlanError("no plan", cause)
     full = build_task(cell, model, state, [(u, bindings[i]) for i, u in enumerate(units)])
-    if relaxation_first and planner == "fd-opt" and objective == "cost":
-        plan = _relaxation_plan(cell, model, full, state, units, deadline, say)
-        if plan is not None:
+    if planner == "fd-opt":
+        plan = _anytime(cell, model, full, state, units, dict(bindings), start, deadline,
+                        time_limit, say, objective, relaxation_first)
+        if plan.optimal and relaxation_first:
             plan.seconds = time.monotonic() - start
             return plan
-    if planner == "fd-opt":  # it binds each unit to the part from the source it chose
-        plan = _by_unit(cell, model, state, units, dict(bindings), deadline, time_limit, say,
-                        objective)
     else:
         backend = Popf(cell.execution.durations) if planner == "popf" else FastDownward()
         reason = backend.available()
@@ -126,6 +126,7 @@ def solve(cell: Cell, state: State, units: list[Unit], *, planner: str = "fd-opt
         result = backend.solve(full, deadline - time.monotonic(), optimal=planner == "fd-mono")
         plan = _result_plan(full, result, planner, cell, model, state, units, time_limit)
         plan.bindings = bindings
+        plan.first_seconds = time.monotonic() - start
     plan.objective = objective
     # The plain relaxation first: where its own solution can be carried out, that plan meets
     # it and the case split of the openings (more programs) is not needed. A plan chosen for
@@ -141,7 +142,8 @@ def solve(cell: Cell, state: State, units: list[Unit], *, planner: str = "fd-opt
             if walked is not None and _better(walked, plan, objective, cell):
                 say(f"bound: the relaxation's own solution is a plan, cost "
                     f"{walked.total_cost:.6f} (was {plan.total_cost:.6f})")
-                walked.lower_bound = plan.lower_bound
+                walked.lower_bound, walked.first_seconds = plan.lower_bound, plan.first_seconds
+                walked.source = "flow relaxation"
                 _settle(walked, flow.value, "the flow lower bound")
                 plan = walked
     left = deadline - time.monotonic()
@@ -156,7 +158,8 @@ def solve(cell: Cell, state: State, units: list[Unit], *, planner: str = "fd-opt
             other = _result_plan(full, mono, planner, cell, model, state, units, time_limit,
                                  bound_holds=_interchangeable(cell, state, units))
             if other.total_cost < plan.total_cost:  # exact costs decide, not A*'s integers
-                other.bindings = bindings
+                other.bindings, other.source = bindings, "monolithic A*"
+                other.first_seconds = plan.first_seconds
                 _settle(other, plan.lower_bound, "the flow lower bound")
                 plan = other
         if _interchangeable(cell, state, units):  # else it bounds only plans of `bindings`
@@ -165,6 +168,86 @@ def solve(cell: Cell, state: State, units: list[Unit], *, planner: str = "fd-opt
         bound = "none" if plan.lower_bound is None else f"{plan.lower_bound:.6f}"
         plan.detail = f"not proven optimal: cost {plan.total_cost:.6f}, lower bound {bound}"
     plan.seconds = time.monotonic() - start
+    return plan
+
+
+def _anytime(cell: Cell, model: CostModel, full: Task, state: State, units: list[Unit],
+             bindings: dict[int, str], start: float, deadline: float, time_limit: float,
+             say: Progress, objective: str, relaxation_first: bool) -> Plan:
+    """fd-opt's plan: the first valid plan from the fastest source, then improved within the
+    time left. A plan found is never withheld for want of time to improve it.
+
+    1. `cost`: the flow relaxation's own solution carried out as a plan (`_relaxation_plan`,
+       a second or two on any cell); where it meets its bound it is optimal at once.
+    2. Without a plan yet: one greedy search per goal unit (`_by_unit(greedy=True)`), a
+       fraction of a second per unit on every cell we have met.
+    3. Then the unit-by-unit A* (`_by_unit`), which breaks ties by makespan and serves the
+       time objectives; its plan replaces the one in hand when the objective prefers it. Once
+       a proven plan is in hand it gets only a tie-break budget; if it runs out of time, the
+       plan in hand stands.
+    """
+    plan, lp = None, None
+    if objective == "cost":
+        plan, lp = _relaxation_plan(cell, model, full, state, units, deadline, say)
+        if plan is not None and plan.optimal and relaxation_first:
+            return _first(plan, start)
+    if plan is None:
+        say("fd-opt: a first plan by greedy search, unit by unit")
+        try:
+            plan = _by_unit(cell, model, state, units, dict(bindings), deadline, time_limit, say,
+                            objective, greedy=True)
+        except NoPlanError:
+            raise
+        except PlanningError as err:  # no plan in time: A* may still find one
+            say(f"fd-opt: greedy: {err}")
+    if plan is not None:
+        _first(plan, start)
+        if lp is not None:
+            _settle(plan, lp, "the flow lower bound")
+    left = deadline - time.monotonic()
+    # a proven plan gets only a tie-break budget: a shorter schedule at equal cost
+    until = min(deadline, time.monotonic() + max(1.0, 2 * (time.monotonic() - start))) \
+        if plan is not None and plan.optimal else deadline
+    if left <= 0:
+        if plan is None:
+            raise PlanningError(f"no plan found within {time_limit:g} s",
+                                "the time ran out before any search finished (not proven "
+                                "impossible)")
+        return plan
+    try:
+        searched = _by_unit(cell, model, state, units, dict(bindings), until, time_limit, say,
+                            objective)
+    except NoPlanError:
+        raise
+    except PlanningError as err:
+        if plan is None:
+            raise
+        say(f"fd-opt: unit-by-unit A* stopped ({err}); keeping the plan in hand")
+        return plan
+    if plan is None:
+        return _first(searched, start)
+    if plan.lower_bound is not None:
+        _settle(searched, plan.lower_bound, "the flow lower bound")
+    if objective != "cost" or _preferred(searched, plan, cell):
+        searched.first_seconds = plan.first_seconds
+        if objective == "cost":
+            _settle(searched, plan.lower_bound, "the flow lower bound")
+        return searched
+    return plan
+
+
+def _preferred(plan: Plan, than: Plan, cell: Cell) -> bool:
+    """For `cost`: whether `plan` is cheaper than `than`, or as cheap and no longer."""
+    if gap_closed(plan.total_cost, than.total_cost) and gap_closed(than.total_cost,
+                                                                    plan.total_cost):
+        return schedule(cell, plan.steps).makespan <= schedule(cell, than.steps).makespan
+    return plan.total_cost < than.total_cost
+
+
+def _first(plan: Plan, start: float) -> Plan:
+    """Note when the call's first valid plan was found (kept by the plans that replace it)."""
+    if plan.first_seconds is None:
+        plan.first_seconds = time.monotonic() - start
     return plan
 
 
@@ -208,29 +291,32 @@ def _flow_bound(full: Task, state: State, units: list[Unit], upper: float | None
 
 
 def _relaxation_plan(cell: Cell, model: CostModel, full: Task, state: State, units: list[Unit],
-                     deadline: float, say: Progress) -> Plan | None:
-    """The flow relaxation's integral solution carried out as a plan, when that meets the
-    relaxation's bound: optimal without a search. Else None (the search goes on as usual).
+                     deadline: float, say: Progress) -> tuple[Plan | None, float | None]:
+    """The flow relaxation's integral solution carried out as a plan, and the linear
+    relaxation's value (a sound lower bound; None when there is none).
 
     The integral program caps the number of actions by a cost `cap` (taken generously from
     the linear relaxation, which takes milliseconds). Its value bounds every plan that costs
     at most `cap`; a real plan within `cap` that meets it is therefore optimal: any cheaper
-    plan would also be within `cap`, and not below the bound."""
+    plan would also be within `cap`, and not below the bound. A plan that does not meet it is
+    still a valid plan, the first one in hand."""
     say("bound: the flow relaxation first")
     linear = _flow_bound(full, state, units, None, deadline, say, False)
     # An infinite bound (the relaxation finds no plan) gives no cap: the search decides.
     if linear.value is None or math.isinf(linear.value) or time.monotonic() >= deadline:
-        return None
+        return None, None
     cap = 2 * linear.value + 1
     flow = _flow_bound(full, state, units, cap, deadline, say, False)
-    if not flow.walks:
-        return None
-    plan = _walked(cell, model, full, state, units, flow)
-    if plan is None or plan.total_cost > cap or not gap_closed(plan.total_cost, flow.value):
-        return None
-    say(f"bound: the relaxation's own solution is a plan, cost {plan.total_cost:.6f}")
-    _settle(plan, flow.value, "the flow lower bound")
-    return plan
+    plan = _walked(cell, model, full, state, units, flow) if flow.walks else None
+    if plan is None:
+        return None, linear.value
+    plan.source = "flow relaxation"
+    if plan.total_cost <= cap and flow.value is not None:
+        _settle(plan, flow.value, "the flow lower bound")
+    _settle(plan, linear.value, "the flow lower bound")
+    say(f"bound: the relaxation's own solution is a plan, cost {plan.total_cost:.6f}"
+        f"{' (optimal)' if plan.optimal else ''}")
+    return plan, max(linear.value, plan.lower_bound or 0.0)
 
 
 def _walked(cell: Cell, model: CostModel, full: Task, state: State, units: list[Unit],
@@ -255,8 +341,9 @@ def _walked(cell: Cell, model: CostModel, full: Task, state: State, units: list[
 
 def _by_unit(cell: Cell, model: CostModel, state: State, units: list[Unit],
              bindings: dict[int, str], deadline: float, time_limit: float, say: Progress,
-             objective: str) -> Plan:
-    """Plan goal units one at a time, each optimally, carrying the state forward.
+             objective: str, greedy: bool = False) -> Plan:
+    """Plan goal units one at a time, each optimally (A*; with `greedy`, by one greedy search
+    that stops at its first plan, and no other allocations), carrying the state forward.
 
     Parts of units already done stay out of later tasks, so from the third cycle on the tasks
     repeat up to part names; a repeated task reuses its plan instead of searching again (also
@@ -282,15 +369,15 @@ def _by_unit(cell: Cell, model: CostModel, state: State, units: list[Unit],
     def unit_plan(m: CostModel, j: int, leg: Unit, host: str, parts: set[str],
                   cap: float = math.inf) -> tuple[Task, dict, BackendResult]:
         sub, names = _canonical(build_task(cell, m, frontier.substate(parts), [(leg, host)]))
-        key = _key(sub)
+        key = (greedy, _key(sub))
         result = _SOLVED.get(key)
         if result is not None:
             _SOLVED.move_to_end(key)
             return sub, names, result
         left = min(deadline - time.monotonic(), cap)
-        result = FastDownward().solve(sub, left, optimal=True) if left > 0 else \
-            BackendResult(BackendStatus.TIMEOUT)
-        say(f"fd-opt: unit {j + 1}/{len(units)} ({leg.kind} at {leg.at}"
+        result = FastDownward(first_plan=greedy).solve(sub, left, optimal=not greedy) \
+            if left > 0 else BackendResult(BackendStatus.TIMEOUT)
+        say(f"fd-opt{' greedy' if greedy else ''}: unit {j + 1}/{len(units)} ({leg.kind} at {leg.at}"
             f"{'' if m is model else ', another allocation'}) {result.status} in "
             f"{result.seconds:.2f} s")
         if result.status in (BackendStatus.SOLVED, BackendStatus.UNSOLVABLE):  # both final
@@ -338,7 +425,7 @@ def _by_unit(cell: Cell, model: CostModel, state: State, units: list[Unit],
         host, parts, sub, names, result = min(
             solved, key=lambda s: sum(st.cost for st in _real(s[2], s[4].steps, s[3], 0)))
         first = next(c for h, c in candidates if h == host)
-        for agent in sorted({a for st in first for a in st.agents}):
+        for agent in sorted({a for st in first for a in st.agents} if not greedy else ()):
             if objective == "cost" and not _replaceable(agent, first, sub):
                 continue  # no equally cheap allocation without it: no tie to break
             if agent not in without:
@@ -357,12 +444,12 @@ def _by_unit(cell: Cell, model: CostModel, state: State, units: list[Unit],
         if last:
             frontier.retire(bindings[j])
     plan = Plan(steps, "fd-opt", False, None, time.monotonic() - start, frontier.state,
-                bindings=bindings)
+                bindings=bindings, source="greedy search" if greedy else "unit-by-unit A*")
     # One unit planned over interchangeable parts, every source searched: A*'s bound for it
     # bounds the whole task.
     if not steps:
         _settle(plan, 0.0, "the A* bound")
-    elif len(legs) == 1 and _interchangeable(cell, state, units, every_source=True):
+    elif not greedy and len(legs) == 1 and _interchangeable(cell, state, units, every_source=True):
         _settle(plan, bound, "the A* bound")
     return plan
 

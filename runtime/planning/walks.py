@@ -15,10 +15,15 @@ next action cannot be done yet (no part there yet, no guide there yet) waits. Co
 are chosen as the walk goes. When every walk completes, the steps form a valid plan whose cost
 is the solution's value; when the agents deadlock, there is no such plan and None says so (the
 caller keeps the plan it has). The caller validates the result like any other plan.
+
+Which of an agent's possible next edges it walks is a choice (an arm free at the jig may fetch
+the cap or the wheel first), and a bad one can deadlock walks that another order completes:
+`ORDERS` walks are tried, the first cheapest edge first, then seeded shuffles of the ties.
 """
 
 from __future__ import annotations
 
+import random
 from collections import defaultdict, deque
 from collections.abc import Mapping
 
@@ -28,6 +33,7 @@ from runtime.planning.plan import Step
 from runtime.planning.task import State, Task, locations, part_index, parts_in
 
 Node = tuple[str, str]  # (location, kind in hand)
+ORDERS = 16  # edge orders tried before the walks are given up as deadlocked
 
 
 class _Walker:
@@ -70,14 +76,33 @@ class _Walker:
 
 def plan_from_walks(task: Task, state: State, flow: FlowBound,
                     durations: Mapping[str, float]) -> list[Step] | None:
-    """The steps that carry out `flow`'s walks on `state`, or None when they deadlock (or its
-    solution is missing). `task` gives the statics (what each agent needs to know where).
+    """The steps that carry out `flow`'s walks on `state`, or None when they deadlock in
+    every one of `ORDERS` edge orders (or its solution is missing). `task` gives the statics
+    (what each agent needs to know where).
 
     The walks are simulated in time with the actions' `durations`: the next step is the one
     that can start soonest, each part is taken in the order it became ready, so the plan's
     order is one a schedule can follow without agents waiting on each other needlessly."""
     if not flow.walks:
         return None
+    for seed in range(ORDERS):
+        steps = _walk(task, state, flow, durations, seed)
+        if steps is not None:
+            return steps
+    return None
+
+
+def _walk(task: Task, state: State, flow: FlowBound, durations: Mapping[str, float],
+          seed: int) -> list[Step] | None:
+    """One simulation of the walks; `seed` 0 takes each agent's cheapest edge first, other
+    seeds break the order at random (reproducibly)."""
+    rng = random.Random(seed)
+    tie: dict[int, float] = {}
+
+    def order(e: Edge) -> tuple:
+        if seed:
+            tie.setdefault(id(e), rng.random())
+        return (e.path is not None, tie.get(id(e), e.cost))
     needs = {a[:3]: a[3] for a in task.static if a[0] in ("needs-pick", "needs-place")}
     knows = {(a[1], a[2]) for a in state if a[0] == "knows"}
     kinds, where = parts_in(state), locations(state)
@@ -167,13 +192,21 @@ def plan_from_walks(task: Task, state: State, flow: FlowBound,
         return any(other.left[k] and other.edges[k].guide == (w.agent, w.at)
                    for other in walkers.values() for k in other.left)
 
+    def spare(w: _Walker, stage: tuple[str, str, str, str]) -> bool:
+        """Whether a host for `stage` lies at its place that no other agent already holding
+        the part to mount on it will take first."""
+        host_kind, added, _, place = stage
+        claimed = sum(1 for o in walkers.values() if o is not w and o.at[1] == added and
+                      any(n and o.edges[k].stage == stage for k, n in o.left.items()))
+        return len(lying[(host_kind, place)]) > claimed
+
     def usable(w: _Walker, kind: str) -> bool:
         """Whether `w`, holding `kind`, has something left to do with it that it could do
         now: put it down, or mount it on a host that lies at the assembly place."""
         for k, n in w.left.items():
             e = w.edges[k]
             if n and e.tail[1] == kind and e.head[1] == NOTHING and e.path is None:
-                if e.stage is None or lying[(e.stage[0], e.stage[3])]:
+                if e.stage is None or spare(w, e.stage):
                     return True
         return False
 
@@ -186,7 +219,7 @@ def plan_from_walks(task: Task, state: State, flow: FlowBound,
         _, kind = e.head
         after = [w.edges[k] for k in w.out[e.head] if w.left[k] and w.edges[k].path is None]
         if kind != NOTHING:
-            return any(x.stage is None or lying[(x.stage[0], x.stage[3])] for x in after)
+            return any(x.stage is None or spare(w, x.stage) for x in after)
         return any(x.head[1] == NOTHING or (lying[(x.head[1], x.tail[0])] and
                                             usable(w, x.head[1])) for x in after)
 
@@ -202,7 +235,7 @@ def plan_from_walks(task: Task, state: State, flow: FlowBound,
                 if w.done or (patient and guiding(w)):
                     continue
                 # work where it stands before leaving
-                for e in sorted(w.options(), key=lambda e: (e.path is not None, e.cost)):
+                for e in sorted(w.options(), key=order):
                     found = step_for(w, e)
                     if found is not None and (not picky or worth_it(w, e)) and \
                             w.keeps_a_trail(e):

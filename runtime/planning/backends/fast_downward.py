@@ -3,7 +3,10 @@
 Optimal search is A* with landmark cost partitioning, Fast Downward's `seq-opt-bjolp` (on these
 tasks it expands more states than LM-cut but each far faster: 14x on a unit of the three-stage
 cell, and the three-cycle paper cell, out of LM-cut's reach in a minute, takes 7 s); the
-anytime alternative is LAMA (seq-sat-lama-2011), whose last plan is its best.
+anytime alternative is LAMA (seq-sat-lama-2011), whose last plan is its best; the fastest is
+one greedy search that stops at its first plan (`first_plan=True`: lazy greedy best-first on
+the FF and landmark heuristics with the real costs, LAMA's first iteration without its
+unit-cost transform), what a planner wants when it has no valid plan yet.
 
 Costs become integers (Fast Downward needs them) on a scale chosen per task
 (`pddl.cost_scale`): exact where the costs allow it, else rounded down, so that A*'s integer
@@ -32,6 +35,9 @@ _MARGIN = 0.3  # s before the deadline at which A* is asked to stop by itself
 # seq-opt-bjolp (driver/aliases.py), with a time limit
 _OPTIMAL = ("let(lmc, landmark_cost_partitioning(lm_reasonable_orders_hps(lm_merged([lm_rhw(),"
             "lm_hm(m=1)]))), astar(lmc, lazy_evaluator=lmc, max_time={budget:.3f}))")
+_FIRST = ("let(hlm, landmark_sum(lm_factory=lm_reasonable_orders_hps(lm_rhw()), pref=false), "
+          "let(hff, ff(), lazy_greedy([hff, hlm], preferred=[hff, hlm], reopen_closed=false, "
+          "max_time={budget:.3f})))")
 
 
 def driver() -> Path | None:
@@ -43,7 +49,13 @@ def driver() -> Path | None:
 
 
 class FastDownward(Backend):
+    """`optimal`: A*; else anytime LAMA, or with `first_plan` the greedy search that stops at
+    its first plan."""
+
     name: ClassVar[str] = "fast-downward"
+
+    def __init__(self, first_plan: bool = False) -> None:
+        self.first_plan = first_plan
 
     @classmethod
     def available(cls) -> str | None:
@@ -59,7 +71,10 @@ class FastDownward(Backend):
             (work / "domain.pddl").write_text(domain())
             scale, names = task_scale(task), names_for(task)
             (work / "problem.pddl").write_text(problem(task, "task", scale=scale, names=names))
-            run = _optimal(work, deadline) if optimal else _lama(work, deadline)
+            if optimal or self.first_plan:
+                run = _search(work, deadline, _OPTIMAL if optimal else _FIRST)
+            else:
+                run = _lama(work, deadline)
             text = _last_plan(work)
         seconds = time.monotonic() - start
         # Only A* with an admissible heuristic logs f-values that bound the optimum.
@@ -85,18 +100,19 @@ class FastDownward(Backend):
                              detail=f"Fast Downward exited with {run.returncode}: {' | '.join(tail)}")
 
 
-def _optimal(work: Path, deadline: float) -> Run:
-    """Optimal A*: Fast Downward's translator, then its search binary, both killed at the
-    deadline (the driver would add an interpreter and count CPU time, not wall time)."""
+def _search(work: Path, deadline: float, search: str) -> Run:
+    """One search (`search`, with a `{budget}` to fill in): Fast Downward's translator, then
+    its search binary, both killed at the deadline (the driver would add an interpreter and
+    count CPU time, not wall time)."""
     translate = run_until([sys.executable, "-m", "fast_downward.translate", "domain.pddl",
                            "problem.pddl", "--sas-file", "output.sas"], deadline, work)
     if translate.returncode != 0 or translate.killed:
         return translate
-    search = Path(driver()).parent / "builds" / "release" / "bin" / "downward"
-    # A* stops itself a little before the kill, so that its log ends with its best bound.
+    binary = Path(driver()).parent / "builds" / "release" / "bin" / "downward"
+    # The search stops itself a little before the kill, so that its log ends with its best bound.
     budget = max(deadline - time.monotonic() - _MARGIN, 0.01)
     with open(work / "output.sas") as sas:
-        return run_until([str(search), "--search", _OPTIMAL.format(budget=budget),
+        return run_until([str(binary), "--search", search.format(budget=budget),
                           "--internal-plan-file", "plan"], deadline, work, stdin=sas)
 
 

@@ -135,6 +135,6 @@ def test_the_relaxation_first_on_a_state_it_proves_hopeless():
     model = CostModel(cell, knowledge=knowledge_of(state))
     said = []
     assert _relaxation_plan(cell, model, task, state, units, time.monotonic() + 30,
-                            said.append) is None
+                            said.append) == (None, None)
     with pytest.raises(PlanningError):
         solve(cell, state, units, time_limit=30, relaxation_first=True)
