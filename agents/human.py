@@ -8,28 +8,93 @@ who is doing the work. How the order reaches the worker (speech, console, a scri
 from __future__ import annotations
 
 import argparse
+import secrets
 import threading
-from collections.abc import Iterable
+import time
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Protocol
 
 from agents.journal import ExecutionJournal, configured_journal
 from agents.protocol import Adapter, AgentConfig, Outcome, Report, serve
+from runtime.bus.evidence import Delivery, Finish, finish_problem
 from runtime.bus.interface import Bus
 from runtime.bus.messages import Command
 from runtime.errors import ShopfloorError
 
 PROBLEM_REASON = "worker reported a problem"
+TIMED_OUT = "the worker did not answer in time"
+
+
+class FinishRefused(ShopfloorError):
+    """A finish the rule does not let count; the message is for the worker."""
+
+
+class FinishGate:
+    """The finish rule (runtime.bus.evidence) at the worker's end, for one command.
+
+    The channel calls `deliver` at the moment the order is shown or spoken: that hands out
+    a fresh nonce and reports the delivery to the daemon. `finish` then turns the worker's
+    answer into a succeeded Outcome carrying its evidence, only for that delivery, dated
+    after it, from the worker's identity, once, and before `deadline`: the time the daemon
+    gives up on the order, counted from when the command arrived (monotonic s), so the HMI
+    closes an order before the daemon replans it away."""
+
+    def __init__(self, cmd: Command, report: Callable[[Delivery], None] | None = None,
+                 received: float | None = None) -> None:
+        self.cmd, self.agent = cmd, cmd.agent
+        self.timeout = cmd.timeout
+        self.deadline = (time.monotonic() if received is None else received) + cmd.timeout
+        self.delivery: Delivery | None = None
+        self._report = report or (lambda _delivery: None)
+        self._used: set[str] = set()
+        self._lock = threading.Lock()
+
+    def deliver(self, channel: str) -> Delivery:
+        """The order is being shown on `channel` now: its new nonce (an earlier delivery of
+        the same command, on another channel, no longer counts)."""
+        delivery = Delivery(secrets.token_hex(8), channel, time.time())
+        with self._lock:
+            self.delivery = delivery
+        self._report(delivery)
+        return delivery
+
+    def left(self) -> float:
+        """Seconds until the order times out (negative once it has)."""
+        return self.deadline - time.monotonic()
+
+    def finish(self, nonce: str | None, identity: str, *, at: float | None = None,
+               transcript: str | None = None, confidence: str | None = None) -> Outcome:
+        """The worker's finish for the order `nonce`, taken at `at` (UTC s, default now);
+        raises FinishRefused, saying why, if it does not count."""
+        with self._lock:
+            delivery = self.delivery
+            if delivery is None or nonce != delivery.nonce:
+                raise FinishRefused("that answer was for another order than the one shown")
+            finish = Finish(delivery.nonce, delivery.channel, identity, delivery.delivered,
+                            time.time() if at is None else at, transcript, confidence)
+            problem = finish_problem(delivery, finish, self.agent, self._used)
+            if problem is None and self.left() <= 0:
+                problem = "the order had already timed out"
+            if problem is not None:
+                raise FinishRefused(problem)
+            self._used.add(nonce)
+        return Outcome(True, evidence=finish.to_json())
+
+    def timed_out(self) -> Outcome:
+        """The failure an HMI answers with once `left()` ran out."""
+        return Outcome(False, f"{TIMED_OUT} ({self.timeout:.0f} s)")
 
 
 class Responder(Protocol):
     """Gives one order to the worker and blocks until they answer ("finish" or a problem).
 
-    A responder may also have `cancel()`, which the proxy calls on stop to end a pending
-    order early.
+    The order is delivered through `gate` (a gate of its own when None: a responder used
+    alone), and a finish counts only through it. A responder may also have `cancel()`,
+    which the proxy calls on stop to end a pending order early.
     """
 
-    def order(self, cmd: Command) -> Outcome: ...
+    def order(self, cmd: Command, gate: FinishGate | None = None) -> Outcome: ...
 
 
 class ScriptedResponder:
@@ -46,16 +111,18 @@ class ScriptedResponder:
         self._lock = threading.Lock()
         self._cancel = threading.Event()
 
-    def order(self, cmd: Command) -> Outcome:
+    def order(self, cmd: Command, gate: FinishGate | None = None) -> Outcome:
+        gate = gate or FinishGate(cmd)
         with self._lock:
             number = len(self.answers) + 1
             answer = "problem" if number in self.problem_at else "finish"
             self.answers.append(answer)
+        delivery = gate.deliver("scripted")
         if self._cancel.wait(cmd.duration if self.delay is None else self.delay):
             return Outcome(False, "order cancelled")
         if answer == "problem":
             return Outcome(False, PROBLEM_REASON)
-        return Outcome(True)
+        return gate.finish(delivery.nonce, gate.agent)
 
     def cancel(self) -> None:
         """End a pending order at once (the proxy is stopping)."""
@@ -63,19 +130,28 @@ class ScriptedResponder:
 
 
 class HumanProxy(Adapter):
-    """Adapter for a human worker: each command is one order through the responder.
-
-    An answer that comes after the daemon gave up on the order (its timeout) is still
-    journaled and published as the final status of the original action id."""
+    """Adapter for a human worker: each command is one order through the responder, given
+    through a FinishGate whose deliveries go to the daemon as progress statuses with their
+    evidence. The order's time runs from when its command arrived."""
 
     def __init__(self, bus: Bus, agent_id: str, responder: Responder,
                  heartbeat_period: float = 0.5, *, journal: str | Path | None = None) -> None:
         super().__init__(bus, agent_id, heartbeat_period, journal=journal)
         self.responder = responder
+        self._arrived: dict[str, float] = {}  # action id -> when its command came (monotonic)
+
+    def on_receive(self, cmd: Command, count: int) -> None:
+        self._arrived[cmd.action_id or ""] = time.monotonic()
 
     def execute(self, cmd: Command, report: Report) -> Outcome:
         report(f"order given to {self.agent_id}", None)
-        return self.responder.order(cmd)
+
+        def delivered(delivery: Delivery) -> None:
+            self._publish(cmd, "progress", reason=f"order delivered on the {delivery.channel}",
+                          evidence=delivery.to_json())
+
+        gate = FinishGate(cmd, delivered, self._arrived.pop(cmd.action_id or "", None))
+        return self.responder.order(cmd, gate)
 
     def stop(self, timeout: float = 5.0) -> None:
         cancel = getattr(self.responder, "cancel", None)

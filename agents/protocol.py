@@ -37,11 +37,13 @@ Report = Callable[[str, float | None], None]
 
 @dataclass
 class Outcome:
-    """How an action ended. `learned` entries are {"item": str, "value": any}."""
+    """How an action ended. `learned` entries are {"item": str, "value": any}; `evidence`
+    is a worker's finish (runtime.bus.evidence.Finish as JSON data)."""
 
     succeeded: bool
     reason: str | None = None
     learned: list[dict[str, Any]] = field(default_factory=list)
+    evidence: dict[str, Any] | None = None
 
 
 class Adapter:
@@ -294,7 +296,8 @@ class Adapter:
                 raise TypeError(f"execute returned {type(outcome).__name__}, not Outcome")
             # Built here so that a malformed outcome (say, bad `learned`) also fails cleanly.
             final = self._status(cmd, "succeeded" if outcome.succeeded else "failed",
-                                 reason=outcome.reason, learned=outcome.learned)
+                                 reason=outcome.reason, learned=outcome.learned,
+                                 evidence=outcome.evidence)
             final.to_json()  # a value the bus cannot carry (NaN) fails here, not on the wire
         except Exception as err:
             log.exception("%s: %s %s raised", self.agent_id, cmd.action, cmd.action_id)

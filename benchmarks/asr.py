@@ -42,6 +42,7 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+from agents.human import FinishGate
 from agents.protocol import Outcome
 from hmi.asr.recognizer import Recognizer, make_recognizer
 from hmi.audio import read_wav
@@ -91,7 +92,7 @@ class FallbackCounter:
     def __init__(self) -> None:
         self.orders = 0
 
-    def order(self, cmd: Command) -> Outcome:
+    def order(self, cmd: Command, gate: FinishGate | None = None) -> Outcome:
         self.orders += 1
         return Outcome(False, "handed to the fallback HMI")
 

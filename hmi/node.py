@@ -16,7 +16,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from agents.human import PROBLEM_REASON, Responder
+from agents.human import PROBLEM_REASON, FinishGate, FinishRefused, Responder
 from agents.protocol import Outcome
 from hmi.asr.recognizer import Recognizer
 from hmi.audio import (
@@ -84,10 +84,15 @@ class SpeechResponder:
         self._source: AudioSource | None = None
         self._handed_over = False
 
-    def order(self, cmd: Command) -> Outcome:
-        """Give one order and block until it is answered, unanswered or cancelled."""
+    def order(self, cmd: Command, gate: FinishGate | None = None) -> Outcome:
+        """Give one order and block until it is answered, unanswered or cancelled. The
+        order is delivered once it has been spoken; the audio listened to is taken after
+        that (a live microphone opens its stream then, a WAV directory gives the next file),
+        so nothing said before the order can answer it."""
+        gate = gate or FinishGate(cmd)
         text = self.phrasebook.order(order_request(cmd), self.addressee)
         self._say(text)
+        delivery = gate.deliver("speech")
         source = self.next_audio()
         if source is None:
             return Outcome(False, "no audio input left for the worker's answer")
@@ -99,6 +104,9 @@ class SpeechResponder:
         pending: str | None = None  # the command being confirmed
         questions = 0  # confirmation questions asked for it
         while not self._cancel.is_set():
+            if gate.left() <= 0:
+                self._say(self.phrasebook.reply("timed_out"))
+                return gate.timed_out()
             expect = frozenset({"yes", "no", pending}) if pending else frozenset()
             heard = self.recognizer.listen(chunks, self.silence_s, expect)
             if self._cancel.is_set():
@@ -116,20 +124,20 @@ class SpeechResponder:
             command = heard.command
             if pending is not None:
                 if command in ("yes", pending):
-                    return self._settle(pending)
+                    return self._settle(pending, gate, delivery.nonce, heard.text, "confirmed")
                 if command == "no":
                     pending, questions = None, 0
                     self._say(self.phrasebook.reply("confirm.no"))
                     continue
                 if command is None:  # still unclear: ask again, or hand over
                     if questions >= self.phrasebook.confirmation(pending).turns:
-                        return self._hand_over(cmd)
+                        return self._hand_over(cmd, gate)
                     questions += 1
                     self._ask(pending, again=heard.candidate != pending)
                     continue
                 pending, questions = None, 0  # another command: the question is moot
             if command in SETTLING:
-                return self._settle(command)
+                return self._settle(command, gate, delivery.nonce, heard.text, "verified")
             if command is None and heard.candidate in SETTLING:
                 policy = self.phrasebook.confirmation(heard.candidate)
                 if policy.mode != "off":
@@ -149,19 +157,28 @@ class SpeechResponder:
         self._say(self.phrasebook.reply("unclear") if again and mode == "yes-no"
                   else self.phrasebook.reply(key))
 
-    def _settle(self, command: str) -> Outcome:
+    def _settle(self, command: str, gate: FinishGate, nonce: str, transcript: str,
+                confidence: str) -> Outcome:
+        """A verified finish (through the gate, with what was heard) or problem."""
         if command == "finish":
+            try:
+                outcome = gate.finish(nonce, gate.agent, transcript=transcript,
+                                      confidence=confidence)
+            except FinishRefused as err:  # the order timed out while the worker spoke
+                log.warning("finish not taken: %s", err)
+                return gate.timed_out()
             self._say(self.phrasebook.reply("confirm.finish"))
-            return Outcome(True)
+            return outcome
         self._say(self.phrasebook.reply("confirm.problem"))
         return Outcome(False, PROBLEM_REASON)
 
-    def _hand_over(self, cmd: Command) -> Outcome:
-        """The voice did not get through: the fallback HMI takes this order."""
+    def _hand_over(self, cmd: Command, gate: FinishGate) -> Outcome:
+        """The voice did not get through: the fallback HMI takes this order (and delivers
+        it anew: only a finish on the fallback counts from then on)."""
         self._say(self.phrasebook.reply("fallback"))
         self._handed_over = True
         try:
-            return self.fallback.order(cmd)
+            return self.fallback.order(cmd, gate)
         finally:
             self._handed_over = False
 

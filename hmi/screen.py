@@ -7,13 +7,16 @@ blocks until the worker presses Finish or Problem, or the proxy stops. Only orde
 worker's own answers appear on the screen, never a log line.
 
 The page follows the responder by server-sent events, so a new order shows at once; an
-answer names the order it is for (its action id), so a press on a screen that still shows
-the last order cannot answer the next one.
+answer names the order it is for (the nonce handed out when it was shown:
+runtime.bus.evidence), so a press on a screen that still shows the last order cannot
+answer the next one, and a finish counts once. The page shows the time left to answer;
+when it runs out the screen says the order timed out and what happens next.
 """
 
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import json
 import threading
 import time
@@ -27,7 +30,7 @@ from starlette.responses import FileResponse, JSONResponse, Response
 from starlette.routing import Mount, Route
 from starlette.staticfiles import StaticFiles
 
-from agents.human import PROBLEM_REASON
+from agents.human import PROBLEM_REASON, FinishGate, FinishRefused
 from agents.protocol import Outcome
 from hmi.phrasing import Phrasebook, order_request
 from runtime.bus.messages import Command
@@ -39,17 +42,22 @@ MAX_REASON = 200  # characters of a typed problem reason kept
 
 @dataclass(frozen=True)
 class ShownOrder:
-    """What the screen shows: the order's number, action id, sentence and start."""
+    """What the screen shows: the order's number, action id, nonce, sentence, when it was
+    shown and until when it may be answered (UTC s)."""
 
     number: int
     action_id: str | None
+    nonce: str
     text: str
     since: float
+    until: float
     repeats: int = 0
 
     def to_json(self) -> dict[str, Any]:
-        return {"number": self.number, "action_id": self.action_id, "text": self.text,
-                "since": self.since, "repeats": self.repeats}
+        return {"number": self.number, "action_id": self.action_id, "nonce": self.nonce,
+                "text": self.text, "since": self.since, "until": self.until,
+                "left_s": max(0.0, round(self.until - time.time(), 1)),
+                "repeats": self.repeats}
 
 
 class ScreenResponder:
@@ -62,7 +70,8 @@ class ScreenResponder:
         self.orders = 0
         self._lock = threading.Lock()
         self._current: ShownOrder | None = None
-        self._answer: tuple[str, str] | None = None
+        self._answer: tuple[str, str, Outcome | None] | None = None
+        self._gate: FinishGate | None = None
         self._answered = threading.Condition(self._lock)
         self._cancelled = False
         self._said = ""  # the last confirmation, shown until the next order
@@ -74,25 +83,37 @@ class ScreenResponder:
 
     # -- the Responder -------------------------------------------------------------------
 
-    def order(self, cmd: Command) -> Outcome:
-        """Show the order, then wait for the worker's answer (or a cancel)."""
+    def order(self, cmd: Command, gate: FinishGate | None = None) -> Outcome:
+        """Show the order, then wait for the worker's answer (or a cancel, or the order's
+        time running out)."""
+        gate = gate or FinishGate(cmd)
         text = self.phrasebook.order(order_request(cmd), self.addressee)
         with self._lock:
             self.orders += 1
-            self._current = ShownOrder(self.orders, cmd.action_id, text, time.time())
+            delivery = gate.deliver("screen")
+            self._gate = gate
+            self._current = ShownOrder(self.orders, cmd.action_id, delivery.nonce, text,
+                                       delivery.delivered, delivery.delivered + gate.left())
             self._answer, self._said = None, ""
             self._publish()
-            while self._answer is None and not self._cancelled:
-                self._answered.wait(0.5)
-            answer, reason = self._answer or ("cancelled", "")
-            self._current = None
+            while self._answer is None and not self._cancelled and gate.left() > 0:
+                self._answered.wait(min(0.5, max(gate.left(), 0.01)))
+            answer, reason, finished = self._answer or (
+                "cancelled" if self._cancelled else "timeout", "", None)
+            self._current, self._gate = None, None
             if answer == "finish":
                 self._said = self.phrasebook.reply("confirm.finish")
             elif answer == "problem":
                 self._said = self.phrasebook.reply("confirm.problem")
+            elif answer == "timeout":
+                self._said = (f"Order {self.orders} timed out: no answer within "
+                              f"{gate.timeout:.0f} s. The cell plans on without it; do not "
+                              "finish it now, wait for the next order.")
             self._publish()
-        if answer == "finish":
-            return Outcome(True)
+        if finished is not None:
+            return finished
+        if answer == "timeout":
+            return gate.timed_out()
         if answer == "problem":
             return Outcome(False, f"{PROBLEM_REASON}: {reason}" if reason else PROBLEM_REASON)
         return Outcome(False, "order cancelled")
@@ -125,22 +146,29 @@ class ScreenResponder:
         for hand_on in list(self._listeners):
             hand_on(text)
 
-    def answer(self, word: str, action_id: str | None, reason: str = "") -> str | None:
-        """The worker pressed a button; None if taken, else why not."""
+    def answer(self, word: str, nonce: str | None, reason: str = "",
+               identity: str | None = None) -> str | None:
+        """The worker pressed a button on the order shown as `nonce`, as `identity` (the
+        screen's login; default: the screen's own worker); None if taken, else why not."""
         if word not in ANSWERS:
             return f"unknown answer {word!r} (expected {', '.join(ANSWERS)})"
         with self._lock:
-            current = self._current
-            if current is None or self._answer is not None:
+            current, gate = self._current, self._gate
+            if current is None or gate is None or self._answer is not None:
                 return "there is no order waiting for an answer"
-            if action_id != current.action_id:
+            if nonce != current.nonce:
                 return "that answer is for another order than the one waiting"
+            finished = None
+            if word == "finish":
+                try:
+                    finished = gate.finish(nonce, identity or self.agent)
+                except FinishRefused as err:
+                    return f"not taken: {err}"
             if word == "repeat":
-                self._current = ShownOrder(current.number, current.action_id, current.text,
-                                           current.since, current.repeats + 1)
+                self._current = dataclasses.replace(current, repeats=current.repeats + 1)
                 self._said = self.phrasebook.reply("confirm.repeat")
             else:
-                self._answer = (word, reason.strip()[:MAX_REASON])
+                self._answer = (word, reason.strip()[:MAX_REASON], finished)
                 self._answered.notify_all()
             self._publish()
         return None
@@ -182,7 +210,7 @@ class ScreenResponder:
             body = await json_object(request)
             if isinstance(body, Response):
                 return body
-            refused = self.answer(str(body.get("answer")), body.get("action_id"),
+            refused = self.answer(str(body.get("answer")), body.get("order"),
                                   str(body.get("reason") or ""))
             if refused:
                 return JSONResponse({"error": refused}, 409)

@@ -48,6 +48,7 @@ again.problem: "Please say problem again, on its own."
 confirm.no: "All right. Say finish when you are done."
 unclear: "Sorry, I did not understand. Say yes or no."
 fallback: "I cannot hear you well. Please answer on the screen or the console."
+timed_out: "This order timed out. The cell plans on without it; do not finish it now, wait for the next order."
 
 # Settings, not sentences. dialogue: per command, confirm is yes-no (ask "did you say"),
 # repeat (ask for the word again) or off (ignore unverified answers), and turns is how many

@@ -72,6 +72,7 @@ execution:
   retry_backoff: 1.0       # s a failed agent waits for new work; doubles with each failure
   max_order_count: 100     # goal units one order may add
   max_open_goals: 1000     # goal units not yet reached, orders included
+  human_timeout: 120       # wall-clock s a worker has to answer an order (not time-scaled)
 
 # Table I of the paper, as printed. Several of its figures cannot be derived from the paper's
 # own equations (e.g. robot1's safety 0 at storage_1 although D > 60); pinning them makes

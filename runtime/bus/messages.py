@@ -191,7 +191,8 @@ class Query(Message):
 @dataclass(kw_only=True)
 class Status(Message):
     """An adapter's report on one action. `reason` explains a failure or annotates progress;
-    `learned` lists information the agent acquired, as {"item": str, "value": any}."""
+    `learned` lists information the agent acquired, as {"item": str, "value": any};
+    `evidence` is a worker's order delivery or finish (runtime.bus.evidence)."""
 
     type: ClassVar[str] = "status"
     agent: str
@@ -199,6 +200,7 @@ class Status(Message):
     reason: str | None = None
     progress: float | None = None
     learned: list[dict[str, Any]] = field(default_factory=list)
+    evidence: dict[str, Any] | None = None
 
     def validate(self) -> None:
         if self.state not in tuple(ActionState):

@@ -319,7 +319,7 @@ def _execution(r: FieldReader, data: Any) -> Execution:
     data = r.mapping(data, "execution")
     r.only(data, {"durations", "timeout_factor", "heartbeat_period", "heartbeat_timeout",
                   "recovery_grace", "max_retries", "retry_backoff", "max_order_count",
-                  "max_open_goals"}, "execution")
+                  "max_open_goals", "human_timeout"}, "execution")
     durations = dict(DEFAULT_DURATIONS)
     for action, d in r.mapping(data.get("durations", {}), "execution.durations").items():
         if action not in ACTION_NAMES:
@@ -347,7 +347,9 @@ def _execution(r: FieldReader, data: Any) -> Execution:
         max_retries=r.integer(data.get("max_retries", 3), "execution.max_retries", minimum=0),
         retry_backoff=r.number(data.get("retry_backoff", 1.0), "execution.retry_backoff",
                                positive=True),
-        max_order_count=order, max_open_goals=open_goals)
+        max_order_count=order, max_open_goals=open_goals,
+        human_timeout=r.number(data.get("human_timeout", 120.0), "execution.human_timeout",
+                               positive=True))
 
 
 def _pin(r: FieldReader, data: Any, where: str, agents: dict, locations: dict, paths: dict) -> Pin:

@@ -123,6 +123,7 @@ class Execution:
     retry_backoff: float = 1.0  # s before a failed agent gets work again; doubles per failure
     max_order_count: int = 100  # goal units one order may add
     max_open_goals: int = 1000  # goal units not yet reached, orders included
+    human_timeout: float = 120.0  # wall-clock s a worker has for an order (never time-scaled)
 
 
 @dataclass(frozen=True)

@@ -20,7 +20,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "check", help="say whether a journal is sound; exit 0 if it is, 5 if not",
         description="Check every record (JSON, fields, checksum, sequence without gaps) and "
         "replay the run against its cell: each result needs its dispatch, each success "
-        "preconditions that hold, no part in two places. Prints what is wrong, by line.")
+        "preconditions that hold, no part in two places, and each success of a worker a "
+        "finish with its evidence (for the order delivered, after it, from that worker, "
+        "once). Prints what is wrong, by line.")
     check.add_argument("file")
     check.add_argument("--cell", help="the cell (directory or file) to replay against "
                        "(default: the one the run recorded)")
@@ -31,6 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def verdict(path: Path, cell_path: str | None = None) -> dict[str, Any]:
     """What `journal check` finds, as JSON data."""
     # here, not at the top: every `shopfloor` call imports this module to build its parser
+    from runtime.exec.finish import journal_problems
     from runtime.exec.knowledge import KnowledgeBase
     from runtime.exec.recovery import restore
 
@@ -54,6 +57,7 @@ def verdict(path: Path, cell_path: str | None = None) -> dict[str, Any]:
                 replayed = True
             except J.JournalError as err:
                 problems.append(str(err))
+            problems += journal_problems(cell, records, str(path))
     run = None if start is None else {
         "run_id": start["run_id"], "cell": start["cell"], "source": start["source"],
         "finished": not J.unfinished(records),

@@ -55,16 +55,17 @@ from runtime.bus.messages import (
     Status,
     action_id,
 )
-from runtime.cell.actions import BY_NAME, NO_INFO, bindings, ground
+from runtime.cell.actions import NO_INFO, bindings, ground
 from runtime.errors import PlanningError
 from runtime.exec import journal as J
 from runtime.exec.anytime import Background, Problem, QuickJob
 from runtime.exec.controls import Controls, without
+from runtime.exec.finish import LATE_FINISH, FinishCheck
 from runtime.exec.health import Change, Health
 from runtime.exec.knowledge import KnowledgeBase
 from runtime.exec.replan import ReplanOutcome, improvement, valid_from
 from runtime.exec.screening import Noise, order_problem, short
-from runtime.planning.plan import PlanStep, describe
+from runtime.planning.plan import PlanStep, cost_place, describe
 from runtime.planning.schedule import precedence
 from runtime.planning.solve import gap_closed
 from runtime.planning.task import State, Unit, with_supply
@@ -153,16 +154,6 @@ class History:
     ended: bool = False
 
 
-def cost_place(step: PlanStep) -> tuple[str, str, str]:
-    """The (agent, action, place) cost entry a step used: what to ban if it fails. A guided
-    or mounting step is the acting agent's PLACE there."""
-    b = bindings(step.action, step.args)
-    kind = BY_NAME[step.action].kind
-    if kind == "move":
-        return (b["?a"], "move", b["?w"])
-    return (b["?a"], "pick" if kind == "pick" else "place", b["?l"])
-
-
 _DETAILS = {"?p": "part", "?k": "kind", "?h": "host", "?r": "result", "?l": "location",
             "?i": "info", "?g": "guide", "?w": "path", "?from": "from", "?to": "to"}
 
@@ -242,6 +233,7 @@ class Dispatcher:
         self._planning_seconds = 0.0  # time spent planning, for the report's timing
         self._stop = threading.Event()
         self._health = Health(kb.cell, kb.lost)
+        self._finishes = FinishCheck(kb.cell)  # a worker's finish, checked again here
         self._noise = Noise(journal, self._emit, self._say)
         self._events: queue.Queue[Message | Rejected] = bus.queue_subscribe(
             [bus.keys.all_status(), bus.keys.all_heartbeats(), bus.keys.all_knowledge(),
@@ -621,6 +613,8 @@ class Dispatcher:
         # The one place durations are scaled: an adapter runs a command's duration as given.
         duration = cell.duration(step.action) * self._time_scale
         timeout = duration * cell.execution.timeout_factor + self._hb_timeout
+        if any(self._finishes.is_worker(agent) for agent in step.agents):
+            timeout = cell.execution.human_timeout + self._hb_timeout  # a person's seconds
         details = command_details(self._kb, step)
         roles = {step.agents[0]: Role.PARTNER, step.agents[1]: Role.LEAD} if \
             step.action == "cooperate" else {step.agents[0]: Role.LEAD}
@@ -708,6 +702,13 @@ class Dispatcher:
                 return self._on_late(late, st)
         if flight is None or st.plan_version != flight.plan_version:
             return self._noise.ignored(J.STATUS, {**record, "ignored": True})
+        refused = self._finishes.refusal(st)
+        if refused is not None:
+            self._say(f"{st.agent}'s finish of {aid} NOT taken: {refused}", "warning")
+            return self._impostor(st, f"finish refused: {refused}")
+        if self._finishes.delivered(st) is not None or st.state == ActionState.SUCCEEDED \
+                and self._finishes.is_worker(st.agent):
+            record["evidence"] = st.evidence  # checked: the order's delivery, or its finish
         self._journal.append(J.STATUS, {**record, "ignored": False}, sync=False)
         flight.states[st.agent] = st.state
         flight.learned += st.learned
@@ -784,7 +785,10 @@ class Dispatcher:
 
     def _late_conflict(self, step: PlanStep) -> str | None:
         """Why a late success cannot be applied now, or None: its preconditions must still
-        hold, and applying it must not take anything from an action in flight."""
+        hold, applying it must not take anything from an action in flight, and no worker
+        took part (the plan went on without them, maybe with a robot in their place)."""
+        if any(self._finishes.is_worker(agent) for agent in step.agents):
+            return LATE_FINISH
         unmet = self._kb.unmet(step)
         if unmet:
             return "its preconditions no longer hold: " + ", ".join(" ".join(a) for a in unmet)
@@ -1241,6 +1245,7 @@ class Dispatcher:
                 "agents": self._agents_snapshot(flights, now),
                 "paused": self._controls.paused, "cancelling": self._controls.cancelled,
                 "planning": self._planning_snapshot(now),
+                "planning_seconds": round(self._planning_seconds, 4),
                 "plan_versions": [dict(v) for v in list(self._versions)],
                 "orders": self._controls.order_states(self._kb),
                 "controls": list(self._answers)}

@@ -25,7 +25,8 @@ def test_scripted_responder_finishes_after_its_delay_and_problems_on_cue() -> No
     start = time.monotonic()
     first = responder.order(order("o1"))
     assert time.monotonic() - start >= 0.1
-    assert first == Outcome(True)
+    assert first.succeeded and first.evidence["channel"] == "scripted"
+    assert first.evidence["identity"] == "human1" and first.evidence["delay_s"] >= 0.1
     assert responder.order(order("o2")) == Outcome(False, PROBLEM_REASON)
     assert responder.order(order("o3")).succeeded
     assert responder.answers == ["finish", "problem", "finish"]

@@ -15,7 +15,7 @@ import uuid
 import pytest
 import yaml
 
-from agents.human import PROBLEM_REASON
+from agents.human import PROBLEM_REASON, FinishGate
 from hmi.console import ConsoleResponder, WorkerTerminal
 from runtime.bus.config import BusConfig
 from runtime.bus.messages import Command
@@ -55,9 +55,12 @@ class Terminal:
 
 
 def run_order(console: ConsoleResponder, cmd: Command, lines: list[str], term: Terminal):
-    result = {}
-    worker = threading.Thread(target=lambda: result.setdefault("o", console.order(cmd)))
+    """Give the order; type the lines once it is shown (what came before is discarded)."""
+    result, shown = {}, threading.Event()
+    gate = FinishGate(cmd, lambda _delivery: shown.set())
+    worker = threading.Thread(target=lambda: result.setdefault("o", console.order(cmd, gate)))
     worker.start()
+    assert shown.wait(10), "the order was not shown"
     for line in lines:
         term.type(line)
     worker.join(10)
@@ -125,9 +128,23 @@ def test_console_in_a_real_terminal(tmp_path, free_port) -> None:
             subprocess.run([*tmux, "send-keys", "status", "Enter"], check=True)
             wait_until(lambda: "current order 1" in pane(), 10, "the status line")
             assert monitor.states("t1")[-1] == "progress"  # still waiting for the worker
-            subprocess.run([*tmux, "send-keys", "finish", "Enter"], check=True)
+            # typed twice: the second must not confirm the next order when it appears
+            subprocess.run([*tmux, "send-keys", "finish", "Enter", "finish", "Enter"],
+                           check=True)
             assert monitor.wait_final("t1", 10).state == "succeeded"
             assert "Got it, finished." in pane()
+            time.sleep(0.5)  # the second "finish" waits in the terminal
+            monitor.send(command("t2"))
+            wait_until(lambda: "ORDER 2 [t2]" in pane(), 10, "the next order on screen")
+            wait_until(lambda: "typed before this order was shown" in pane(), 10,
+                       "the worker told the early finish is ignored")
+            time.sleep(1.0)
+            assert not any(s.final for s in monitor.statuses if s.action_id == "t2")
+            assert pane().count("Got it, finished.") == 1
+            subprocess.run([*tmux, "send-keys", "finish", "Enter"], check=True)
+            final = monitor.wait_final("t2", 10)
+            assert final.state == "succeeded" and final.evidence["channel"] == "console"
+            assert pane().count("Got it, finished.") == 2
         finally:
             bus.close()
     finally:
@@ -155,9 +172,10 @@ def test_a_console_without_input_fails_every_order_at_once(monkeypatch, tmp_path
     assert term.screen().count("cannot take the order: console input closed") == 6
 
 
-def test_a_late_answer_is_published_for_the_original_action() -> None:
-    """The daemon may have given up on the order (its timeout); the worker's answer still
-    reaches it as the final status of that action id."""
+def test_a_timed_out_order_is_said_and_a_late_finish_is_not_published() -> None:
+    """The order's time runs out at the console before the daemon gives up on it: the
+    worker is told, the action fails as timed out, and a finish typed then is taken for
+    no order (none is shown), never as the action's success."""
     from agents.human import HumanProxy
     from tests.support.memory_bus import MemoryNetwork
 
@@ -167,15 +185,40 @@ def test_a_late_answer_is_published_for_the_original_action() -> None:
     monitor = Monitor(network.bus(CELL), "human1")
     with HumanProxy(network.bus(CELL), "human1", console, 0.05):
         late = Command(cell=CELL, action_id="run7-v1s3", plan_version=1, agent="human1",
-                       action="move", args=["human1"], timeout=0.1,
+                       action="move", args=["human1"], timeout=0.3,
                        details={"kind": "ring", "from": "storage_2", "to": "workspace"})
         monitor.send(late)
-        wait_until(lambda: "progress" in monitor.states("run7-v1s3"), 5, "the order shown")
-        time.sleep(0.3)  # well past the command's timeout
-        assert not any(s.final for s in monitor.statuses)
-        term.type("finish")
         final = monitor.wait_final("run7-v1s3")
-    assert (final.state, final.plan_version, final.agent) == ("succeeded", 1, "human1")
+        term.type("finish")
+        time.sleep(0.3)
+    assert (final.state, final.reason) == ("failed", "the worker did not answer in time (0 s)")
+    assert [s.state for s in monitor.statuses if s.final] == ["failed"]
+    delivered = [s for s in monitor.statuses if s.evidence]
+    assert [s.evidence["kind"] for s in delivered] == ["delivered"]
+    screen = term.screen()
+    assert "timed out: no answer within 0 s" in screen and "wait for the next order" in screen
+
+
+def test_typed_ahead_finish_is_discarded_and_the_worker_told() -> None:
+    """`finish` typed twice: the first settles the order shown; the second, typed before
+    the next order was shown, is discarded when it is shown, and that order waits."""
+    term = Terminal()
+    console = ConsoleResponder(stdin=term.stdin, stdout=term.stdout, poll_s=0.05)
+    assert run_order(console, command("c1"), ["finish", "finish"], term).succeeded
+    time.sleep(0.2)  # the second line is in the pipe (or the console's buffer) by now
+    result, shown = {}, threading.Event()
+    worker = threading.Thread(target=lambda: result.setdefault(
+        "o", console.order(command("c2"), FinishGate(command("c2"), lambda _d: shown.set()))))
+    worker.start()
+    assert shown.wait(10)
+    time.sleep(0.5)
+    assert "o" not in result  # the early finish did not answer the new order
+    term.type("finish")
+    worker.join(10)
+    assert result["o"].succeeded
+    screen = term.screen()
+    assert "(finish: that was typed before this order was shown" in screen
+    assert screen.count("Got it, finished.") == 2
 
 
 @pytest.mark.slow

@@ -59,25 +59,35 @@ def test_answers_over_http_finish_repeat_problem_and_stale_presses():
             thread, outcome = give(screen, command("a1"))
             shown = http.get("/api/screen").json()["order"]
             assert shown["text"] == "Worker, please carry the ring from storage two to the workspace."
-            assert http.post("/api/answer", json={"answer": "finish", "action_id": "old"}
-                             ).status_code == 409  # a press meant for another order
+            assert 55 < shown["left_s"] <= 60  # the command's timeout, counting down
+            nonce = shown["nonce"]
+            assert http.post("/api/answer", json={"answer": "finish", "order": "a1"}
+                             ).status_code == 409  # the action id is not the order's nonce
             assert http.post("/api/answer", data={"answer": "finish"}).status_code == 415
-            assert http.post("/api/answer", json={"answer": "dance", "action_id": "a1"}
+            assert http.post("/api/answer", json={"answer": "dance", "order": nonce}
                              ).status_code == 409
-            assert http.post("/api/answer", json={"answer": "repeat", "action_id": "a1"}
+            assert http.post("/api/answer", json={"answer": "repeat", "order": nonce}
                              ).status_code == 200
             assert http.get("/api/screen").json()["order"]["repeats"] == 1
             assert thread.is_alive()  # repeat is no answer
-            assert http.post("/api/answer", json={"answer": "finish", "action_id": "a1"}
+            assert http.post("/api/answer", json={"answer": "finish", "order": nonce}
                              ).status_code == 200
             thread.join(5)
-            assert outcome == [Outcome(True)]
+            (done,) = outcome
+            assert done.succeeded and done.evidence["nonce"] == nonce
+            assert (done.evidence["channel"], done.evidence["identity"]) == ("screen", "human1")
             assert http.get("/api/screen").json() == {"agent": "human1", "order": None,
                                                       "said": "Got it, finished.",
                                                       "stopped": False}
-
+            # the same press again, or one with the old order's nonce on the next: refused
+            assert http.post("/api/answer", json={"answer": "finish", "order": nonce}
+                             ).status_code == 409
             thread, outcome = give(screen, command("a2"))
-            http.post("/api/answer", json={"answer": "problem", "action_id": "a2",
+            assert http.post("/api/answer", json={"answer": "finish", "order": nonce}
+                             ).status_code == 409
+            second = http.get("/api/screen").json()["order"]["nonce"]
+            assert second != nonce
+            http.post("/api/answer", json={"answer": "problem", "order": second,
                                            "reason": "the ring is bent"})
             thread.join(5)
             assert outcome == [Outcome(False, f"{PROBLEM_REASON}: the ring is bent")]
@@ -86,6 +96,27 @@ def test_answers_over_http_finish_repeat_problem_and_stale_presses():
             screen.cancel()  # the proxy stops
             thread.join(5)
             assert outcome == [Outcome(False, "order cancelled")]
+    finally:
+        screen.close()
+
+
+def test_an_order_times_out_on_the_screen_and_says_so():
+    """The worker's time runs out: the order fails as timed out, the screen says what
+    happens next, and a press on the gone order is refused."""
+    screen = ScreenResponder(agent="human1")
+    try:
+        with httpx.Client(base_url=screen.url, timeout=10) as http:
+            cmd = Command(cell=CELL, action_id="q1", plan_version=1, agent="human1",
+                          action="move", args=["human1"], timeout=1.0,
+                          details={"kind": "ring", "from": "storage_2", "to": "workspace"})
+            thread, outcome = give(screen, cmd)
+            nonce = http.get("/api/screen").json()["order"]["nonce"]
+            thread.join(5)
+            assert outcome == [Outcome(False, "the worker did not answer in time (1 s)")]
+            said = http.get("/api/screen").json()["said"]
+            assert "timed out" in said and "wait for the next order" in said
+            assert http.post("/api/answer", json={"answer": "finish", "order": nonce}
+                             ).status_code == 409
     finally:
         screen.close()
 
@@ -164,7 +195,7 @@ def test_a_run_with_the_worker_on_the_screen(tmp_path, free_port):
                     break
                 if order:
                     http.post("/api/answer", json={"answer": "finish",
-                                                   "action_id": order["action_id"]})
+                                                   "order": order["nonce"]})
                     answered += 1
                 time.sleep(0.05)
         out, _ = proc.communicate(timeout=30)

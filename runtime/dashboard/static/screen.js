@@ -5,9 +5,11 @@ let screen = null;
 
 function show(s) {
   screen = s;
+  if (s.order) s.order.seen = performance.now();  // left_s counts from here: no clock skew
   const order = s.order;
   document.getElementById("who").textContent = s.agent;
   document.getElementById("number").textContent = order ? `Order ${order.number}` : "";
+  countdown();
   const text = document.getElementById("order");
   text.textContent = order ? order.text : s.stopped ? "This screen is stopped." : "No order now. Wait for the next one.";
   text.className = order ? "current" : "idle";
@@ -20,7 +22,7 @@ function show(s) {
 
 async function answer(word) {
   if (!screen?.order) return;
-  const body = { answer: word, action_id: screen.order.action_id };
+  const body = { answer: word, order: screen.order.nonce };
   if (word === "problem") body.reason = document.getElementById("reason").value;
   const reply = await fetch("/api/answer", {
     method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body),
@@ -28,6 +30,14 @@ async function answer(word) {
   if (!reply.ok) document.getElementById("said").textContent = (await reply.json()).error;
   else if (word === "problem") document.getElementById("reason").value = "";
 }
+
+// The time left to answer, counted down on the page (the server's figure, then this clock).
+function countdown() {
+  const order = screen?.order;
+  const left = order ? Math.max(0, Math.round(order.left_s - (performance.now() - order.seen) / 1000)) : null;
+  document.getElementById("left").textContent = order ? `${left} s left to answer` : "";
+}
+setInterval(countdown, 1000);
 
 document.querySelectorAll("footer button").forEach((b) => { b.onclick = () => answer(b.dataset.answer); });
 

@@ -9,7 +9,9 @@ sent arrives, for `cut_for` seconds or until `mend()`). Queries
 are answered from its record, "unknown" for an action it never saw, as the real adapters
 do (those are tested in tests/agents). The memory bus delivers synchronously, so answers
 are queued for the dispatcher before its `publish` returns; only heartbeats come from a
-thread, and they decide nothing but liveness.
+thread, and they decide nothing but liveness. A worker (a human agent) finishes as a real
+HMI does, through the finish rule: it reports the order's delivery, then its finish with
+the evidence (agents.human.FinishGate).
 """
 
 from __future__ import annotations
@@ -20,9 +22,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from agents.human import FinishGate
 from runtime.bus.messages import ActionState, Command, Event, Heartbeat, Message, Query, Status
 from runtime.cell.loader import load_cell
-from runtime.cell.model import Cell
+from runtime.cell.model import AgentKind, Cell
 from runtime.exec.dispatcher import Dispatcher, new_run_id
 from runtime.exec.journal import Journal
 from runtime.exec.knowledge import KnowledgeBase
@@ -52,8 +55,9 @@ def paper_cell(heartbeat_timeout: float | None = None, **execution: float) -> Ce
 class ScriptedAgent:
     """One agent process, as scripted (see the module docstring)."""
 
-    def __init__(self, bus: MemoryBus, name: str, script: dict[int, str] | None = None) -> None:
-        self.bus, self.name = bus, name
+    def __init__(self, bus: MemoryBus, name: str, script: dict[int, str] | None = None,
+                 worker: bool = False) -> None:
+        self.bus, self.name, self.worker = bus, name, worker
         self.script = dict(script or {})
         self.commands: list[Command] = []
         self.queries: list[Query] = []
@@ -125,13 +129,19 @@ class ScriptedAgent:
         info = msg.details.get("info")
         learned = [{"item": info, "value": msg.details["location"]}] if (
             msg.action == "cooperate" and msg.role == "lead" and info) else []
-        self._answer(msg, ActionState.SUCCEEDED, learned=learned)
+        evidence = None
+        if self.worker:
+            gate = FinishGate(msg, lambda d: self._answer(msg, ActionState.PROGRESS,
+                                                          evidence=d.to_json()))
+            evidence = gate.finish(gate.deliver("scripted").nonce, self.name).evidence
+        self._answer(msg, ActionState.SUCCEEDED, learned=learned, evidence=evidence)
 
     def _answer(self, cmd: Command, state: ActionState, reason: str | None = None,
-                learned: list[dict[str, Any]] | None = None) -> None:
+                learned: list[dict[str, Any]] | None = None,
+                evidence: dict[str, Any] | None = None) -> None:
         status = Status(cell=self.bus.cell, action_id=cmd.action_id,
                         plan_version=cmd.plan_version, agent=self.name, state=state,
-                        reason=reason, learned=learned or [])
+                        reason=reason, learned=learned or [], evidence=evidence)
         self.records[cmd.action_id] = status
         self._publish(status)
 
@@ -146,8 +156,9 @@ class ScriptedTeam:
     def __init__(self, network: MemoryNetwork, cell: Cell,
                  scripts: dict[str, dict[int, str]] | None = None) -> None:
         scripts = scripts or {}
-        self.agents = {name: ScriptedAgent(network.bus(cell.name), name, scripts.get(name))
-                       for name in cell.agents}
+        self.agents = {name: ScriptedAgent(network.bus(cell.name), name, scripts.get(name),
+                                           agent.kind is AgentKind.HUMAN)
+                       for name, agent in cell.agents.items()}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._beat, daemon=True)
 

@@ -231,7 +231,7 @@ def test_statuses_and_outcomes_stay_plain_strings_in_the_journal(tmp_path):
     lines = [json.loads(line) for line in (tmp_path / "cell.journal").read_text().splitlines()]
     states = {r["data"]["state"] for r in lines if r["kind"] == STATUS}
     results = {r["data"]["result"] for r in lines if r["kind"] == DONE}
-    assert states == {"accepted", "running", "succeeded", "failed"}
+    assert states == {"accepted", "running", "progress", "succeeded", "failed"}
     assert results == {"succeeded", "failed"}
     assert {r["data"]["outcome"] for r in lines if r["kind"] == REPLAN} == {"adopted"}
 

@@ -187,12 +187,18 @@ def test_a_late_success_that_no_longer_fits_is_recorded_not_applied(tmp_path):
 
 
 def test_commands_carry_durations_scaled_once(tmp_path):
-    network, cell = MemoryNetwork(), paper_cell()
+    """Durations and a robot's timeout follow --time-scale; an action with a worker in it
+    times out after the cell's human_timeout, in the person's own (unscaled) seconds."""
+    network, cell = MemoryNetwork(), paper_cell(human_timeout=42.0)
     with ScriptedTeam(network, cell) as team:
         d = dispatcher(network, cell, tmp_path / "cell.journal", time_scale=0.01)
         assert run(d) == "goal reached"
         d.close()
     e = cell.execution
-    for cmd in (c for a in team.agents.values() for c in a.commands):
+    commands = [c for a in team.agents.values() for c in a.commands]
+    for cmd in commands:
         assert cmd.duration == cell.duration(cmd.action) * 0.01
-        assert cmd.timeout == cmd.duration * e.timeout_factor + e.heartbeat_timeout
+        human = "worker" in cmd.agents
+        assert cmd.timeout == (e.human_timeout + e.heartbeat_timeout if human else
+                               cmd.duration * e.timeout_factor + e.heartbeat_timeout)
+    assert {"worker" in c.agents for c in commands} == {True, False}
