@@ -152,6 +152,7 @@ class History:
     refused: int = 0
     security: int = 0
     ended: bool = False
+    evidence: list[dict[str, Any]] = field(default_factory=list)  # workers' status records
 
 
 _DETAILS = {"?p": "part", "?k": "kind", "?h": "host", "?r": "result", "?l": "location",
@@ -1181,6 +1182,7 @@ class Dispatcher:
         self._timed_out.update((f.action_id, f) for f in history.timed_out)
         self._dispatched.update(history.dispatched)
         self._noise.restore(history.refused, history.security)
+        self._finishes.restore(history.evidence)
 
     def query_in_flight(self, timeout: float) -> None:
         """After a restart: ask each agent about the actions the journal shows in flight

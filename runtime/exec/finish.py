@@ -46,6 +46,19 @@ class FinishCheck:
         self._delivered[(st.action_id or "", st.agent)] = delivery
         return delivery
 
+    def restore(self, records: list[dict[str, Any]]) -> None:
+        """Take over the deliveries and spent nonces of the status records journaled
+        before a restart (each was checked when it was taken)."""
+        for data in records:
+            key, evidence = (data.get("action_id") or "", data.get("agent", "")), data["evidence"]
+            try:
+                if evidence.get("kind") == DELIVERED:
+                    self._delivered[key] = Delivery.parse(evidence)
+                else:
+                    self._used.add(Finish.parse(evidence).nonce)
+            except EvidenceError:
+                continue  # journal check reports it
+
     def refusal(self, st: Status) -> str | None:
         """Why a worker's succeeded status does not count, or None (its nonce is then
         spent). Statuses of robots, and any other state, are not this check's."""

@@ -128,6 +128,8 @@ def _apply(kb: KnowledgeBase, rec: dict[str, Any], history: History,
             _succeed(kb, step, action_id)
             history.executed.append(Executed(action_id, step, data["plan_version"],
                                              ActionState.SUCCEEDED, "late: after its timeout"))
+    elif kind == J.STATUS and data.get("evidence") is not None and not data.get("ignored"):
+        history.evidence.append(data)  # a worker's delivery or finish, checked when taken
     elif kind == J.KNOWLEDGE:
         if data["agent"] not in kb.cell.agents:
             raise J.JournalError(f"knowledge for {data['agent']!r}, not an agent of the cell")
