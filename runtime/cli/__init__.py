@@ -4,7 +4,8 @@ Subcommand modules are found by listing this package, so a new command is one ne
 (modules named `_…` hold what several commands share).
 Every handler returns an exit code; a `ShopfloorError` becomes a one-line message.
 Every command takes `--log-format text|json` and `--log-level`; its log goes to standard
-error (runtime/logs.py), its answer to standard output.
+error (runtime/logs.py), its answer to standard output. `--help` lists the commands in the
+order of a day's work (`ORDER`), and a `cell` argument means the same everywhere.
 """
 
 from __future__ import annotations
@@ -21,6 +22,16 @@ from runtime import logs
 from runtime.cli._common import log_options
 from runtime.errors import ShopfloorError
 
+# The commands as a newcomer meets them: check and plan a cell, run it, watch and steer the
+# run, then the bus and its security, then the agents and the worker's side. A command
+# not named here is listed after these, alphabetically.
+ORDER = ("validate", "costs", "plan", "pddl", "run", "sim-agents", "status", "watch",
+         "dashboard", "report", "pause", "resume", "cancel", "order", "service", "journal",
+         "router", "pki", "agent", "console", "screen", "hmi", "say", "hear", "enroll",
+         "capability")
+CELL_HELP = ("the cell: its folder (holding cell.yaml, e.g. domains/paper_cell) or the YAML "
+             "file itself")
+
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
@@ -32,8 +43,21 @@ def build_parser() -> argparse.ArgumentParser:
         if info.name.startswith("_"):
             continue
         importlib.import_module(f"{__name__}.{info.name}").register(sub)
+    rank = {name: i for i, name in enumerate(ORDER)}
+    sub._choices_actions.sort(key=lambda a: (rank.get(a.dest, len(ORDER)), a.dest))
+    _explain_cell(parser)
     _add_log_options(parser)
     return parser
+
+
+def _explain_cell(parser: argparse.ArgumentParser) -> None:
+    """Every positional `cell` argument without a help text of its own gets `CELL_HELP`."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for child in {id(p): p for p in action.choices.values()}.values():
+                _explain_cell(child)
+        elif action.dest == "cell" and not action.option_strings and not action.help:
+            action.help = CELL_HELP
 
 
 def _add_log_options(parser: argparse.ArgumentParser) -> None:

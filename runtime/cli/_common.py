@@ -129,6 +129,18 @@ def team_bus(args: argparse.Namespace, config: BusConfig, cell: Cell) -> Bus:
     return PerAgentBus(cell.name, buses)
 
 
+def positive_int(text: str) -> int:
+    """An option's whole number of at least 1, for argparse's `type=`: anything else exits
+    2 with the usage line, as every bad option value does."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
 def http_address(text: str) -> tuple[str, int]:
     """An `--http` option's HOST:PORT or PORT (host 127.0.0.1), for argparse's `type=`: a bad
     value exits 2 with the usage line. The dashboard module (starlette, uvicorn) loads only

@@ -20,7 +20,7 @@ from runtime.bus.session import ZenohBus
 from runtime.cell.model import Cell
 from runtime.cli._common import bus_config as _bus_config
 from runtime.cli._common import bus_options as _bus_options
-from runtime.cli._common import http_address, open_cell
+from runtime.cli._common import http_address, open_cell, positive_int
 from runtime.cli._common import team_bus as _team_bus
 from runtime.cli._monitor import (
     STALE_S,
@@ -53,7 +53,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "after a crash without redoing or forgetting an action. One daemon per journal and "
         "per cell on a bus: a second one exits 1 naming the first.")
     p.add_argument("cell")
-    p.add_argument("--cycles", type=int, default=1, help="production cycles (default 1)")
+    p.add_argument("--cycles", type=positive_int, default=1,
+                   help="production cycles: the cell's goal N times over (default 1)")
     p.add_argument("--sim-agents", action="store_true",
                    help="start simulated arms and a scripted worker in this process")
     p.add_argument("--time-scale", type=float, default=0.02,
@@ -82,7 +83,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="continue the run recorded in the journal; '--resume auto': only if "
                    "it is unfinished (no end record), else start a new run (for services)")
     _bus_options(p, listen=True)
-    p.add_argument("--planner", default="fd-opt", choices=PLANNERS)
+    p.add_argument("--planner", default="fd-opt", choices=PLANNERS,
+                   help="the planner of every plan and replan (default fd-opt: optimal, "
+                   "proven with a lower bound; see `shopfloor plan --help`)")
     p.add_argument("--time-limit", type=float, default=60.0,
                    help="planning budget per plan, s (wall clock; default 60)")
     p.add_argument("--quick-limit", type=float, default=None,
@@ -144,7 +147,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--time-scale", type=float,
                    help="accepted for old scripts and ignored: agents no longer rescale; each "
                    "command carries its duration, already scaled by the daemon's --time-scale")
-    p.add_argument("--inject", action="append", default=[], metavar="AGENT:KIND:K")
+    p.add_argument("--inject", action="append", default=[], metavar="AGENT:KIND:K",
+                   help="fault for an agent's K-th command: fail, hang, crash, silent (e.g. "
+                   "robot1:fail:2); repeatable")
     p.add_argument("--journal-dir", metavar="DIR", default=".shopfloor/agents",
                    help="where each agent keeps its journal, <cell>.<agent>.journal "
                    "(default .shopfloor/agents)")
@@ -299,8 +304,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     from runtime.exec.daemon import RunOptions, default_journal
 
     cell = open_cell(args.cell)
-    if args.cycles < 1:
-        raise ShopfloorError(f"--cycles must be at least 1, got {args.cycles}")
     if not args.time_scale >= 0:
         raise ShopfloorError(f"--time-scale must be >= 0, got {args.time_scale}")
     faults = _faults(args.inject)
@@ -337,7 +340,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report, indent=2))
     else:
-        _print_report(report)
+        same = f"shopfloor plan {args.cell} --cycles {args.cycles} --planner {args.planner}" \
+            + (" --computed" if args.computed else "")
+        print("\n".join(report_lines(report, same)))
     return 0 if report["goal_reached"] else 4
 
 
@@ -394,23 +399,43 @@ def _run_daemon(args: argparse.Namespace, cell: Cell, options: RunOptions,
     return report
 
 
-def _print_report(report: dict) -> None:
-    print(f"{'#':>3}  {'agents':<16} {'action':<10} {'status':<10} {'v':>2}  args")
+def report_lines(report: dict, plan_command: str) -> list[str]:
+    """The run's report as text: every action executed, every replan, each plan version's
+    proof as it stood when the run ended, the outcome. `plan_command` is what proves the
+    first plan on its own (the run does not wait for a background proof)."""
+    lines = [f"{'#':>3}  {'agents':<16} {'action':<10} {'status':<10} {'v':>2}  args"]
     for i, e in enumerate(report["executed"], 1):
-        print(f"{i:>3}  {','.join(e['agents']):<16} {e['action']:<10} {e['status']:<10} "
-              f"{e['plan_version']:>2}  {' '.join(e['args'])}"
-              + (f"  ({e['reason']})" if e["reason"] else ""))
+        lines.append(f"{i:>3}  {','.join(e['agents']):<16} {e['action']:<10} {e['status']:<10} "
+                     f"{e['plan_version']:>2}  {' '.join(e['args'])}"
+                     + (f"  ({e['reason']})" if e["reason"] else ""))
     for r in report["replans"]:
-        print(f"replan -> v{r['plan_version']}: {r['trigger']}: {r['detail']}")
+        lines.append(f"replan -> v{r['plan_version']}: {r['trigger']}: {r['detail']}")
     for v in report["plan_history"]:
-        proof = "proven optimal" if v.get("proven") else (
-            "not proven" if v.get("lower_bound") is None else f"lower bound {v['lower_bound']:.3f}")
-        print(f"plan v{v['version']} ({v['trigger']}): cost {v['cost']:.3f}, {proof}")
+        lines.append(f"plan v{v['version']} ({v['trigger']}): cost {v['cost']:.3f}, "
+                     + _proof(v, plan_command))
     stored = [a for a in report["final_state"] if a[0] == "at"]
-    print(f"{'goal reached' if report['goal_reached'] else 'goal NOT reached'}: "
-          f"{report['reason']}; cost {report['cost']:.3f}; {report['plan_versions']} plan version(s)")
-    print("final: " + ", ".join(f"{p} at {loc}" for _, p, loc in stored))
-    print(f"run {report['run_id']}; journal: {report['journal']}")
+    reason, reached = report["reason"], report["goal_reached"]
+    outcome = ("goal reached" if reason == "goal reached" else f"goal reached ({reason})") \
+        if reached else f"goal NOT reached: {reason}"
+    lines.append(f"{outcome}; cost {report['cost']:.3f}; {report['plan_versions']} plan "
+                 "version(s)")
+    lines.append("final: " + ", ".join(f"{p} at {loc}" for _, p, loc in stored))
+    lines.append(f"run {report['run_id']}; journal: {report['journal']}")
+    return lines
+
+
+def _proof(version: dict, plan_command: str) -> str:
+    """A plan version's proof in words. A plan adopted before its proof (the quick budget)
+    is proven in the background; a run that ends first stops that search, which says
+    nothing against the plan."""
+    if version.get("proven"):
+        return "proven optimal"
+    if version.get("lower_bound") is not None:
+        return f"not proven optimal: lower bound {version['lower_bound']:.3f}"
+    said = "proof not finished when the run ended (the background search stops with the run)"
+    if version.get("trigger") == "start":
+        said += f"; `{plan_command}` plans the same start to the end"
+    return said
 
 
 def cmd_status(args: argparse.Namespace) -> int:

@@ -298,8 +298,7 @@ class CellView:
                               for a, c in self.durations.items()},
                 "heartbeat_age": {n: a["heartbeat_age"] for n, a in self._agents.items()
                                   if a["heartbeat_age"] is not None},
-                "agents_up": sum(1 for a in self._agents.values()
-                                 if a["heartbeat_age"] is not None and a["heartbeat_age"] < beat),
+                "agents_up": sum(1 for a in self._agents.values() if self._up(a, beat)),
                 "daemon_up": self._daemon["status"] in (DaemonStatus.RUNNING,
                                                         DaemonStatus.NOT_ANSWERING),
             }
@@ -648,6 +647,15 @@ class CellView:
         if a.get("daemon_state") and a["daemon_state"] != "busy":  # "busy" is ours to say
             return a["daemon_state"]
         return "idle" if a["beat_at"] is not None or self._run["run_id"] else "unknown"
+
+    def _up(self, agent: dict[str, Any], timeout: float) -> bool:
+        """Beating now (heard here, else as the daemon says while it is there): an agent
+        that stopped with the daemon is not up, though its age stays as it was then."""
+        if agent["beat_at"] is not None:
+            return self._clock() - agent["beat_at"] < timeout
+        age = agent["heartbeat_age"]
+        return age is not None and age < timeout and self._daemon["status"] in (
+            DaemonStatus.RUNNING, DaemonStatus.NOT_ANSWERING)
 
     def _refresh_ages(self) -> None:
         """Ages now; once the daemon has left, an agent that beat no more since is aged

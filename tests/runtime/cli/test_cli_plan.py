@@ -50,10 +50,12 @@ def test_plan_human_output(capsys):
 
 
 def test_bad_cycles_and_bad_cell_exit_codes(capsys):
-    assert main(["plan", "domains/paper_cell", "--cycles", "0"]) == 1
+    with pytest.raises(SystemExit) as bad:  # a bad option value: argparse's exit 2
+        main(["plan", "domains/paper_cell", "--cycles", "0"])
+    assert bad.value.code == 2
     assert main(["plan", "tests/runtime/cell/bad_cells/negative_weight.yaml"]) == 2
     err = capsys.readouterr().err
-    assert "Traceback" not in err and "--cycles must be at least 1" in err
+    assert "Traceback" not in err and "--cycles: must be at least 1, got 0" in err
 
 
 def test_unreachable_goal_exit_code(tmp_path, capsys):
