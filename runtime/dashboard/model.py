@@ -470,7 +470,7 @@ class CellView:
         version = msg.plan_version or 0
         self._first_plan(version, "plan")
         plan = self._plans.setdefault(version, {"version": version})
-        plan.update(stamp=msg.stamp, cost=msg.cost, steps=_planned(self.cell, msg.steps))
+        plan.update(stamp=msg.stamp, cost=msg.cost, steps=planned_steps(self.cell, msg.steps))
         for old in sorted(self._plans)[:-PLANS_WITH_STEPS]:
             self._plans[old].pop("steps", None)
         delta: dict[str, Any] = {"plans": {str(version): plan}}
@@ -722,7 +722,7 @@ def _version_step(aid: str, version: Any, step: Any) -> tuple[int | None, int | 
     return v, s  # the id is authoritative for the action's own version
 
 
-def _planned(cell: Cell, steps: list[dict[str, Any]]) -> list[dict[str, Any]]:
+def planned_steps(cell: Cell, steps: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """A plan's steps with their planned start and end in nominal seconds from the plan's
     adoption: each starts when the steps it waits for (`after`) have ended."""
     ends: dict[int, float] = {}

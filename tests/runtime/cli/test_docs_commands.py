@@ -3,10 +3,10 @@
 Each fenced `sh` block is run as one scenario, its commands in order, in a scratch folder
 that sees the repository's `domains/` and a copy of `deploy/` whose Zenoh configs point at
 free loopback ports (never 7447/7448). What the test changes, and only that: ports (free
-ones for the router's 7447 and the daemon's 7448, port 0 for HTTP), a short time scale and
-a journal folder of its own for every `run`. A command that serves (a line ending in `&`, a router,
-the dashboard, an agent process, a `run` that keeps running or that the block's later
-commands talk to) is started, must say it is ready (and its page must answer), and is
+ones for the router's 7447 and the daemon's 7448, port 0 for HTTP), a short time scale and,
+for a `run` that serves, a journal folder of its own. A command that serves (a line ending
+in `&`, a router, the dashboard, an agent process, a `run` that keeps running or that the
+block's later commands talk to) is started, must say it is ready (and its page must answer), and is
 stopped by pid when the block ends; every other command must exit 0. What cannot run here
 is skipped by a rule naming why, printed with the results.
 """
@@ -136,8 +136,9 @@ class Scratch:
         secure = "--secure" in argv
         if name == "run":
             self.count += 1
-            argv = _without(argv, "--time-scale") + ["--time-scale", SCALE, "--journal",
-                                                     f"run{self.count}/cell.journal"]
+            argv = _without(argv, "--time-scale") + ["--time-scale", SCALE]
+            if serving and "--journal" not in argv:  # beside the block's other daemons
+                argv += ["--journal", f"run{self.count}/cell.journal"]
             if "--bus" not in argv:
                 argv += ["--listen", f"tcp/127.0.0.1:{self.daemon}"]
             if serving and "--keep-running" not in argv:
