@@ -15,6 +15,7 @@ from runtime.cell.actions import ACTION_NAMES, NO_INFO, NOTHING, SOLO_ACTION_TYP
 from runtime.cell.model import (
     AGENT_KINDS,
     DEFAULT_DURATIONS,
+    OBSTACLE_SHAPES,
     TERMS,
     Agent,
     AgentKind,
@@ -23,6 +24,7 @@ from runtime.cell.model import (
     Execution,
     Goal,
     Location,
+    Obstacle,
     PartType,
     Pin,
     Product,
@@ -47,7 +49,7 @@ def parse_cell(data: Any, file: str) -> Cell:
     r = FieldReader(file, CellError)
     top = r.mapping(data, "(top level)")
     r.only(top, {"cell", "description", "gains", "locations", "paths", "parts", "products",
-                 "goal", "agents", "execution", "pinned", "templates"}, "")
+                 "goal", "agents", "execution", "pinned", "templates", "obstacles"}, "")
     name = r.text(r.get(top, "cell", ""), "cell")
 
     gains = r.mapping(r.get(top, "gains", "", {}), "gains")
@@ -145,8 +147,46 @@ def parse_cell(data: Any, file: str) -> Cell:
     for key, value in templates.items():
         r.text(value, f"templates.{key}")
 
+    obstacles = {oname: _obstacle(r, oname, spec, f"obstacles.{oname}")
+                 for oname, spec in r.mapping(top.get("obstacles", {}), "obstacles").items()}
+
     return Cell(name, file, str(top.get("description", "")), K_C, C_H, C_R, risk, locations,
-                paths, parts, products, tuple(goal), agents, execution, pins, dict(templates))
+                paths, parts, products, tuple(goal), agents, execution, pins, dict(templates),
+                obstacles)
+
+
+_SHAPE_SIZES = {"box": 3, "cylinder": 2, "sphere": 1}
+
+
+def _obstacle(r: FieldReader, name: str, spec: Any, where: str) -> Obstacle:
+    """`{box: [x, y, z] | cylinder: [radius, length] | sphere: radius | mesh: FILE,
+    scale: [sx, sy, sz], position: [x, y, z], rpy: [r, p, y]}` in the cell frame."""
+    spec = r.mapping(spec, where)
+    r.only(spec, {*OBSTACLE_SHAPES, "scale", "position", "rpy"}, where)
+    shapes = [k for k in OBSTACLE_SHAPES if k in spec]
+    if len(shapes) != 1:
+        raise r.fail(where, f"give exactly one shape of {', '.join(OBSTACLE_SHAPES)}, "
+                     f"got {len(shapes)}")
+    shape = shapes[0]
+    position = r.vector(r.get(spec, "position", where), f"{where}.position")
+    rpy = r.vector(spec.get("rpy", [0, 0, 0]), f"{where}.rpy")
+    mesh = ""
+    if shape == "mesh":
+        path = (Path(r.file).parent / r.text(spec["mesh"], f"{where}.mesh")).resolve()
+        if not path.is_file():
+            raise r.fail(f"{where}.mesh", f"no such file: {path}")
+        mesh = str(path)
+        size = r.vector(spec.get("scale", [1, 1, 1]), f"{where}.scale")
+    else:
+        if "scale" in spec:
+            raise r.fail(f"{where}.scale", "applies to meshes only")
+        value = spec[shape]
+        size = r.vector(value if isinstance(value, list) else [value], f"{where}.{shape}",
+                        _SHAPE_SIZES[shape])
+    if any(v <= 0 for v in size):
+        raise r.fail(f"{where}.{'scale' if shape == 'mesh' else shape}",
+                     f"sizes must be positive, got {list(size)}")
+    return Obstacle(name, shape, size, position, rpy, mesh)
 
 
 def _supply(r: FieldReader, value: Any, where: str, locations: dict) -> tuple[str, ...]:

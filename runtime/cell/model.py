@@ -37,6 +37,24 @@ class CellPath:
     points: tuple[Vec3, ...]
 
 
+OBSTACLE_SHAPES = ("box", "cylinder", "sphere", "mesh")
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A static solid in the cell frame (`obstacles:` in the cell file): the table, a column, a
+    fixture. Capability maps count a direction only if the arm's pose clears every obstacle."""
+
+    name: str
+    shape: str  # one of OBSTACLE_SHAPES
+    # box: edge lengths x, y, z; cylinder: radius, length (along its z); sphere: radius;
+    # mesh: scale x, y, z
+    size: tuple[float, ...]
+    position: Vec3
+    rpy: Vec3 = (0.0, 0.0, 0.0)
+    mesh: str = ""  # mesh file (absolute path), for shape "mesh"
+
+
 @dataclass(frozen=True)
 class PartType:
     """A raw part kind. It may be supplied at several places (`at: [shelf_a, shelf_b]` in the
@@ -85,6 +103,8 @@ class Agent:
     # place -> D at each of its points, from a capability map (runtime.robots.capability
     # fills it in, so that the planning layer never loads kinematics itself)
     mapped_reachability: dict[str, tuple[float, ...]] = field(default_factory=dict)
+    # place -> the obstacles (or other robots) that lower its mapped D, where any do
+    lowered_by: dict[str, tuple[str, ...]] = field(default_factory=dict)
 
     @property
     def is_robot(self) -> bool:
@@ -144,6 +164,7 @@ class Cell:
     execution: Execution
     pins: tuple[Pin, ...]
     hmi_templates: dict[str, str]
+    obstacles: dict[str, Obstacle] = field(default_factory=dict)
 
     def weight(self, kind: str) -> float:
         """Weight of a part kind, including every stage of a product (host plus mounted parts)."""

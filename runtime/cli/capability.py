@@ -16,6 +16,9 @@ workspace, the share D of approach directions with a valid, collision-free IK so
 (Zacharias et al.; D = 100 R / N). Regions follow the paper: best D > 60, suitable 20 < D <= 60,
 unsuitable 0 < D <= 20; D = 0 is out of reach.
 
+IK is closed-form for the Panda (and any URDF with its structure): a cold default map takes
+seconds. Other arms use damped-least-squares IK, about ten times slower (--solver).
+
 ROBOT_OR_CELL is "panda", a URDF file (optionally FILE#FRAME to name the tool frame), or a
 cell directory (with cell.yaml). For a cell, every
 robot whose reachability is "computed" is mapped and D is shown at each of the cell's places
@@ -40,6 +43,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true", help="machine-readable output on stdout")
     p.add_argument("--plot", type=Path, metavar="FILE.png",
                    help="draw slices through the base, coloured by region (cell places marked)")
+    p.add_argument("--solver", choices=("auto", "analytic", "numerical"), default="auto",
+                   help="IK: closed form where the arm allows it (auto, the default), or force "
+                        "one; analytic fails on arms without the Panda's structure")
     p.add_argument("--workers", type=_positive, default=None,
                    help="processes for a cold computation (default: every core)")
     p.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
@@ -67,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
     """Summarize one robot's map, or every computed robot of a cell."""
     from runtime.robots import capability
 
-    opts = dict(resolution=args.resolution, directions=args.directions)
+    opts = dict(resolution=args.resolution, directions=args.directions, solver=args.solver)
     target = Path(args.target)
     if target.is_dir():
         return _run_cell(args, target, opts)
@@ -155,13 +161,14 @@ def _summary(cmap) -> dict:
         "voxels": cmap.reachable_voxels(),
         "regions": cmap.regions(),
         "computed_in_s": cmap.meta.get("seconds"),
+        "solver": cmap.meta["params"].get("solver", "numerical"),
     }
 
 
 def _print_summary(report: dict) -> None:
     regions = report["regions"]
     print(f"capability map of {report['robot']}: {report['resolution']:g} m voxels, "
-          f"{report['directions']} directions")
+          f"{report['directions']} directions, {report['solver']} IK")
     print(f"  reachable voxels: {report['voxels']}")
     print(f"  best (D > 60):         {100 * regions['best']:5.1f} %")
     print(f"  suitable (20 < D <= 60): {100 * regions['suitable']:5.1f} %")

@@ -3,9 +3,10 @@
 For every voxel centre, N approach directions are spread evenly over a sphere; a direction
 counts as reachable when IK finds a collision-free solution with the tool pointing at the
 centre from that direction, at one of a few rotations about the approach axis. The index is
-D = 100 * R / N. The map is computed once per robot model and parameters, cached as `.npz`,
-and recomputed when the URDF or any parameter changes, so moving a robot base or a storage
-changes the costs without hand-entered numbers.
+D = 100 * R / N. A Panda-like arm is solved in closed form (`panda_ik`), every other serial
+arm by damped least squares. The map is computed once per robot model and parameters, cached
+as `.npz`, and recomputed when the URDF or any parameter changes, so moving a robot base or a
+storage changes the costs without hand-entered numbers.
 """
 
 from __future__ import annotations
@@ -27,16 +28,23 @@ from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
+from threadpoolctl import threadpool_limits
 
 from runtime.cell.model import Cell
 from runtime.errors import ShopfloorError
 from runtime.robots.kinematics import IkSettings, KinematicChain, load_robot
+from runtime.robots.obstacles import ObstacleChecker, Solid, solids_for
+from runtime.robots.panda_ik import PandaIk, panda_ik_for
 
 # Bump when the algorithm (including the IK constants in IkSettings) changes: old caches are
 # then recomputed.
-ALGORITHM_VERSION = 2
+ALGORITHM_VERSION = 3
+SOLVERS = ("auto", "analytic", "numerical")
+FK_TOL = 1e-6  # closed-form solutions must match Pinocchio's FK this closely (m and rad)
 BEST, SUITABLE = 60.0, 20.0  # region thresholds on D (paper Section IV)
-CHUNK_PROBLEMS = 8192  # IK rows per work unit: big enough for NumPy, small for progress
+# IK rows per work unit: big enough for NumPy, small for progress. Closed-form chunks are
+# larger: a pass over them is cheap, so per-call overhead would dominate small ones.
+CHUNK_PROBLEMS = {"numerical": 8192, "analytic": 32768}
 
 
 def region_of(d: float) -> str:
@@ -58,6 +66,10 @@ class MapParams:
     pos_tol: float = IkSettings.pos_tol
     rot_tol: float = IkSettings.rot_tol
     max_iter: int = IkSettings.max_iter
+    # "analytic" (closed form, Panda-like arms), "numerical" (any arm) or "auto" (the first
+    # that applies); `resolved` replaces "auto" before a map is keyed or computed.
+    solver: str = "auto"
+    q7_samples: int = 32  # analytic: values of the free joint tried per direction
 
     def __post_init__(self) -> None:
         if not 0.005 <= self.resolution <= 1.0:
@@ -66,6 +78,20 @@ class MapParams:
             raise ShopfloorError(f"directions {self.directions}: use 1 to 1000")
         if self.rolls < 1:
             raise ShopfloorError(f"rolls {self.rolls}: use at least 1")
+        if self.solver not in SOLVERS:
+            raise ShopfloorError(f"solver {self.solver!r}: use one of {', '.join(SOLVERS)}")
+        if not 1 <= self.q7_samples <= 1024:
+            raise ShopfloorError(f"q7 samples {self.q7_samples}: use 1 to 1024")
+
+    def resolved(self, robot: KinematicChain) -> MapParams:
+        """These parameters with the solver named: closed form whenever the arm allows it."""
+        problem = PandaIk.mismatch(robot)
+        if self.solver == "analytic" and problem:
+            raise ShopfloorError(f"{robot.urdf}: no closed-form IK ({problem}); "
+                                 "use the numerical solver")
+        if self.solver != "auto":
+            return self
+        return replace(self, solver="numerical" if problem else "analytic")
 
 
 @dataclass
@@ -167,11 +193,41 @@ def approach_frames(directions: np.ndarray, rolls: int) -> np.ndarray:
     return out
 
 
+def van_der_corput(count: int) -> np.ndarray:
+    """The first `count` points of the base-2 van der Corput sequence in [0, 1): any prefix is
+    spread evenly, so samples of an angle taken in this order cover the circle early."""
+    out = np.zeros(count)
+    for i in range(count):
+        k, denom = i, 1.0
+        while k:
+            denom *= 2.0
+            out[i] += (k % 2) / denom
+            k //= 2
+    return out
+
+
+@dataclass
+class Reach:
+    """Per (voxel, direction) row: reached, the joint angles that reach it and at which roll
+    about the approach axis (-1 where not reached; q is then the last try's)."""
+
+    reached: np.ndarray  # (B,) bool
+    q: np.ndarray  # (B, dof)
+    roll: np.ndarray  # (B,) int
+
+    @classmethod
+    def empty(cls, count: int, dof: int) -> Reach:
+        return cls(np.zeros(count, dtype=bool), np.zeros((count, dof)), np.full(count, -1))
+
+
 class _Worker:
     """Per-process state: the robot model and the approach frames, built once."""
 
-    def __init__(self, spec: str, params: MapParams, bound: float) -> None:
+    def __init__(
+        self, spec: str, params: MapParams, bound: float, solids: tuple[Solid, ...] = ()
+    ) -> None:
         self.robot = load_robot(spec)
+        self.obstacles = ObstacleChecker(self.robot, solids) if solids else None
         self.params = params
         self.bound = bound
         self.frames = approach_frames(fibonacci_sphere(params.directions), params.rolls)
@@ -180,9 +236,87 @@ class _Worker:
         )
         # The last joint's origin seen from the tool frame: fixed, so it follows from the pose.
         self.wrist_in_tool = -self.robot.tip_rot.T @ self.robot.tip_trans
+        self.ik = panda_ik_for(self.robot) if params.solver == "analytic" else None
 
-    def count(self, chunk: int, centres: np.ndarray) -> tuple[int, np.ndarray, int]:
-        """Reachable directions per voxel centre; also the number of IK tries.
+    def count(self, chunk: int, centres: np.ndarray) -> tuple[int, np.ndarray, dict]:
+        """Reachable directions per voxel centre, and counters: IK tries (poses handed to a
+        solver) and, for closed-form IK, solutions checked by Pinocchio and their worst error."""
+        found, stats = self.reach(chunk, centres)
+        return chunk, found.reached.reshape(len(centres), -1).sum(axis=1), stats
+
+    def reach(self, chunk: int, centres: np.ndarray) -> tuple[Reach, dict]:
+        """Per voxel centre and direction (voxel-major), whether and how it is reached."""
+        if self.ik is not None:
+            return self._reach_analytic(centres)
+        return self._reach_numerical(chunk, centres)
+
+    def _wrist_turns(self) -> list[tuple[float, int, float]]:
+        """(turn, roll, q7) triples, one per sample of the wrist's turn about the tool axis.
+
+        Joints 1-6 of a closed-form solution depend on the roll about the approach axis and on
+        q7 only through their difference, so the free parameter is sampled as that difference
+        over a full turn, each sample taken with the first roll that puts q7 inside its limits
+        (none when the rolls leave a gap, as one roll does for the Panda's 5.8 rad q7 range).
+        """
+        assert self.ik is not None
+        tool_yaw = float(np.arctan2(self.robot.tip_rot[1, 0], self.robot.tip_rot[0, 0]))
+        lo, hi = self.robot.lower[6], self.robot.upper[6]
+        out = []
+        for turn in 2.0 * np.pi * van_der_corput(self.params.q7_samples):
+            for roll in range(self.params.rolls):
+                q7 = 2.0 * np.pi * roll / self.params.rolls - tool_yaw - turn
+                q7 -= 2.0 * np.pi * np.round((q7 - (lo + hi) / 2.0) / (2.0 * np.pi))
+                if lo <= q7 <= hi:
+                    out.append((float(turn), roll, float(q7)))
+                    break
+        return out
+
+    def _reach_analytic(self, centres: np.ndarray) -> tuple[Reach, dict]:
+        """Closed-form IK over every direction and sample of q7; a direction counts once one
+        solution is collision-free and matches Pinocchio's FK within FK_TOL."""
+        ik = self.ik
+        assert ik is not None
+        n = self.params.directions
+        pos = np.repeat(centres, n, axis=0)
+        direction = np.tile(np.arange(n), len(centres))
+        found = Reach.empty(len(pos), self.robot.dof)
+        turns = self._wrist_turns()
+        # Poses whose shoulder-wrist distance no elbow angle gives, at any turn, are skipped.
+        elbow = ik.elbow_possible(pos, self.frames[0][direction], np.array([t[0] for t in turns]))
+        todo_any = np.flatnonzero(elbow.any(axis=1))
+        elbow = elbow[todo_any]
+        done = np.zeros(len(todo_any), dtype=bool)
+        tries = checked = 0
+        worst = 0.0
+        for m, (_, roll, q7) in enumerate(turns):
+            sel = np.flatnonzero(elbow[:, m] & ~done)
+            if sel.size == 0:
+                continue
+            todo = todo_any[sel]
+            rot = self.frames[roll][direction[todo]]
+            sol = ik.solve(pos[todo], rot, q7)
+            tries += todo.size
+            tips = pos[todo[sol.rows]]
+            ok = self.robot.capsules_apart(sol.origins, tips)
+            if self.obstacles is not None and ok.any():
+                line = self.obstacles.polyline(sol.origins[ok], tips[ok])
+                ok[ok] = self.obstacles.first_free(sol.rows[ok], sol.q[ok], line)
+            rows, q = sol.rows[ok], sol.q[ok]
+            rows, first = np.unique(rows, return_index=True)  # one solution per pose suffices
+            q = q[first]
+            pos_err, rot_err = self.robot.pinocchio_errors(q, pos[todo[rows]], rot[rows])
+            exact = (pos_err < FK_TOL) & (rot_err < FK_TOL)
+            checked += len(q)
+            if len(q):
+                worst = max(worst, float(pos_err.max()), float(rot_err.max()))
+            done[sel[rows[exact]]] = True
+            hit = todo[rows[exact]]
+            found.reached[hit], found.q[hit], found.roll[hit] = True, q[exact], roll
+        stats = {"ik_tries": tries, "fk_checked": checked, "fk_worst": worst}
+        return found, stats
+
+    def _reach_numerical(self, chunk: int, centres: np.ndarray) -> tuple[Reach, dict]:
+        """Reachable directions per voxel centre by damped least squares.
 
         Try 0 starts from the middle of the joint ranges; later tries turn the tool about the
         approach axis and start from the solution for the same direction at the neighbouring
@@ -193,6 +327,7 @@ class _Worker:
         direction = np.tile(np.arange(n), len(centres))
         reached = np.zeros(len(pos), dtype=bool)
         solutions = np.zeros((len(pos), self.robot.dof))
+        rolls = np.full(len(pos), -1)
         rng = np.random.default_rng([ALGORITHM_VERSION, chunk])
         center = self.robot.reach_center()
         tries = 0
@@ -218,21 +353,34 @@ class _Worker:
             result = self.robot.solve_ik(
                 pos[todo], rot, settings=self.settings, rng=rng, seed_q=seed
             )
+            if self.obstacles is not None and result.success.any():
+                hit = np.flatnonzero(result.success)
+                line = self.obstacles.polyline(*self.robot.origins_and_tip(result.q[hit]))
+                result.success[hit] = self.obstacles.first_free(hit, result.q[hit], line)
             reached[todo] = result.success
             solutions[todo] = result.q
+            rolls[todo[result.success]] = attempt
             tries += todo.size
-        return chunk, reached.reshape(len(centres), n).sum(axis=1), tries
+        stats = {"ik_tries": tries, "fk_checked": 0, "fk_worst": 0.0}
+        return Reach(reached, solutions, rolls), stats
 
 
 _WORKER: _Worker | None = None
 
 
-def _init_worker(spec: str, params: MapParams, bound: float) -> None:
+def _init_worker(spec: str, params: MapParams, bound: float, solids: tuple[Solid, ...]) -> None:
+    # Workers are the parallelism: BLAS threads on top of them only fight for the cores (ten
+    # times slower small matrix products on a busy 2-core machine).
+    threadpool_limits(1)
+    _set_worker(_Worker(spec, params, bound, solids))
+
+
+def _set_worker(worker: _Worker) -> None:
     global _WORKER
-    _WORKER = _Worker(spec, params, bound)
+    _WORKER = worker
 
 
-def _run_chunk(job: tuple[int, np.ndarray]) -> tuple[int, np.ndarray, int]:
+def _run_chunk(job: tuple[int, np.ndarray]) -> tuple[int, np.ndarray, dict]:
     assert _WORKER is not None
     return _WORKER.count(*job)
 
@@ -274,9 +422,11 @@ def _cpu_seconds() -> float:
     return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
 
 
-def _metadata(robot: KinematicChain, params: MapParams) -> dict:
-    """What identifies a map: robot, URDF content, tool frame, parameters, algorithm."""
+def _metadata(robot: KinematicChain, params: MapParams, solids: tuple[Solid, ...]) -> dict:
+    """What identifies a map: robot, URDF content, tool frame, parameters, algorithm and the
+    obstacles around it (none for the robot alone)."""
     return {
+        "obstacles": [s.identity() for s in solids],
         "robot": robot.name,
         "urdf": str(robot.urdf),
         "urdf_sha256": robot.urdf_sha256,
@@ -287,17 +437,18 @@ def _metadata(robot: KinematicChain, params: MapParams) -> dict:
     }
 
 
-def cache_path(robot: KinematicChain, params: MapParams) -> Path:
+def cache_path(robot: KinematicChain, params: MapParams, solids: tuple[Solid, ...] = ()) -> Path:
     """Cache file of a map; the name hashes everything that changes its content."""
-    identity = _metadata(robot, params)
+    identity = _metadata(robot, params.resolved(robot), solids)
     identity.pop("urdf")  # the same file content elsewhere is the same map
     digest = hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:16]
     return cache_dir() / f"{robot.name}-{digest}.npz"
 
 
 def _results(
-    jobs: list, spec: str, params: MapParams, bound: float, workers: int
-) -> Iterator[tuple[int, np.ndarray, int]]:
+    jobs: list, spec: str, params: MapParams, bound: float, solids: tuple[Solid, ...],
+    workers: int,
+) -> Iterator[tuple[int, np.ndarray, dict]]:
     """Chunk results as they finish, from a process pool (or in-process for one worker).
 
     spawn, not fork: the caller may hold threads (Zenoh, planners) that fork would copy. A
@@ -308,7 +459,8 @@ def _results(
     if workers > 1:
         context = multiprocessing.get_context("spawn")
         try:
-            with ProcessPoolExecutor(workers, context, _init_worker, (spec, params, bound)) as ex:
+            setup = (spec, params, bound, solids)
+            with ProcessPoolExecutor(workers, context, _init_worker, setup) as ex:
                 futures = [ex.submit(_run_chunk, job) for job in jobs]
                 for future in as_completed(futures):
                     result = future.result()
@@ -318,10 +470,11 @@ def _results(
         except BrokenProcessPool:
             print("capability: worker processes failed; computing the rest in this process",
                   file=sys.stderr)
-    _init_worker(spec, params, bound)
-    for job in jobs:
-        if job[0] not in finished:
-            yield _run_chunk(job)
+    with threadpool_limits(1):  # as in the workers, but only while this map is computed
+        _set_worker(_Worker(spec, params, bound, solids))
+        for job in jobs:
+            if job[0] not in finished:
+                yield _run_chunk(job)
 
 
 def _grid(center: np.ndarray, reach: float, res: float) -> tuple[np.ndarray, tuple, np.ndarray]:
@@ -334,44 +487,68 @@ def _grid(center: np.ndarray, reach: float, res: float) -> tuple[np.ndarray, tup
 
 
 def compute(
-    spec: str, params: MapParams, *, progress: bool = True, workers: int | None = None
+    spec: str,
+    params: MapParams,
+    *,
+    progress: bool = True,
+    workers: int | None = None,
+    solids: tuple[Solid, ...] = (),
 ) -> CapabilityMap:
-    """Compute a map from scratch on `workers` processes (default: every core)."""
+    """Compute a map from scratch on `workers` processes (default: every core), among the
+    obstacle `solids` (base frame) if any."""
     robot = load_robot(spec)
+    params = params.resolved(robot)
     res = params.resolution
     center, reach, bound = robot.reach_center(), robot.max_reach(), robot.arm_reach()
     lo, shape, grid = _grid(center, reach, res)
     # Voxels beyond the tool's reach sphere are 0 without any IK.
     candidates = np.flatnonzero(np.linalg.norm(grid - center, axis=1) <= reach)
-    per_chunk = max(1, CHUNK_PROBLEMS // params.directions)
+    per_chunk = max(1, CHUNK_PROBLEMS[params.solver] // params.directions)
     chunks = [candidates[i : i + per_chunk] for i in range(0, len(candidates), per_chunk)]
     jobs = [(k, grid[idx]) for k, idx in enumerate(chunks)]
     counts = np.zeros(len(grid))
-    label = f"capability {robot.name} {res:g} m x {params.directions}"
+    label = f"capability {robot.name} {res:g} m x {params.directions} ({params.solver})"
     bar = _Progress(label, len(candidates), progress)
     workers = workers or os.cpu_count() or 1
     start, cpu_start = time.monotonic(), _cpu_seconds()
-    done = tries = 0
+    done = tries = checked = 0
+    worst = 0.0
     bar.update(0)
     try:
-        for k, reached, chunk_tries in _results(jobs, spec, params, bound, workers):
+        for k, reached, stats in _results(jobs, spec, params, bound, solids, workers):
             counts[chunks[k]] = reached
-            tries += chunk_tries
+            tries += stats["ik_tries"]
+            checked += stats["fk_checked"]
+            worst = max(worst, stats["fk_worst"])
             done += len(chunks[k])
             bar.update(done)
     finally:
         bar.close()
-    meta = _metadata(robot, params)
+    meta = _metadata(robot, params, solids)
+    meta["obstacle_solids"] = [asdict(s) for s in solids]  # for plots: shapes and placements
     meta.update(
         seconds=round(time.monotonic() - start, 3),
         cpu_seconds=round(_cpu_seconds() - cpu_start, 3),
         ik_tries=int(tries),
+        fk_checked=int(checked),
+        fk_worst_error=worst,
         workers=workers,
         candidates=int(len(candidates)),
         reach_center=[float(v) for v in center],
     )
     index = (100.0 * counts / params.directions).reshape(shape).astype(np.float32)
     return CapabilityMap(robot.name, lo, res, index, meta)
+
+
+def reach_directions(
+    spec: str, params: MapParams, centres: np.ndarray, solids: tuple[Solid, ...] = ()
+) -> Reach:
+    """Whether and how the map's solver reaches each voxel centre (V,3) from each direction,
+    computed in this process: rows are voxel-major, V * N of them."""
+    robot = load_robot(spec)
+    worker = _Worker(spec, params.resolved(robot), robot.arm_reach(), solids)
+    with threadpool_limits(1):
+        return worker.reach(0, np.atleast_2d(centres))[0]
 
 
 def load_or_compute(
@@ -381,25 +558,34 @@ def load_or_compute(
     directions: int = 50,
     progress: bool = True,
     workers: int | None = None,
+    solver: str = "auto",
+    solids: tuple[Solid, ...] = (),
 ) -> CapabilityMap:
-    """The map of `robot` ("panda" or a URDF path): from the cache, else computed and cached."""
-    params = MapParams(resolution=resolution, directions=directions)
-    path = cache_path(load_robot(robot), params)
+    """The map of `robot` ("panda" or a URDF path): from the cache, else computed and cached.
+
+    `solver` "auto" takes closed-form IK where the arm allows it (the Panda), else numerical.
+    `solids` are obstacles in the robot's base frame (`obstacles.solids_for`).
+    """
+    params = MapParams(resolution=resolution, directions=directions, solver=solver)
+    path = cache_path(load_robot(robot), params, solids)
     if path.is_file():
         try:
             return CapabilityMap.load(path)
         except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as err:
             if progress:
                 print(f"capability: cache {path} unreadable ({err}); recomputing", file=sys.stderr)
-    cmap = compute(robot, params, progress=progress, workers=workers)
+    cmap = compute(robot, params, progress=progress, workers=workers, solids=solids)
     cmap.save(path)
     return cmap
 
 
 @functools.lru_cache(maxsize=16)
-def _cached_map(robot: str, resolution: float, directions: int, progress: bool) -> CapabilityMap:
+def _cached_map(
+    robot: str, resolution: float, directions: int, progress: bool, solids: tuple[Solid, ...]
+) -> CapabilityMap:
     """One load per process: the cost model asks for many points of the same robot."""
-    return load_or_compute(robot, resolution=resolution, directions=directions, progress=progress)
+    return load_or_compute(robot, resolution=resolution, directions=directions,
+                           progress=progress, solids=solids)
 
 
 def to_base_frame(
@@ -423,30 +609,62 @@ def reachability_for(
     resolution: float = 0.05,
     directions: int = 50,
     progress: bool = True,
+    solids: tuple[Solid, ...] = (),
 ) -> np.ndarray:
-    """D (0..100) at cell-frame points for a robot whose base sits at the given pose."""
-    cmap = _cached_map(robot, float(resolution), int(directions), progress)
+    """D (0..100) at cell-frame points for a robot whose base sits at the given pose, among
+    obstacle `solids` (in its base frame) if any."""
+    cmap = _cached_map(robot, float(resolution), int(directions), progress, solids)
     return cmap.index_at(to_base_frame(base_position, base_rpy, points_world))
 
+
+def blockers_at(
+    spec: str, params: MapParams, solids: tuple[Solid, ...], points_base: np.ndarray
+) -> list[set[str]]:
+    """Per base-frame point: the owners of the solids that block approach directions the
+    robot alone reaches at the point's voxel centre (where the unobstructed solution hits)."""
+    centres = np.rint(np.atleast_2d(points_base) / params.resolution) * params.resolution
+    n = params.directions
+    alone = reach_directions(spec, params, centres)
+    among = reach_directions(spec, params, centres, solids)
+    checker = ObstacleChecker(load_robot(spec), solids)
+    lost = alone.reached & ~among.reached
+    out: list[set[str]] = [set() for _ in range(len(centres))]
+    for row in np.flatnonzero(lost):
+        out[row // n] |= checker.blockers(alone.q[row])
+    return out
 
 
 def with_mapped_reachability(cell: Cell, *, progress: bool = True) -> Cell:
     """The cell with D from capability maps filled in for every robot whose reachability is
     `computed`: at each point of each location and path, 0 outside the robot's range. The
-    cost model reads these values; it never loads kinematics itself."""
+    map of each robot is the one among the cell's obstacles and the other robots; where they
+    lower D, the places name them (`Agent.lowered_by`). The cost model reads these values; it
+    never loads kinematics itself."""
     agents = dict(cell.agents)
+    places = [*cell.locations, *cell.paths]
+    points = [cell.place_points(place) for place in places]
+    flat = np.asarray([p for pts in points for p in pts], dtype=float)
     for name, agent in cell.agents.items():
         if not agent.computed_reachability:
             continue
-        places = [*cell.locations, *cell.paths]
-        points = [cell.place_points(place) for place in places]
-        flat = np.asarray([p for pts in points for p in pts], dtype=float)
-        d = reachability_for(agent.robot_model, agent.base_position, agent.base_rpy, flat,
-                             progress=progress)
-        mapped, i = {}, 0
+        solids = solids_for(cell, agent)
+        pose = (agent.robot_model, agent.base_position, agent.base_rpy, flat)
+        d = reachability_for(*pose, progress=progress, solids=solids)
+        blockers: list[set[str]] = [set() for _ in flat]
+        if solids:
+            lower = np.flatnonzero(d < reachability_for(*pose, progress=progress))
+            if lower.size:
+                found = blockers_at(agent.robot_model, MapParams(), solids, to_base_frame(
+                    agent.base_position, agent.base_rpy, flat[lower]))
+                for i, names in zip(lower, found):
+                    blockers[i] = names
+        mapped, lowered, i = {}, {}, 0
         for place, pts in zip(places, points):
             mapped[place] = tuple(float(v) if agent.in_reach(p) else 0.0
                                   for v, p in zip(d[i:i + len(pts)], pts))
+            names = set().union(*blockers[i:i + len(pts)])
+            if names:
+                lowered[place] = tuple(sorted(names))
             i += len(pts)
-        agents[name] = replace(agent, mapped_reachability=mapped)
+        agents[name] = replace(agent, mapped_reachability=mapped, lowered_by=lowered)
     return replace(cell, agents=agents)

@@ -123,12 +123,12 @@ def log3_batch(rot: np.ndarray) -> np.ndarray:
     return out
 
 
-def _compose(rot: np.ndarray, fixed: np.ndarray) -> np.ndarray:
+def times_fixed(rot: np.ndarray, fixed: np.ndarray) -> np.ndarray:
     """rot (B,3,3) @ fixed (3,3) as one matrix product (much faster than a stacked matmul)."""
     return (np.ascontiguousarray(rot).reshape(-1, 3) @ fixed).reshape(rot.shape)
 
 
-def _apply(rot: np.ndarray, vec: np.ndarray) -> np.ndarray:
+def apply_fixed(rot: np.ndarray, vec: np.ndarray) -> np.ndarray:
     """rot (B,3,3) @ vec (3,) -> (B,3), as one matrix-vector product."""
     return (np.ascontiguousarray(rot).reshape(-1, 3) @ vec).reshape(-1, 3)
 
@@ -292,6 +292,27 @@ class KinematicChain:
         pin.framesForwardKinematics(self.model, self.data, self.to_pinocchio_q(np.asarray(q)))
         return self.data.oMf[self.tip_id].homogeneous.copy()
 
+    def pinocchio_errors(
+        self, q: np.ndarray, target_pos: np.ndarray, target_rot: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Position (m) and rotation (rad) errors (B,) of configurations against tool poses,
+        from Pinocchio's own forward kinematics, one configuration at a time (about 1.5 us each).
+        """
+        # The last joint's placement from Pinocchio, the fixed tool offset then in one product.
+        last = np.empty((len(q), 4, 4))
+        model, data, placements = self.model, self.data, self.data.oMi
+        forward, joint = pin.forwardKinematics, self.model.njoints - 1
+        bounded = not self.unbounded.any()
+        for i, qi in enumerate(q):
+            forward(model, data, qi if bounded else self.to_pinocchio_q(qi))
+            last[i] = placements[joint].homogeneous
+        tool = self.model.frames[self.tip_id].placement
+        pos = last[:, :3, 3] + apply_fixed(last[:, :3, :3], tool.translation)
+        rot = times_fixed(last[:, :3, :3], tool.rotation)
+        pos_err = np.linalg.norm(pos - target_pos, axis=1)
+        rot_err = np.linalg.norm(log3_batch(target_rot @ rot.transpose(0, 2, 1)), axis=1)
+        return pos_err, rot_err
+
     def _chain(self, q: np.ndarray) -> tuple[np.ndarray, ...]:
         """Batched FK: joint origins and axes (world) plus the tool position and rotation."""
         count = q.shape[0]
@@ -300,18 +321,18 @@ class KinematicChain:
         origins = np.empty((count, self.dof, 3))
         zaxes = np.empty((count, self.dof, 3))
         for j in range(self.dof):
-            pos = pos + _apply(rot, self.joint_trans[j])
-            rot = _compose(rot, self.joint_rot[j])
+            pos = pos + apply_fixed(rot, self.joint_trans[j])
+            rot = times_fixed(rot, self.joint_rot[j])
             origins[:, j] = pos
-            zaxes[:, j] = _apply(rot, self.axes[j])
+            zaxes[:, j] = apply_fixed(rot, self.axes[j])
             if self.kinds[j] == 0:
                 k, k2 = self._rk[j]
                 s, c = np.sin(q[:, j])[:, None, None], np.cos(q[:, j])[:, None, None]
-                rot = rot + s * _compose(rot, k) + (1.0 - c) * _compose(rot, k2)
+                rot = rot + s * times_fixed(rot, k) + (1.0 - c) * times_fixed(rot, k2)
             else:
                 pos = pos + zaxes[:, j] * q[:, j : j + 1]
-        tip_pos = pos + _apply(rot, self.tip_trans)
-        tip_rot = _compose(rot, self.tip_rot)
+        tip_pos = pos + apply_fixed(rot, self.tip_trans)
+        tip_rot = times_fixed(rot, self.tip_rot)
         return origins, zaxes, tip_pos, tip_rot
 
     def fk_batch(self, q: np.ndarray) -> np.ndarray:
@@ -323,15 +344,26 @@ class KinematicChain:
         return out
 
     def collision_free(self, q: np.ndarray) -> np.ndarray:
-        """Self-collision proxy (B,) bool: links as capsules between joint origins.
+        """Self-collision proxy (B,) bool for configurations (B,n); see `capsules_apart`."""
+        q = np.atleast_2d(q)
+        if len(q) == 0:
+            return np.zeros(0, dtype=bool)
+        return self.capsules_apart(*self.origins_and_tip(q))
+
+    def origins_and_tip(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Joint origins (B,n,3) and tool points (B,3), base frame, by batched FK."""
+        origins, _, tip_pos, _ = self._chain(np.atleast_2d(q))
+        return origins, tip_pos
+
+    def capsules_apart(self, origins: np.ndarray, tip_pos: np.ndarray) -> np.ndarray:
+        """Self-collision proxy (B,) bool from joint origins (B,n,3) and tool points (B,3):
+        links as capsules between joint origins.
 
         Capsules three or more links apart must not touch; closer pairs are kept apart by the
         joint limits. This rules out the tool inside the base column, which plain IK allows.
         """
-        q = np.atleast_2d(q)
-        if len(q) == 0:
+        if len(tip_pos) == 0:
             return np.zeros(0, dtype=bool)
-        origins, _, tip_pos, _ = self._chain(q)
         pts = np.concatenate([np.zeros_like(tip_pos)[:, None], origins, tip_pos[:, None]], axis=1)
         # Drop joints that share an origin with the previous point (same for every q).
         keep = [0] + [i for i in range(1, pts.shape[1])
