@@ -123,6 +123,7 @@ class ScreenResponder:
         with self._lock:
             self._cancelled = True
             self._answered.notify_all()
+            self._publish()  # the page says the work is over before the server goes
 
     def close(self) -> None:
         """Cancel any order and stop serving the screen."""

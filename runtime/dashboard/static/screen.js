@@ -2,6 +2,7 @@
 "use strict";
 
 let screen = null;
+const SHIFT_DONE = "No more orders: the run has ended. The shift's work here is done.";
 
 function show(s) {
   screen = s;
@@ -11,8 +12,8 @@ function show(s) {
   document.getElementById("number").textContent = order ? `Order ${order.number}` : "";
   countdown();
   const text = document.getElementById("order");
-  text.textContent = order ? order.text : s.stopped ? "This screen is stopped." : "No order now. Wait for the next one.";
-  text.className = order ? "current" : "idle";
+  text.textContent = order ? order.text : s.stopped ? SHIFT_DONE : "No order now. Wait for the next one.";
+  text.className = order ? "current" : s.stopped ? "done" : "idle";
   if (order && order.repeats) {  // Repeat: the same order, flashed so the eye catches it
     text.classList.remove("flash"); void text.offsetWidth; text.classList.add("flash");
   }
@@ -46,4 +47,8 @@ source.addEventListener("screen", (e) => {
   document.getElementById("link").textContent = "";
   show(JSON.parse(e.data));
 });
-source.onerror = () => { document.getElementById("link").textContent = "No connection to the agent: retrying…"; };
+// Once the agent said it stopped (the run is over), its server going away is expected:
+// the screen keeps saying the work is done instead of a red "no connection".
+source.onerror = () => {
+  document.getElementById("link").textContent = screen?.stopped ? "" : "No connection to the agent: retrying…";
+};
