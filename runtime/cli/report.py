@@ -73,7 +73,9 @@ def cmd_report(args: argparse.Namespace) -> int:
                           "confirmations": len(shift.confirmations),
                           "controls": len(shift.controls), "written": written}, indent=2))
     else:
-        print(f"shift report of run {shift.run_id} ({shift.cell}): {len(shift.parts)} parts "
-              f"made, {len(shift.replans)} replans, {len(shift.failures)} failures; "
-              f"written to {', '.join(written)}")
+        counts = ", ".join(f"{n} {word}{'' if n == 1 else 's'}" for n, word in (
+            (len(shift.parts), "part"), (len(shift.replans), "replan"),
+            (len(shift.failures), "failure")))
+        print(f"shift report of run {shift.run_id} ({shift.cell}): {counts}; written to "
+              f"{', '.join(written)}")
     return 0
