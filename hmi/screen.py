@@ -21,6 +21,7 @@ import json
 import threading
 import time
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 from sse_starlette.sse import EventSourceResponse
@@ -34,6 +35,7 @@ from agents.human import PROBLEM_REASON, FinishGate, FinishRefused
 from agents.protocol import Outcome
 from hmi.phrasing import Phrasebook, order_request
 from runtime.bus.messages import Command
+from runtime.dashboard.auth import HttpGuard
 from runtime.dashboard.web import STATIC, Streams, ThreadedServer, json_object
 
 ANSWERS = ("finish", "problem", "repeat")
@@ -64,7 +66,8 @@ class ScreenResponder:
     """Shows each order on the worker's browser screen and waits for Finish or Problem."""
 
     def __init__(self, phrasebook: Phrasebook | None = None, *, host: str = "127.0.0.1",
-                 port: int = 0, addressee: str = "Worker", agent: str = "worker") -> None:
+                 port: int = 0, addressee: str = "Worker", agent: str = "worker",
+                 guard: HttpGuard | None = None, tls: tuple[Path, Path] | None = None) -> None:
         self.phrasebook = phrasebook or Phrasebook()
         self.addressee, self.agent = addressee, agent
         self.orders = 0
@@ -77,8 +80,10 @@ class ScreenResponder:
         self._said = ""  # the last confirmation, shown until the next order
         self._listeners: list[Any] = []
         self._streams = Streams()
+        # who may see and answer: with logins, only the worker's own (runtime.dashboard.auth)
+        self.guard = guard or HttpGuard("open", (host,))
         self._http = ThreadedServer(self._app(), host, port, name=f"screen-{agent}",
-                                    streams=self._streams)
+                                    streams=self._streams, tls=tls)
         self.url = self._http.url
 
     # -- the Responder -------------------------------------------------------------------
@@ -208,17 +213,24 @@ class ScreenResponder:
             return EventSourceResponse(events(), ping=10)
 
         async def answer(request: Request) -> Response:
+            who = self.guard.person(request)
+            if self.guard.mode == "login" and (who is None or who.name != self.agent):
+                return JSONResponse({"error": f"only {self.agent} answers {self.agent}'s "
+                                     "orders"}, 403)
             body = await json_object(request)
             if isinstance(body, Response):
                 return body
             refused = self.answer(str(body.get("answer")), body.get("order"),
-                                  str(body.get("reason") or ""))
+                                  str(body.get("reason") or ""),
+                                  who.name if self.guard.mode == "login" and who else None)
             if refused:
                 return JSONResponse({"error": refused}, 409)
             return JSONResponse({"taken": body.get("answer")})
 
+        worker = self.guard.guard("worker")
         return Starlette(routes=[
-            Route("/", index), Route("/api/screen", state), Route("/api/stream", stream),
-            Route("/api/answer", answer, methods=["POST"]),
+            Route("/", worker(index)), Route("/api/screen", worker(state)),
+            Route("/api/stream", worker(stream)),
+            Route("/api/answer", worker(answer), methods=["POST"]), *self.guard.routes(),
             Mount("/static", app=StaticFiles(directory=STATIC), name="static"),
         ])

@@ -14,6 +14,7 @@ import datetime
 import ipaddress
 import json
 import os
+import secrets
 import stat
 import tempfile
 from collections.abc import Iterable, Mapping
@@ -336,3 +337,72 @@ def _write_manifest(directory: Path, cell: str, identities: Mapping[str, Role]) 
     doc = {"schema": 1, "cell": cell, "ca": CA_CERT,
            "identities": {name: str(role) for name, role in identities.items()}}
     _write(directory / MANIFEST, (json.dumps(doc, indent=2) + "\n").encode(), 0o644)
+
+
+# -- logins for the dashboard and the worker screen (HTTP) --------------------------------
+
+LOGINS = "http-logins.json"  # name -> {role, hash}: argon2 hashes, never the tokens
+SESSION_KEY = "http-session.key"  # signs the HTTP session cookies (runtime.dashboard.auth)
+HTTP_ROLES = ("viewer", "operator", "worker")
+
+
+@dataclass(frozen=True)
+class HttpLogin:
+    """A person's login to the cell's web pages: a name, a role and a token's argon2 hash.
+    A `worker` login is bound to the worker identity of the same name."""
+
+    name: str
+    role: str
+    hash: str
+
+
+def issue_login(pki: CellPki, name: str, role: str) -> str:
+    """A new login token for `name` with `role` (replacing any earlier one): returns the
+    token, which is shown once and kept only as its hash. A worker's login must name one of
+    the cell's agents (their screen speaks as that agent)."""
+    from argon2 import PasswordHasher
+
+    check_id("login", name)
+    if role not in HTTP_ROLES:
+        raise PkiError("--role", "", f"must be one of {', '.join(HTTP_ROLES)}, got {role!r}")
+    if role == "worker" and pki.identities.get(name) is not Role.AGENT:
+        raise PkiError(str(pki.directory / MANIFEST), "identities",
+                       f"a worker login names the worker's agent identity; {name!r} is none")
+    token = secrets.token_urlsafe(24)
+    logins = {n: {"role": x.role, "hash": x.hash} for n, x in load_logins(pki).items()}
+    logins[name] = {"role": role, "hash": PasswordHasher().hash(token)}
+    _write(pki.directory / LOGINS, json.dumps(logins, indent=2).encode(), 0o600)
+    if not (pki.directory / SESSION_KEY).exists():
+        _write(pki.directory / SESSION_KEY, secrets.token_hex(32).encode(), 0o600)
+    return token
+
+
+def load_logins(pki: CellPki) -> dict[str, HttpLogin]:
+    """The logins of a certificate folder (none yet: empty); errors name the file."""
+    path = pki.directory / LOGINS
+    if not path.exists():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise PkiError(str(path), "", f"cannot read: {err}") from err
+    if not isinstance(data, dict):
+        raise PkiError(str(path), "", "must be a mapping name -> {role, hash}")
+    logins = {}
+    for name, entry in data.items():
+        if not isinstance(entry, dict) or entry.get("role") not in HTTP_ROLES or \
+                not isinstance(entry.get("hash"), str):
+            raise PkiError(str(path), name, f"needs role ({', '.join(HTTP_ROLES)}) and hash")
+        logins[name] = HttpLogin(name, entry["role"], entry["hash"])
+    return logins
+
+
+def session_key(pki: CellPki) -> bytes:
+    """The key that signs HTTP sessions: made with the first login, private to its owner."""
+    path = pki.directory / SESSION_KEY
+    if not path.is_file():
+        raise PkiError(str(path), "", "missing: issue a login first (`shopfloor pki login`)")
+    mode = stat.S_IMODE(path.stat().st_mode)
+    if mode & 0o077:
+        raise PkiError(str(path), "", f"readable by others (mode {mode:04o}); run chmod 600")
+    return path.read_bytes().strip()

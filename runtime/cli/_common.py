@@ -64,6 +64,14 @@ def security_options(p: argparse.ArgumentParser, identity: str) -> None:
                    "every host is trusted")
 
 
+def http_options(p: argparse.ArgumentParser) -> None:
+    """--insecure-http, for a command that serves a web page (with --secure: HTTPS and logins)."""
+    p.add_argument("--insecure-http", action="store_true",
+                   help="serve the web page off loopback without TLS and logins: anyone who "
+                   "reaches the port may press everything (with --secure DIR the page is "
+                   "HTTPS with logins from `shopfloor pki login`)")
+
+
 def security(args: argparse.Namespace) -> Security:
     """The security options as given."""
     return Security(Path(args.secure) if args.secure else None, args.identity, args.insecure)

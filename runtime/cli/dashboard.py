@@ -7,7 +7,7 @@ import json
 import logging
 from contextlib import ExitStack
 
-from runtime.cli._common import bus_options, http_address, open_bus, open_cell
+from runtime.cli._common import bus_options, http_address, http_options, open_bus, open_cell
 from runtime.errors import ShopfloorError
 from runtime.signals import Shutdown
 
@@ -31,12 +31,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--json", action="store_true",
                    help='print {"url": ..., "cells": [...]} instead of a line of text')
     bus_options(p)
+    http_options(p)
     p.set_defaults(handler=cmd_dashboard)
 
 
 def cmd_dashboard(args: argparse.Namespace) -> int:
+    from runtime.dashboard.auth import http_security
     from runtime.dashboard.server import DashboardServer
+
     host, port = args.http
+    guard, tls = http_security(host, "--http", args.secure, args.identity or "operator",
+                               insecure_http=args.insecure_http)
     cells = [open_cell(path) for path in args.cells]
     names = [c.name for c in cells]
     if len(set(names)) != len(names):
@@ -45,13 +50,14 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
         buses = [stack.enter_context(open_bus(args, cell)) for cell in cells]
         server = DashboardServer(list(zip(buses, cells)), host, port,
                                  controls=not args.read_only,
-                                 operator=args.identity or "operator")
+                                 operator=args.identity or "operator", guard=guard, tls=tls)
         stack.callback(server.close)
         if args.json:
             print(json.dumps({"url": server.url, "cells": names}), flush=True)
         else:
             print(f"shopfloor dashboard: {server.url} ({', '.join(names)}); metrics at "
                   f"{server.url}/metrics", flush=True)
+        guard.announce(logging.getLogger("dashboard"), server.url)
         stop.wait()
     logging.getLogger("dashboard").info("stopped")
     return 0

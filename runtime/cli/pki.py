@@ -1,4 +1,5 @@
-"""`shopfloor pki init | issue | acl`: the cell's certificate authority and identities."""
+"""`shopfloor pki init | issue | login | acl`: the cell's certificate authority, identities
+and the logins to its web pages."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from pathlib import Path
 from cryptography import x509
 
 from runtime.bus.access import cell_access_control
-from runtime.bus.pki import DAYS, CellPki, Identity, Role, init_pki
+from runtime.bus.pki import DAYS, HTTP_ROLES, LOGINS, CellPki, Identity, Role, init_pki, issue_login
 from runtime.cell.loader import load_cell
 
 _ADDRESSES = ("extra addresses others reach this identity at, for a listener off loopback "
@@ -54,6 +55,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     _issue_options(issue)
     issue.set_defaults(handler=cmd_issue)
 
+    login = psub.add_parser(
+        "login", help="add (or replace) a person's login to the dashboard or a worker screen",
+        description="Make a login token for NAME with ROLE and keep only its argon2 hash in "
+        f"DIR/{LOGINS}; the token is printed once. Roles: viewer (reads the dashboard), "
+        "operator (also sends controls: pause, resume, cancel, orders, agents out of "
+        "service), worker (answers the orders on the worker screen of the same name: NAME "
+        "must be the worker's agent identity). Servers started with --secure DIR load the "
+        "logins at start. To pair a worker's tablet, open the printed pairing link on it "
+        "once (--url: the screen's address).")
+    login.add_argument("name", help="the person's login name (a worker: their agent's name)")
+    login.add_argument("--dir", required=True, metavar="DIR", help="folder from `pki init`")
+    login.add_argument("--role", choices=HTTP_ROLES, default="viewer",
+                       help="what the login may do (default viewer)")
+    login.add_argument("--url", metavar="URL",
+                       help="the page's address (https://HOST:PORT): print a pairing link "
+                       "that logs the device in when opened")
+    login.add_argument("--json", action="store_true", help="print the result as JSON")
+    login.set_defaults(handler=cmd_login)
+
     acl = psub.add_parser(
         "acl", help="print the access control the cell's sessions use",
         description="Print the Zenoh access_control block generated from DIR/cell.json (the "
@@ -85,6 +105,23 @@ def cmd_issue(args: argparse.Namespace) -> int:
     ident = pki.issue(args.name, Role(args.role), ips=args.ip, dns=args.dns, days=args.days,
                       renew=args.renew)
     _print(pki, [ident], args.json)
+    return 0
+
+
+def cmd_login(args: argparse.Namespace) -> int:
+    pki = CellPki.load(args.dir)
+    token = issue_login(pki, args.name, args.role)
+    # the fragment (after #) stays in the browser: it is never sent to the server or logged
+    link = f"{args.url.rstrip('/')}/login#{args.name}:{token}" if args.url else None
+    if args.json:
+        print(json.dumps({"name": args.name, "role": args.role, "token": token,
+                          "pairing_link": link}))
+        return 0
+    print(f"{args.name} ({args.role}): token {token}")
+    print(f"  shown once; {pki.directory / LOGINS} keeps only its hash. Restart the "
+          "servers that use the folder to take it up.")
+    if link:
+        print(f"  pairing link (open it once on the device): {link}")
     return 0
 
 

@@ -20,7 +20,7 @@ from runtime.bus.session import ZenohBus
 from runtime.cell.model import Cell
 from runtime.cli._common import bus_config as _bus_config
 from runtime.cli._common import bus_options as _bus_options
-from runtime.cli._common import http_address, open_cell, positive_int
+from runtime.cli._common import http_address, http_options, open_cell, positive_int
 from runtime.cli._common import team_bus as _team_bus
 from runtime.cli._monitor import (
     STALE_S,
@@ -106,6 +106,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--http", metavar="HOST:PORT", type=http_address,
                    help="serve the dashboard (and /metrics) on HOST:PORT from this daemon; "
                    "a bare :PORT or PORT binds 127.0.0.1 (port 0: any free one)")
+    p.add_argument("--read-only", action="store_true",
+                   help="with --http: show the controls greyed out and refuse them")
+    http_options(p)
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("status", help="ask a running daemon for its state",
@@ -182,9 +185,18 @@ def _responder(args: argparse.Namespace, cell: Cell,
         return lambda: ConsoleResponder(phrasebook, stdin=terminal.stdin, stdout=terminal.stdout)
     if args.human == "screen":
         from hmi.screen import ScreenResponder
+        from runtime.dashboard.auth import http_security
+
+        worker = next(n for n, a in cell.agents.items() if not a.is_robot)
+        guard, tls = http_security(args.screen[0], "--screen", args.secure, worker,
+                                   insecure_http=args.insecure_http)
 
         def screen() -> Responder:
-            responder = ScreenResponder(phrasebook, host=args.screen[0], port=args.screen[1])
+            responder = ScreenResponder(phrasebook, host=args.screen[0], port=args.screen[1],
+                                        agent=worker, guard=guard, tls=tls)
+            log = logging.getLogger("run")
+            log.info("the worker screen: %s", responder.url)
+            guard.announce(log, responder.url, "the worker screen ")
             logging.getLogger("run").info("the worker screen: %s", responder.url)
             return responder
 
@@ -352,6 +364,13 @@ def _run_daemon(args: argparse.Namespace, cell: Cell, options: RunOptions,
     from agents.team import start_team, stop_team
     from runtime.exec.daemon import Daemon
 
+    http: tuple = (None, None)  # the dashboard's guard and TLS files
+    if args.http:
+        from runtime.dashboard.auth import http_security
+
+        http = http_security(args.http[0], "--http", args.secure, "daemon",
+                             insecure_http=args.insecure_http)
+
     # A watchdog abort (SIGABRT) or a crash writes every thread's Python stack to the log
     # first: what a hung daemon was stuck in.
     if sys.__stderr__ is not None:
@@ -369,10 +388,12 @@ def _run_daemon(args: argparse.Namespace, cell: Cell, options: RunOptions,
                 if args.http:  # bound before the journal is touched: a busy port changes nothing
                     from runtime.dashboard import serve
 
-                    server = serve(bus, cell, *args.http)
+                    server = serve(bus, cell, *args.http, controls=not args.read_only,
+                                   guard=http[0], tls=http[1])
                 daemon.attach(bus)
                 if server is not None:
                     say(f"dashboard on {server.url}/ (metrics on {server.url}/metrics)")
+                    server.guard.announce(logging.getLogger("run"), server.url, "dashboard ")
                 if args.sim_agents:
                     team_bus = _team_bus(args, config, cell)
                     # No time scale here: each command carries its duration, scaled once

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
+import logging
 
-from runtime.cli._common import http_address, security, security_options
+from runtime.cli._common import http_address, http_options, security, security_options
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,6 +22,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--http", default=("127.0.0.1", 8090), type=http_address, metavar="HOST:PORT",
                    help="where to serve the screen (default 127.0.0.1:8090; port 0 picks one)")
     security_options(p, "the config's agent (the worker)")
+    http_options(p)
     p.set_defaults(handler=cmd_screen)
 
 
@@ -29,14 +31,18 @@ def cmd_screen(args: argparse.Namespace) -> int:
     from agents.protocol import AgentConfig
     from hmi.phrasing import Phrasebook
     from hmi.screen import ScreenResponder
+    from runtime.dashboard.auth import http_security
 
     host, port = args.http
     config = AgentConfig.load(args.config, security(args))
     journal = worker_journal(config)
+    guard, tls = http_security(host, "--http", args.secure, config.agent,
+                               insecure_http=args.insecure_http)
     responder = ScreenResponder(Phrasebook(args.templates), host=host, port=port,
-                                agent=config.agent)
+                                agent=config.agent, guard=guard, tls=tls)
     try:
         print(f"shopfloor screen {config.agent}: {responder.url}", flush=True)
+        guard.announce(logging.getLogger("screen"), responder.url)
         return serve_worker(config, responder, journal, "screen")
     finally:
         responder.close()

@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import json
 from dataclasses import dataclass
+from pathlib import Path
 
 from sse_starlette.sse import EventSourceResponse
 from starlette.applications import Starlette
@@ -34,6 +35,7 @@ from starlette.staticfiles import StaticFiles
 from runtime.bus.interface import Bus
 from runtime.bus.messages import BusMessageError, Control
 from runtime.cell.model import Cell
+from runtime.dashboard.auth import HttpGuard
 from runtime.dashboard.follower import Follower
 from runtime.dashboard.metrics import CONTENT_TYPE, exposition
 from runtime.dashboard.model import CellView
@@ -55,9 +57,18 @@ class FollowedCell:
 
 
 def build_app(cells: dict[str, FollowedCell], streams: Streams, *, controls: bool = True,
-              operator: str = "dashboard") -> Starlette:
+              operator: str = "dashboard", guard: HttpGuard | None = None) -> Starlette:
     """The ASGI app over the followed cells, its page streams in `streams`;
-    `controls=False` makes the page read-only."""
+    `controls=False` makes the page read-only. `guard` decides who may read and who may
+    send controls (runtime.dashboard.auth; default: open, loopback names only); a control
+    sent by a signed-in person is journaled as theirs (`by=alice (operator)`)."""
+    guard = guard or HttpGuard("open", ())
+    read, press = guard.guard("viewer", "operator"), guard.guard("operator")
+
+    def may_press(request: Request) -> bool:
+        """Whether the page shows the controls live: not --read-only, and an operator's."""
+        who = guard.person(request)
+        return controls and who is not None and who.role == "operator"
 
     def followed(request: Request) -> FollowedCell | None:
         return cells.get(request.path_params["cell"])
@@ -74,13 +85,14 @@ def build_app(cells: dict[str, FollowedCell], streams: Streams, *, controls: boo
 
     async def cell_list(request: Request) -> Response:
         return JSONResponse({"cells": [{"name": n, "description": c.cell.description}
-                                       for n, c in cells.items()], "controls": controls})
+                                       for n, c in cells.items()],
+                             "controls": may_press(request)})
 
     async def state(request: Request) -> Response:
         fc = followed(request)
         if fc is None:
             return _not_followed(request)
-        return JSONResponse({**fc.view.snapshot(), "controls": controls})
+        return JSONResponse({**fc.view.snapshot(), "controls": may_press(request)})
 
     async def past_run(request: Request) -> Response:
         fc = followed(request)
@@ -108,7 +120,7 @@ def build_app(cells: dict[str, FollowedCell], streams: Streams, *, controls: boo
 
             stop = fc.view.listen(hand_on)
             try:
-                first = {**fc.view.snapshot(), "controls": controls}
+                first = {**fc.view.snapshot(), "controls": may_press(request)}
                 yield {"event": "snapshot", "data": json.dumps(first)}
                 while True:
                     item = await deltas.get()
@@ -132,9 +144,11 @@ def build_app(cells: dict[str, FollowedCell], streams: Streams, *, controls: boo
         if isinstance(body, Response):
             return body
         try:
+            who = guard.person(request)
             msg = Control(cell=fc.cell.name, command=body.get("command"),
                           target=body.get("target"), goal=body.get("goal") or [],
-                          reason=str(body.get("reason") or ""), by=operator)
+                          reason=str(body.get("reason") or ""),
+                          by=who.label if guard.mode == "login" and who else operator)
         except (ValueError, TypeError, BusMessageError) as err:
             return JSONResponse({"error": str(err)}, 400)
         sent = await asyncio.to_thread(_send_control, fc.bus, msg)
@@ -148,14 +162,15 @@ def build_app(cells: dict[str, FollowedCell], streams: Streams, *, controls: boo
         return Response(body, media_type=CONTENT_TYPE)
 
     return Starlette(routes=[
-        Route("/", index),
-        Route("/cell/{cell}", cell_page),
-        Route("/api/cells", cell_list),
-        Route("/api/cell/{cell}/state", state),
-        Route("/api/cell/{cell}/stream", stream),
-        Route("/api/cell/{cell}/runs/{run}", past_run),
-        Route("/api/cell/{cell}/control", control, methods=["POST"]),
-        Route("/metrics", metrics),
+        Route("/", read(index)),
+        Route("/cell/{cell}", read(cell_page)),
+        Route("/api/cells", read(cell_list)),
+        Route("/api/cell/{cell}/state", read(state)),
+        Route("/api/cell/{cell}/stream", read(stream)),
+        Route("/api/cell/{cell}/runs/{run}", read(past_run)),
+        Route("/api/cell/{cell}/control", press(control), methods=["POST"]),
+        Route("/metrics", metrics),  # for scrapers: counts, no controls
+        *guard.routes(),
         Mount("/static", app=StaticFiles(directory=STATIC), name="static"),
     ])
 
@@ -186,16 +201,18 @@ class DashboardServer:
     """The dashboard running: followers on the bus and the web server on a thread."""
 
     def __init__(self, cells: list[tuple[Bus, Cell]], host: str, port: int, *,
-                 controls: bool = True, operator: str = "dashboard") -> None:
+                 controls: bool = True, operator: str = "dashboard",
+                 guard: HttpGuard | None = None, tls: tuple[Path, Path] | None = None) -> None:
         self.cells: dict[str, FollowedCell] = {}
         try:
             for bus, cell in cells:
                 view = CellView(cell)
                 self.cells[cell.name] = FollowedCell(cell, bus, view, Follower(bus, view))
             streams = Streams()
+            self.guard = guard or HttpGuard("open", (host,))
             self._http = ThreadedServer(build_app(self.cells, streams, controls=controls,
-                                                  operator=operator), host, port,
-                                        name="dashboard", streams=streams)
+                                                  operator=operator, guard=self.guard),
+                                        host, port, name="dashboard", streams=streams, tls=tls)
         except BaseException:
             self._close_followers()
             raise
@@ -215,7 +232,10 @@ class DashboardServer:
         self._close_followers()
 
 
-def serve(bus: Bus, cell: Cell, host: str, port: int) -> DashboardServer:
+def serve(bus: Bus, cell: Cell, host: str, port: int, *, controls: bool = True,
+          guard: HttpGuard | None = None,
+          tls: tuple[Path, Path] | None = None) -> DashboardServer:
     """Serve one cell's dashboard from an open bus session, without blocking: the page at
-    `url`, /metrics on the same port. The daemon calls this for `shopfloor run --http`."""
-    return DashboardServer([(bus, cell)], host, port)
+    `url`, /metrics on the same port. The daemon calls this for `shopfloor run --http`
+    (`controls=False`: --read-only)."""
+    return DashboardServer([(bus, cell)], host, port, controls=controls, guard=guard, tls=tls)

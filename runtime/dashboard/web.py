@@ -85,10 +85,11 @@ class Streams:
 
 
 class ThreadedServer:
-    """uvicorn serving one ASGI app on a background thread; `url` is where it listens."""
+    """uvicorn serving one ASGI app on a background thread; `url` is where it listens.
+    With `tls` (a certificate and its key, PEM files) it serves HTTPS only."""
 
     def __init__(self, app: Any, host: str, port: int, *, name: str = "http",
-                 streams: Streams | None = None) -> None:
+                 streams: Streams | None = None, tls: tuple[Path, Path] | None = None) -> None:
         self._streams = streams
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self._socket = socket.socket(family, socket.SOCK_STREAM)
@@ -101,9 +102,11 @@ class ThreadedServer:
         self._socket.listen(64)
         self.host, self.port = host, self._socket.getsockname()[1]
         shown = f"[{host}]" if family == socket.AF_INET6 else host
-        self.url = f"http://{shown}:{self.port}"
+        self.url = f"{'https' if tls else 'http'}://{shown}:{self.port}"
         config = uvicorn.Config(app, log_level="warning", access_log=False, lifespan="off", log_config=None,
-                                timeout_graceful_shutdown=1)
+                                timeout_graceful_shutdown=1,
+                                ssl_certfile=str(tls[0]) if tls else None,
+                                ssl_keyfile=str(tls[1]) if tls else None)
         self._server = uvicorn.Server(config)
         self._thread = threading.Thread(target=self._serve, name=name, daemon=True)
         self._thread.start()

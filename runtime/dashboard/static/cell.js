@@ -339,7 +339,7 @@ async function control(command, extra = {}) {
   status.textContent = `sending ${command}…`;
   try {
     const reply = await fetch(`/api/cell/${encodeURIComponent(CELL)}/control`, {
-      method: "POST", headers: { "Content-Type": "application/json" },
+      method: "POST", headers: { "Content-Type": "application/json", ...csrfHeaders() },
       body: JSON.stringify({ command, ...extra }),
     });
     const body = await reply.json();
@@ -407,8 +407,9 @@ function render(delta) {
     mapNodes.update(agentNodes());
     presetOrderForm();
   }
-  renderDaemon(); renderSummary(); renderRuns();
+  renderSummary(); renderRuns();
   if (!delta || delta.agents) renderAgents();
+  renderDaemon();  // after the agents' rows, so their Take out buttons follow the controls
   updateAges(); renderOrders(); renderReplans();
   renderEvents(delta); updateGantt(delta);
 }

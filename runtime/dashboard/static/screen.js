@@ -26,7 +26,8 @@ async function answer(word) {
   const body = { answer: word, order: screen.order.nonce };
   if (word === "problem") body.reason = document.getElementById("reason").value;
   const reply = await fetch("/api/answer", {
-    method: "POST", headers: { "Content-Type": "application/json" }, body: JSON.stringify(body),
+    method: "POST", headers: { "Content-Type": "application/json", ...csrfHeaders() },
+    body: JSON.stringify(body),
   });
   if (!reply.ok) document.getElementById("said").textContent = (await reply.json()).error;
   else if (word === "problem") document.getElementById("reason").value = "";

@@ -19,8 +19,10 @@ FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-
 
 
 @contextmanager
-def chromium_page(width: int = 1600, height: int = 1000) -> Iterator[object]:
-    """A playwright page in headless chromium; everything is closed on exit."""
+def chromium_page(width: int = 1600, height: int = 1000, *,
+                  ignore_https_errors: bool = False) -> Iterator[object]:
+    """A playwright page in headless chromium; everything is closed on exit.
+    `ignore_https_errors` for pages served with a certificate of a test's own CA."""
     from playwright.sync_api import sync_playwright
 
     profile = tempfile.mkdtemp(prefix="shopfloor-chromium-")
@@ -28,7 +30,8 @@ def chromium_page(width: int = 1600, height: int = 1000) -> Iterator[object]:
         with sync_playwright() as pw:
             context = pw.chromium.launch_persistent_context(
                 profile, executable_path=CHROMIUM, headless=True, args=FLAGS,
-                viewport={"width": width, "height": height})
+                viewport={"width": width, "height": height},
+                ignore_https_errors=ignore_https_errors)
             try:
                 yield context.pages[0] if context.pages else context.new_page()
             finally:
