@@ -20,7 +20,9 @@ must be this server's (another page cannot press a button).
 
 from __future__ import annotations
 
+import asyncio
 import functools
+import hashlib
 import hmac
 import ipaddress
 import logging
@@ -150,17 +152,9 @@ class HttpGuard:
     def refusal(self, request: Request, roles: tuple[str, ...]) -> Response | None:
         """Why `request` may not go on (a response to send), or None. `roles` may use it;
         a state-changing request also needs the CSRF token and a matching Origin."""
-        if self.mode == "insecure":
-            return None
-        host = (request.headers.get("host") or "").rpartition(":")[0] or \
-            request.headers.get("host", "")
-        if host.strip("[]").lower() not in self.hosts:
-            return JSONResponse({"error": f"unknown Host {host!r}"}, 421)
-        origin = request.headers.get("origin")
-        if origin is not None and not self._own_origin(origin, request):
-            return JSONResponse({"error": f"requests from {origin} are not accepted"}, 403)
-        if self.mode == "open":
-            return None
+        foreign = self._foreign(request)
+        if foreign is not None or self.mode != "login":
+            return foreign
         session = self._session(request)
         if session is None:
             return JSONResponse({"error": "log in first (/login)"}, 401)
@@ -198,9 +192,9 @@ class HttpGuard:
             return FileResponse(STATIC / "login.html")
 
         async def login(request: Request) -> Response:
-            refused = self.refusal(request, ())
-            if refused is not None and refused.status_code != 401:
-                return refused  # a foreign Host or Origin
+            refused = self._foreign(request)
+            if refused is not None:
+                return refused
             if self.mode != "login":
                 return JSONResponse({"error": "this server has no logins"}, 404)
             client = request.client.host if request.client else "?"
@@ -211,7 +205,9 @@ class HttpGuard:
             if isinstance(body, Response):
                 return body
             found = self._logins.get(str(body.get("name")))
-            if found is None or not self._verify(found, str(body.get("token") or "")):
+            token = str(body.get("token") or "")
+            # argon2 takes tens of ms on purpose: off the loop, so no page stalls meanwhile
+            if found is None or not await asyncio.to_thread(self._verify, found, token):
                 self._failed(client)
                 return JSONResponse({"error": "unknown name or wrong token"}, 401)
             csrf = secrets.token_urlsafe(24)
@@ -219,7 +215,7 @@ class HttpGuard:
             cookie = {"httponly": True, "samesite": "strict", "secure": self.tls, "path": "/",
                       "max_age": SESSION_S}
             reply.set_cookie(SESSION_COOKIE, self._sessions.dumps(
-                {"n": found.name, "r": found.role, "c": csrf}), **cookie)
+                {"n": found.name, "r": found.role, "c": csrf, "t": _tag(found)}), **cookie)
             reply.set_cookie(CSRF_COOKIE, csrf, **{**cookie, "httponly": False})
             return reply
 
@@ -239,6 +235,20 @@ class HttpGuard:
 
     # -- internals --------------------------------------------------------------------
 
+    def _foreign(self, request: Request) -> Response | None:
+        """A request for another Host, or from another page's Origin: refused (but in
+        insecure mode)."""
+        if self.mode == "insecure":
+            return None
+        host = (request.headers.get("host") or "").rpartition(":")[0] or \
+            request.headers.get("host", "")
+        if host.strip("[]").lower() not in self.hosts:
+            return JSONResponse({"error": f"unknown Host {host!r}"}, 421)
+        origin = request.headers.get("origin")
+        if origin is not None and not self._own_origin(origin, request):
+            return JSONResponse({"error": f"requests from {origin} are not accepted"}, 403)
+        return None
+
     def _session(self, request: Request) -> dict | None:
         raw = request.cookies.get(SESSION_COOKIE)
         if not raw:
@@ -248,7 +258,9 @@ class HttpGuard:
         except BadSignature:
             return None
         login = self._logins.get(data.get("n")) if isinstance(data, dict) else None
-        return data if login is not None and login.role == data.get("r") else None
+        if login is None or login.role != data.get("r") or data.get("t") != _tag(login):
+            return None  # the login is gone, or was issued again since (a new token)
+        return data
 
     def _own_origin(self, origin: str, request: Request) -> bool:
         parts = urlsplit(origin)
@@ -272,6 +284,12 @@ class HttpGuard:
     def _failed(self, client: str) -> None:
         with self._lock:
             self._failures.setdefault(client, deque()).append(time.monotonic())
+
+
+def _tag(login: HttpLogin) -> str:
+    """Which token a session was opened with (a digest of its hash's tail), so that a
+    login issued again ends the sessions of the old token."""
+    return hashlib.sha256(login.hash.encode()).hexdigest()[:16]
 
 
 def http_security(host: str, what: str, pki_dir: str | Path | None, identity: str, *,

@@ -310,3 +310,33 @@ def test_run_http_read_only_refuses_controls_and_greys_every_button(tmp_path, fr
     finally:
         stop(proc)
     assert controls(tmp_path / "run.journal") == []
+
+
+def test_a_login_issued_again_ends_the_old_tokens_sessions(tmp_path):
+    """Taking a tablet's access away: a new token for the worker, the screen restarted;
+    the old token no longer logs in and the session opened with it is refused."""
+    cell = load_cell(PAPER)
+    pki = init_pki(cell.name, list(cell.agents), tmp_path / "pki")
+    old = issue_login(pki, "worker", "worker")
+    ca = ssl.create_default_context(cafile=pki.ca_cert)
+    guard, tls = http_security("127.0.0.1", "--http", pki.directory, "worker")
+    screen = ScreenResponder(agent="worker", guard=guard, tls=tls)
+    try:
+        with httpx.Client(base_url=screen.url, verify=ca, timeout=10) as tablet:
+            log_in(tablet, "worker", old)
+            assert tablet.get("/api/screen").status_code == 200
+            cookies = tablet.cookies
+    finally:
+        screen.close()
+    new = issue_login(pki, "worker", "worker")
+    guard, tls = http_security("127.0.0.1", "--http", pki.directory, "worker")
+    screen = ScreenResponder(agent="worker", guard=guard, tls=tls)
+    try:
+        with httpx.Client(base_url=screen.url, verify=ca, timeout=10, cookies=cookies) as tablet:
+            assert tablet.get("/api/screen").status_code == 401
+            assert tablet.post("/api/login", json={"name": "worker", "token": old}
+                               ).status_code == 401
+            log_in(tablet, "worker", new)
+            assert tablet.get("/api/screen").status_code == 200
+    finally:
+        screen.close()
