@@ -6,19 +6,19 @@ names exactly one key chunk and can never address other keys.
 
 from __future__ import annotations
 
+from runtime.cell.ids import KEY_SPECIALS, id_problem
 from runtime.errors import ShopfloorError
 
 ROOT = "shopfloor"
-
-# Characters with a meaning in Zenoh key expressions; an id containing one would address
-# other keys than intended.
-KEY_SPECIALS = set("/*$?#")
+__all__ = ["KEY_SPECIALS", "ROOT", "Keys", "check_id"]
 
 
 def check_id(kind: str, value: str) -> str:
-    """Validate an id used inside a key expression, so it names exactly one key chunk."""
-    if not isinstance(value, str) or not value or KEY_SPECIALS & set(value) or " " in value:
-        raise ShopfloorError(f"invalid {kind} id {value!r}: non-empty, without '/*$?#' or spaces")
+    """Validate an id used inside a key expression, so it names exactly one key chunk (the
+    rule `shopfloor validate` applies to the cell's names, `runtime.cell.ids`)."""
+    problem = id_problem(value)
+    if problem:
+        raise ShopfloorError(f"invalid {kind} id {value!r}: {problem}")
     return value
 
 

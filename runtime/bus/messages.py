@@ -18,8 +18,8 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any, ClassVar
 
-from runtime.bus.keys import KEY_SPECIALS
 from runtime.cell.actions import ACTION_NAMES
+from runtime.cell.ids import id_problem
 from runtime.errors import ShopfloorError
 
 SCHEMA_VERSION = 1
@@ -52,7 +52,6 @@ FINAL_STATES = (ActionState.SUCCEEDED, ActionState.FAILED)
 MAX_MESSAGE_BYTES = 1 << 20
 MAX_DEPTH = 16
 # Ids (cell, agent, action, information item) are short names; anything longer is garbage.
-MAX_ID_LENGTH = 128
 _ID_FIELDS = ("cell", "agent", "action_id", "item")
 
 
@@ -410,11 +409,10 @@ def _check_text(value: Any) -> None:
 
 
 def _check_name(kind: str, field_name: str, value: str) -> None:
-    """Ids name one key chunk or one cell item: non-empty, short, printable, no key specials."""
-    if not value or len(value) > MAX_ID_LENGTH or not value.isprintable() or " " in value \
-            or set(value) & KEY_SPECIALS:
-        raise BusMessageError(f"{kind}: {field_name} {_short(value)} is not a valid name "
-                              f"(1-{MAX_ID_LENGTH} printable characters, no spaces or '/*$?#')")
+    """Ids name one key chunk or one cell item (`runtime.cell.ids`, the rule `validate` applies)."""
+    problem = id_problem(value)
+    if problem:
+        raise BusMessageError(f"{kind}: {field_name} {_short(value)} is not a valid name ({problem})")
 
 
 @functools.cache

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import Any
 
 from runtime.cell.actions import ACTION_NAMES, NO_INFO, NOTHING, SOLO_ACTION_TYPES
+from runtime.cell.ids import id_problem
 from runtime.cell.model import (
     AGENT_KINDS,
     DEFAULT_DURATIONS,
@@ -51,6 +52,9 @@ def parse_cell(data: Any, file: str) -> Cell:
     r.only(top, {"cell", "description", "gains", "locations", "paths", "parts", "products",
                  "goal", "agents", "execution", "pinned", "templates", "obstacles"}, "")
     name = r.text(r.get(top, "cell", ""), "cell")
+    if id_problem(name):
+        raise r.fail("cell", f"invalid cell id {name!r}: {id_problem(name)} (it names the "
+                     "cell's keys on the bus)")
 
     gains = r.mapping(r.get(top, "gains", "", {}), "gains")
     r.only(gains, {"K_C", "C_H", "C_R", "C_K"}, "gains")
@@ -122,6 +126,9 @@ def parse_cell(data: Any, file: str) -> Cell:
         where = f"agents.{aname}"
         if aname in locations or aname in parts or aname in paths:
             raise r.fail(where, f"duplicate id: '{aname}' is already used")
+        if id_problem(aname):
+            raise r.fail(where, f"invalid agent id {aname!r}: {id_problem(aname)} (it names "
+                         "the agent's keys on the bus)")
         agents[aname] = _agent(r, aname, r.mapping(spec, where), where, locations, paths)
     if not agents:
         raise r.fail("agents", "no agents defined")

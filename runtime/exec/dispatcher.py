@@ -78,7 +78,6 @@ MAX_TIMED_OUT = 100  # timed-out actions remembered, for their late statuses
 RETRY_FIRST, RETRY_LONGEST = 0.25, 5.0  # waits between attempts to write a held journal, s
 HOLDING_EVERY = 10.0  # s between the lines that say who the daemon is waiting for
 QUICK_LIMIT = 1.0  # s: the budget of the plan adopted at once (anytime replanning)
-PROOF_MARGIN = 1.5  # the quick budget is at least this many times the last proof's time
 ANSWERS_KEPT = 20  # answers to controls the state keeps, for senders that missed the event
 TICK_EVERY = 0.25  # s: the longest wait of the loop between two calls of `on_tick`
 Say = Callable[..., None]  # say(message, level="info"), level "info", "warning" or "error"
@@ -225,7 +224,6 @@ class Dispatcher:
         self._answers: deque[dict[str, Any]] = deque(maxlen=ANSWERS_KEPT)  # to controls
         self._job: QuickJob | None = None  # a plan being made; nothing new leaves meanwhile
         self._job_for: dict[str, Any] = {}  # what that plan answers: trigger, detail, ...
-        self._proof_s = 0.0  # what the last plan proven at once took the planner, s
         self._background: Background | None = None  # proving or bettering the current plan
         self._bg_for: dict[str, Any] = {}  # its failed places, what had left before it, ...
         self._no_plan: str | None = None
@@ -325,9 +323,10 @@ class Dispatcher:
         self._cancel_background()
         remaining = [self._steps[i] for i in self._pending] if trigger != "start" else None
         problem = Problem.of(self._kb, self._projected(), self._unavailable())
-        # A budget the last proven plan would have fitted in: a planner that proves it
-        # returns at once, and a first attempt cut short would be time lost.
-        quick = max(self._quick_limit, min(self._time_limit, PROOF_MARGIN * self._proof_s))
+        # The quick budget is fixed: the planner is anytime and hands back the best valid
+        # plan it has when the budget ends, so the floor never idles for a proof (the proof,
+        # or a better plan, is the background's).
+        quick = self._quick_limit
         # A replan on a running floor tries the relaxation's own plan first: proven in a
         # fraction of a second where it applies (the run's first plan keeps the makespan
         # tie-break of the unit-by-unit search).
@@ -408,8 +407,6 @@ class Dispatcher:
                       f"NO PLAN: {reason}; holding", "warning")
             return
         self._no_plan = None
-        if proven:
-            self._proof_s = d.plan.seconds
         self._adopt(steps, trigger, detail, cost, proven=proven, lower_bound=bound,
                     cost_before=meta["cost_before"])
         if not proven and job.budget < self._time_limit:

@@ -7,8 +7,9 @@ cycles. This bound needs no search. It relaxes the task to counts:
   node is left as often as it is entered, except where the walk starts and ends;
 - per (kind, location), the parts taken away never exceed what was there plus what was brought;
 - a robot's solo action that needs information it lacks is allowed only if some guided action
-  teaches it that information (split into cases, see `lower_bound`), and then some guide able to
-  teach it comes to that place empty-handed (or starts there).
+  teaches it that information (split into cases, see `flow_bound`), and then some guide able to
+  teach it comes to that place empty-handed (or starts there); with too many learnable items for
+  the case split, the information is taken as free (a weaker bound, but a bound).
 
 Every valid plan satisfies these constraints (orderings, the guide's presence and the agents'
 schedules are dropped), so the integer optimum is a lower bound. When it equals the cost of a
@@ -29,7 +30,6 @@ from scipy.optimize import Bounds, LinearConstraint, milp
 from scipy.sparse import coo_matrix, vstack
 
 from runtime.cell.actions import NO_INFO, NOTHING
-from runtime.errors import PlanningError
 from runtime.planning.task import State, Task, Unit, locations, parts_in
 
 
@@ -67,6 +67,10 @@ def _edges(task: Task) -> list[Edge]:
     needs = {(a[0], a[1], a[2]): a[3] for a in static if a[0] in ("needs-pick", "needs-place")}
     stages = [a[1:] for a in static if a[0] == "stage"]
     known = {(a[1], a[2]) for a in task.init if a[0] == "knows"}
+    ends: dict[str, list[tuple[str, str]]] = defaultdict(list)  # path -> (from, to), both ways
+    for c in sorted(static):
+        if c[0] == "connects":
+            ends[c[1]].append((c[2], c[3]))
 
     def need(pred: str, agent: str, loc: str) -> tuple[str, str] | None:
         item = needs.get((pred, agent, loc), NO_INFO)
@@ -98,10 +102,8 @@ def _edges(task: Task) -> list[Edge]:
                                          guide=(g, (loc, NOTHING)),
                                          stage=(hk, added, result, at)))
             case ("can-move", a, w, k):
-                for c in static:
-                    if c[0] == "connects" and c[1] == w:
-                        out.append(Edge(a, (c[2], k), (c[3], k), costs[("move-cost", a, w, k)],
-                                         path=w))
+                for x, y in ends[w]:
+                    out.append(Edge(a, (x, k), (y, k), costs[("move-cost", a, w, k)], path=w))
     return out
 
 
@@ -132,14 +134,7 @@ def flow_bound(task: Task, state: State, units: list[Unit], upper: float | None 
     fewer programs.
     """
     problem = _flow_problem(task, state, units, upper)
-    cases = []
-    for r in range(len(problem.learn) + 1):
-        for taught in combinations(problem.learn, r):
-            options = [sorted({e.stage for e in problem.edges if e.teaches == t}) for t in taught]
-            cases += [(set(taught), dict(zip(taught, first))) for first in product(*options)]
-            if len(cases) > _MAX_CASES:
-                raise PlanningError("no lower bound", f"{len(problem.learn)} learnable items "
-                                    f"are too many for the case split (at most {_MAX_CASES} cases)")
+    cases = _learning_cases(problem)
     ways = list(product(*_openings(problem, state))) if openings else [()]
     if len(cases) * len(ways) > _MAX_CASES:  # a stronger bound is not worth that many
         ways = [()]
@@ -162,6 +157,20 @@ def flow_bound(task: Task, state: State, units: list[Unit], upper: float | None 
 
 _MAX_CASES = 64
 _TOL = 1e-7
+
+
+def _learning_cases(problem: _FlowProblem) -> list[tuple[set[tuple[str, str]], dict | None]]:
+    """The learning cases: (items taught, the stage each is first taught at). Where they
+    would be more than `_MAX_CASES`, one case instead, in which every item may be used
+    without a teacher: a weaker bound (it drops constraints every plan meets), never none."""
+    cases: list[tuple[set[tuple[str, str]], dict | None]] = []
+    for r in range(len(problem.learn) + 1):
+        for taught in combinations(problem.learn, r):
+            options = [sorted({e.stage for e in problem.edges if e.teaches == t}) for t in taught]
+            cases += [(set(taught), dict(zip(taught, first))) for first in product(*options)]
+            if len(cases) > _MAX_CASES:
+                return [(set(problem.learn), None)]
+    return cases
 
 
 @dataclass(frozen=True)
@@ -240,16 +249,19 @@ class _FlowProblem:
     learn: list[tuple[str, str]]
     starts: set[tuple[str, tuple[str, str]]]  # (agent, its start node)
     node_ix: dict[tuple[str, tuple[str, str]], int]  # (agent, node) -> its "ends here" column
+    present: frozenset[str] = frozenset()  # the kinds some part has at the start
 
-    def solve(self, taught: set[tuple[str, str]], first: dict[tuple[str, str], tuple],
+    def solve(self, taught: set[tuple[str, str]], first: dict[tuple[str, str], tuple] | None,
               integral: bool, deadline: float | None = None,
               opening: tuple[_Opening, ...] = ()) -> tuple[float | None, Any]:
         """This case's bound (inf when infeasible, None when not proven by `deadline`) and,
         solved with integrality, the integral solution found (None without one).
 
         `first[t]` is the stage at which item t is taught first. That teaching mounts a part
-        on a host whose earlier stages were mounted before anyone knew t: so each earlier
-        stage is mounted at least once by an action that neither needs t nor teaches it."""
+        on a host made before anyone knew t: from a part that was already of the host's kind
+        or of an earlier kind of its chain at the start, through the stages after that kind,
+        each mounted at least once by an action that neither needs t nor teaches it
+        (`_made_before`). `first` None: the items in `taught` are used without a teacher."""
         left = 3600.0 if deadline is None else deadline - time.monotonic()
         if left <= 0:
             return None, None
@@ -273,11 +285,11 @@ class _FlowProblem:
             ub[list(way.never)] = 0.0
             for columns in way.at_least_one:
                 at_least_one(list(columns))
-        for item in sorted(taught):
+        for item in sorted(taught) if first is not None else ():
             teachers = [e for e in self.edges if e.teaches == item and e.stage == first[item]]
             at_least_one([j for j, e in enumerate(self.edges)
                           if e.teaches == item and e.stage == first[item]])
-            for stage in self._before(first[item]):
+            for stage in self._made_before(first[item]):
                 at_least_one([j for j, e in enumerate(self.edges) if e.stage == stage
                               and item not in (e.needs, e.teaches)])
             # Someone teaches it: a guide enters the place with empty hands, or starts there.
@@ -301,11 +313,13 @@ class _FlowProblem:
         return (float(res.fun) if res.status == 0 and res.fun is not None else None), None
 
 
-    def _before(self, stage: tuple[str, str, str, str]) -> list[tuple[str, str, str, str]]:
-        """The stages that made `stage`'s host kind, back to the raw host."""
+    def _made_before(self, stage: tuple[str, str, str, str]) -> list[tuple[str, str, str, str]]:
+        """The stages every plan mounts before `stage`'s host can be had: back from its host
+        kind along the chain, up to the first kind some part already has at the start (a
+        host already that far along needs none of the stages before it)."""
         made = {e.stage[2]: e.stage for e in self.edges if e.stage}
         out, host = [], stage[0]
-        while host in made and made[host] not in out:
+        while host in made and made[host] not in out and host not in self.present:
             out.append(made[host])
             host = made[host][0]
         return out
@@ -338,15 +352,19 @@ def _flow_problem(task: Task, state: State, units: list[Unit],
     m = _Rows()
     # variables: edge counts, then "walk ends here" indicators (at most 1 each)
     ub = [np.inf] * n_edges + [1.0] * n_nodes
+    at_node: dict[tuple[str, tuple[str, str]], list[tuple[int, float]]] = defaultdict(list)
+    by_place: dict[tuple[str, str], list[tuple[int, float]]] = defaultdict(list)
+    for j, e in enumerate(edges):
+        at_node[(e.agent, e.tail)].append((j, 1.0))
+        at_node[(e.agent, e.head)].append((j, -1.0))
+        for key, d in e.delta.items():
+            by_place[key].append((j, float(d)))
     for (a, n), i in node_ix.items():  # enter + start == leave + end, at every node
-        entries = [(j, 1.0) for j, e in enumerate(edges) if (e.agent, e.tail) == (a, n)]
-        entries += [(j, -1.0) for j, e in enumerate(edges) if (e.agent, e.head) == (a, n)]
-        m.add(entries + [(n_edges + i, 1.0)], *(2 * (1.0 if start[a] == n else 0.0,)))
+        m.add(at_node[(a, n)] + [(n_edges + i, 1.0)], *(2 * (1.0 if start[a] == n else 0.0,)))
     for a in agents:
         m.add([(n_edges + i, 1.0) for (b, _), i in node_ix.items() if b == a], 1.0, 1.0)
     for key in places:
-        m.add([(j, float(e.delta[key])) for j, e in enumerate(edges) if key in e.delta],
-              wanted[key] - counts[key], np.inf)
+        m.add(by_place[key], wanted[key] - counts[key], np.inf)
     costs = [e.cost for e in edges if e.cost > 0]
     if upper is not None and costs:
         # a plan costing at most `upper` does at most this many actions
@@ -354,7 +372,8 @@ def _flow_problem(task: Task, state: State, units: list[Unit],
                    int(upper / min(costs)) + 1)
     learn = sorted({e.needs for e in edges if e.needs})
     A, lo, hi = m.matrix(len(ub))
-    return _FlowProblem(edges, A, lo, hi, np.array(ub), learn, set(start.items()), node_ix)
+    return _FlowProblem(edges, A, lo, hi, np.array(ub), learn, set(start.items()), node_ix,
+                        frozenset(kinds.values()))
 
 
 def _connected(m: _Rows, ub: list[float], edges: list[Edge], home: dict[str, str],

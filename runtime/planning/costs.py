@@ -220,15 +220,17 @@ class CostModel:
             risk = agent.risk.get(action, cell.risk["human"][action])
             terms["C_S"] = human_safety(terms["C_I"], risk, d_max)
         origin = dict.fromkeys(TERMS, "computed")
-        if agent_name in self.unavailable:
-            terms["F_R"], origin["F_R"] = INF, "agent unavailable"
-        if (agent_name, action, place) in self.banned:
-            terms["F_R"], origin["F_R"] = INF, "failed here at run time"
         if not self.computed:
             for pin in cell.pins:
                 if agent_name in pin.agents and action in pin.actions and place in pin.places:
                     for term, value in pin.terms.items():
                         terms[term], origin[term] = value, "pinned"
+        # What the run has learnt overrides what the cell file pins: a pinned F_R = 0 must
+        # not send a lost agent out, or an agent back to where it just failed.
+        if agent_name in self.unavailable:
+            terms["F_R"], origin["F_R"] = INF, "agent unavailable"
+        if (agent_name, action, place) in self.banned:
+            terms["F_R"], origin["F_R"] = INF, "failed here at run time"
         source = None
         if ds:
             source = "capability map" if agent.computed_reachability else "cell file"

@@ -132,6 +132,12 @@ class _Explain:
         if not placers:
             why = "; ".join(f"{a}: {self._blocking(a, 'place', kind, loc)}" for a in self._all())
             return f"{loc} is out of every agent's range: no agent can place {kind} there ({why})"
+        for agent in placers:  # it gets there with the part, but may not put it down
+            if (agent, loc, kind) in self.reach.holds and \
+                    not self.reach.informed(agent, "needs-place", loc):
+                item = self.reach.needs[("needs-place", agent, loc)]
+                return (f"{agent} needs {item} to place {kind} at {loc}, and no agent can "
+                        f"teach it ({self._teachers(agent, kind, loc)})")
         sources = sorted({place for k, place in self.reach.have if k == kind})
         where = ", ".join(sources) or "anywhere"
         return (f"no agent that can place {kind} at {loc} ({', '.join(placers)}) can bring it "

@@ -60,6 +60,16 @@ class Plan:
         return None if self.lower_bound is None else max(0.0, self.total_cost - self.lower_bound)
 
 
+def cost_place(step: Step | PlanStep) -> tuple[str, str, str]:
+    """The (agent, action, place) cost entry a step used: what to ban if it fails. A guided
+    or mounting step is the acting agent's PLACE there."""
+    b = bindings(step.action, step.args)
+    kind = BY_NAME[step.action].kind
+    if kind == "move":
+        return (b["?a"], "move", b["?w"])
+    return (b["?a"], "pick" if kind == "pick" else "place", b["?l"])
+
+
 def validate(task: Task, steps: Iterable[Step]) -> tuple[list[PlanStep], State]:
     """Execute `steps` on `task`; return the costed steps and the final state.
 

@@ -30,6 +30,7 @@ is Fast Downward's anytime LAMA on it, `popf` is POPF on its temporal form.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from collections import OrderedDict
 from collections.abc import Callable
@@ -39,7 +40,7 @@ from typing import TYPE_CHECKING
 from runtime.cell.actions import BY_NAME, PREDICATES, Atom, ground
 from runtime.cell.model import Cell
 from runtime.errors import NoPlanError, PlanningError
-from runtime.planning.backends.base import BackendResult, BackendStatus
+from runtime.planning.backends.base import BackendResult, BackendStatus, end_planners
 from runtime.planning.backends.fast_downward import FastDownward
 from runtime.planning.backends.popf import Popf
 from runtime.planning.costs import CostModel
@@ -143,7 +144,6 @@ def solve(cell: Cell, state: State, units: list[Unit], *, planner: str = "fd-opt
                 say(f"bound: the relaxation's own solution is a plan, cost "
                     f"{walked.total_cost:.6f} (was {plan.total_cost:.6f})")
                 walked.lower_bound, walked.first_seconds = plan.lower_bound, plan.first_seconds
-                walked.source = "flow relaxation"
                 _settle(walked, flow.value, "the flow lower bound")
                 plan = walked
     left = deadline - time.monotonic()
@@ -177,29 +177,43 @@ def _anytime(cell: Cell, model: CostModel, full: Task, state: State, units: list
     """fd-opt's plan: the first valid plan from the fastest source, then improved within the
     time left. A plan found is never withheld for want of time to improve it.
 
-    1. `cost`: the flow relaxation's own solution carried out as a plan (`_relaxation_plan`,
-       a second or two on any cell); where it meets its bound it is optimal at once.
-    2. Without a plan yet: one greedy search per goal unit (`_by_unit(greedy=True)`), a
-       fraction of a second per unit on every cell we have met.
+    1. A plan constructed directly (`construct`, milliseconds on any cell): parts routed one
+       at a time the cheapest way from where the agents stand.
+    2. For `cost`, the flow relaxation's own solution carried out as a plan
+       (`_relaxation_plan`, a second or two; where it meets its bound it is optimal at once).
+       Only where the construction got stuck, one greedy search per goal unit
+       (`_by_unit(greedy=True)`) runs beside it (`_Beside`), and is waited for only where
+       the relaxation has no plan either.
     3. Then the unit-by-unit A* (`_by_unit`), which breaks ties by makespan and serves the
        time objectives; its plan replaces the one in hand when the objective prefers it. Once
        a proven plan is in hand it gets only a tie-break budget; if it runs out of time, the
        plan in hand stands.
     """
-    plan, lp = None, None
+    plan = _constructed(cell, model, full, state, units, bindings)
+    if plan is not None:
+        _first(plan, start)
+        say(f"fd-opt: a first plan constructed, cost {plan.total_cost:.6f}")
+    # without one, a greedy search beside the relaxation
+    greedy = None if plan is not None else _Beside(
+        lambda: _by_unit(cell, model, state, units, dict(bindings), deadline, time_limit, say,
+                         objective, greedy=True))
+    lp = None
     if objective == "cost":
-        plan, lp = _relaxation_plan(cell, model, full, state, units, deadline, say)
-        if plan is not None and plan.optimal and relaxation_first:
-            return _first(plan, start)
-    if plan is None:
-        say("fd-opt: a first plan by greedy search, unit by unit")
-        try:
-            plan = _by_unit(cell, model, state, units, dict(bindings), deadline, time_limit, say,
-                            objective, greedy=True)
-        except NoPlanError:
-            raise
-        except PlanningError as err:  # no plan in time: A* may still find one
-            say(f"fd-opt: greedy: {err}")
+        relaxed, lp = _relaxation_plan(cell, model, full, state, units, deadline, say)
+        if relaxed is not None and (plan is None or _preferred(relaxed, plan, cell)):
+            relaxed.first_seconds = None if plan is None else plan.first_seconds
+            plan = _first(relaxed, start)
+    if greedy is not None and plan is not None:  # the relaxation's plan is as good
+        greedy.stop()
+    elif greedy is not None:
+        found = greedy.result(deadline)
+        if isinstance(found, PlanningError):  # a unit's task holds only some parts: no proof
+            say(f"fd-opt: greedy: {found}")
+        elif found is not None:
+            plan = found
+            plan.first_seconds = greedy.finished - start
+    if plan is not None and plan.optimal and relaxation_first:
+        return plan
     if plan is not None:
         _first(plan, start)
         if lp is not None:
@@ -217,8 +231,14 @@ def _anytime(cell: Cell, model: CostModel, full: Task, state: State, units: list
     try:
         searched = _by_unit(cell, model, state, units, dict(bindings), until, time_limit, say,
                             objective)
-    except NoPlanError:
-        raise
+    except NoPlanError as err:
+        # A unit's task holds only some of the parts, so a unit it cannot reach proves
+        # nothing against a plan in hand (a case of the differential corpus had one).
+        if plan is None:
+            raise
+        say(f"fd-opt: unit-by-unit A* found no plan for a unit's task ({err}); keeping the "
+            "plan in hand")
+        return plan
     except PlanningError as err:
         if plan is None:
             raise
@@ -242,6 +262,37 @@ def _preferred(plan: Plan, than: Plan, cell: Cell) -> bool:
                                                                     plan.total_cost):
         return schedule(cell, plan.steps).makespan <= schedule(cell, than.steps).makespan
     return plan.total_cost < than.total_cost
+
+
+class _Beside:
+    """A search on a thread of its own, beside the relaxation (each waits mostly on a solver
+    or a planner process, so on two cores they run side by side): `result` waits for it until
+    a deadline; `stop` ends it and its planner process at once."""
+
+    def __init__(self, search: Callable[[], Plan]) -> None:
+        self._search, self._out = search, None
+        self.finished = math.inf  # when it returned (time.monotonic())
+        self._thread = threading.Thread(target=self._run, name="greedy-plan", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        try:
+            self._out = self._search()
+        except PlanningError as err:  # NoPlanError included: a proof is a result too
+            self._out = err
+        self.finished = time.monotonic()
+
+    def stop(self) -> None:
+        end_planners(self._thread)
+        self._thread.join(1.0)
+
+    def result(self, deadline: float) -> Plan | PlanningError | None:
+        """Its plan or error, or None when it has not finished by `deadline` (then stopped)."""
+        self._thread.join(max(0.0, deadline - time.monotonic()))
+        if self._thread.is_alive():
+            self.stop()
+            return None
+        return self._out
 
 
 def _first(plan: Plan, start: float) -> Plan:
@@ -310,7 +361,6 @@ def _relaxation_plan(cell: Cell, model: CostModel, full: Task, state: State, uni
     plan = _walked(cell, model, full, state, units, flow) if flow.walks else None
     if plan is None:
         return None, linear.value
-    plan.source = "flow relaxation"
     if plan.total_cost <= cap and flow.value is not None:
         _settle(plan, flow.value, "the flow lower bound")
     _settle(plan, linear.value, "the flow lower bound")
@@ -322,12 +372,29 @@ def _relaxation_plan(cell: Cell, model: CostModel, full: Task, state: State, uni
 def _walked(cell: Cell, model: CostModel, full: Task, state: State, units: list[Unit],
             flow: FlowBound) -> Plan | None:
     """The flow relaxation's solution carried out as a plan (`walks.plan_from_walks`),
-    validated, with each unit bound to a part that reaches it; None when it cannot be."""
+    validated; None when it cannot be."""
     from runtime.planning.walks import plan_from_walks
 
     found = plan_from_walks(full, state, flow, cell.execution.durations)
-    if found is None:
-        return None
+    return None if found is None else _checked(cell, model, state, units, found,
+                                               "flow relaxation")
+
+
+def _constructed(cell: Cell, model: CostModel, full: Task, state: State, units: list[Unit],
+                 bindings: dict[int, str]) -> Plan | None:
+    """The plan `construct` builds in milliseconds, validated; None where it gets stuck."""
+    from runtime.planning.construct import construct
+
+    chains = {u.kind: kind_chain(cell, u.kind) for u in units}
+    found = construct(full, state, units, bindings, chains)
+    return None if found is None else _checked(cell, model, state, units, found,
+                                               "constructed")
+
+
+def _checked(cell: Cell, model: CostModel, state: State, units: list[Unit], found: list[Step],
+             source: str) -> Plan | None:
+    """`found` as a validated plan, with each unit bound to a part that reaches it; None
+    when it is not valid or does not reach the goal."""
     try:
         steps, final = validate(build_task(cell, model, state, []), found)
     except PlanningError:
@@ -336,7 +403,7 @@ def _walked(cell: Cell, model: CostModel, full: Task, state: State, units: list[
     if len(bindings) < len(units) or not all(achieved(final, u, bindings[i])
                                             for i, u in enumerate(units)):
         return None
-    return Plan(steps, "fd-opt", False, None, 0.0, final, bindings=bindings)
+    return Plan(steps, "fd-opt", False, None, 0.0, final, bindings=bindings, source=source)
 
 
 def _by_unit(cell: Cell, model: CostModel, state: State, units: list[Unit],

@@ -1,8 +1,12 @@
 """Fast Downward, the binary shipped in the `up-fast-downward` wheel, run as a subprocess.
 
-Optimal search is A* with landmark cost partitioning, Fast Downward's `seq-opt-bjolp` (on these
-tasks it expands more states than LM-cut but each far faster: 14x on a unit of the three-stage
-cell, and the three-cycle paper cell, out of LM-cut's reach in a minute, takes 7 s); the
+Optimal search is A* with landmark cost partitioning over the landmarks of RHW and h^m (m=1)
+and their natural orderings (on these tasks it expands more states than LM-cut but each far
+faster: 14x on a unit of the three-stage cell). Not Fast Downward's `seq-opt-bjolp` alias as it
+is: that adds reasonable orderings, which are not sound for optimal search; on a random cell
+it logged f = 36.345 and then returned a plan of 35.189, so neither its plan nor its f-layers
+could be trusted as optimal or as a bound (the differential tests found it). `lmcut=True` is
+A* on LM-cut, a heuristic of another family: the reference those tests compare with. The
 anytime alternative is LAMA (seq-sat-lama-2011), whose last plan is its best; the fastest is
 one greedy search that stops at its first plan (`first_plan=True`: lazy greedy best-first on
 the FF and landmark heuristics with the real costs, LAMA's first iteration without its
@@ -32,9 +36,10 @@ _UNSOLVABLE = {10, 11}
 _TIMEOUT = {21, 23}
 _MEMORY = {20, 22}
 _MARGIN = 0.3  # s before the deadline at which A* is asked to stop by itself
-# seq-opt-bjolp (driver/aliases.py), with a time limit
-_OPTIMAL = ("let(lmc, landmark_cost_partitioning(lm_reasonable_orders_hps(lm_merged([lm_rhw(),"
-            "lm_hm(m=1)]))), astar(lmc, lazy_evaluator=lmc, max_time={budget:.3f}))")
+# seq-opt-bjolp (driver/aliases.py) without its reasonable orderings, with a time limit
+_OPTIMAL = ("let(lmc, landmark_cost_partitioning(lm_merged([lm_rhw(), lm_hm(m=1)])), "
+            "astar(lmc, lazy_evaluator=lmc, max_time={budget:.3f}))")
+_LMCUT = "astar(lmcut(), max_time={budget:.3f})"
 _FIRST = ("let(hlm, landmark_sum(lm_factory=lm_reasonable_orders_hps(lm_rhw()), pref=false), "
           "let(hff, ff(), lazy_greedy([hff, hlm], preferred=[hff, hlm], reopen_closed=false, "
           "max_time={budget:.3f})))")
@@ -49,13 +54,13 @@ def driver() -> Path | None:
 
 
 class FastDownward(Backend):
-    """`optimal`: A*; else anytime LAMA, or with `first_plan` the greedy search that stops at
-    its first plan."""
+    """`optimal`: A* (on LM-cut with `lmcut`); else anytime LAMA, or with `first_plan` the
+    greedy search that stops at its first plan."""
 
     name: ClassVar[str] = "fast-downward"
 
-    def __init__(self, first_plan: bool = False) -> None:
-        self.first_plan = first_plan
+    def __init__(self, first_plan: bool = False, lmcut: bool = False) -> None:
+        self.first_plan, self.lmcut = first_plan, lmcut
 
     @classmethod
     def available(cls) -> str | None:
@@ -72,7 +77,8 @@ class FastDownward(Backend):
             scale, names = task_scale(task), names_for(task)
             (work / "problem.pddl").write_text(problem(task, "task", scale=scale, names=names))
             if optimal or self.first_plan:
-                run = _search(work, deadline, _OPTIMAL if optimal else _FIRST)
+                run = _search(work, deadline, (_LMCUT if self.lmcut else _OPTIMAL)
+                              if optimal else _FIRST)
             else:
                 run = _lama(work, deadline)
             text = _last_plan(work)

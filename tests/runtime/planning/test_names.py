@@ -18,7 +18,8 @@ PAPER = "domains/paper_cell/cell.yaml"
 
 CLASSES = {
     "agent named like a product": {"worker": "finished_part"},
-    "names with spaces": {"storage_1": "storage 1", "robot1": "Robot One", "path_3": "path 3",
+    # agents name bus keys: no spaces there (runtime.cell.ids); every other name may have them
+    "names with spaces": {"storage_1": "storage 1", "robot1": "Robot-One", "path_3": "path 3",
                           "base_pose_at_workspace": "base pose"},
     "location named nothing": {"workspace": "nothing"},
     "part named none": {"ring": "none"},
