@@ -31,6 +31,11 @@ FLANGE_FRAME = "link8"
 POLL_S = 0.02
 PLANNER_FAILED = "Motion planner failed"  # franky's message for a trajectory it cannot plan
 PLANNER_ATTEMPTS, PLANNER_SETTLE_S = 2, 0.2
+# Motion and gripper time limits count the robot's own time (its state's clock): on an arm
+# that is the wall clock; a simulator short of CPU runs slower than the wall, and a limit in
+# wall time would fail its motions for the machine's load. The wall clock still bounds every
+# wait, at this many times the limit, should the robot's clock stop.
+WALL_BACKSTOP = 10.0
 
 
 class MotionError(Exception):
@@ -190,12 +195,11 @@ class FrankaArm:
             try:
                 robot.move(make_motion(), asynchronous=True)
                 self._announce_start(robot, label)
-                deadline = time.monotonic() + self.config.motion_timeout_s
-                while not robot.join_motion(timeout=POLL_S * 5):
-                    if time.monotonic() > deadline:
-                        robot.stop()
-                        raise MotionError(
-                            f"{label}: timed out after {self.config.motion_timeout_s}s")
+                if not self._within(lambda: robot.join_motion(timeout=POLL_S * 5),
+                                    self.config.motion_timeout_s):
+                    robot.stop()
+                    raise MotionError(
+                        f"{label}: timed out after {self.config.motion_timeout_s}s")
                 break
             except (franky.ControlException, franky.CommandException,
                     franky.InvalidOperationException) as err:
@@ -223,6 +227,16 @@ class FrankaArm:
             if error > self.config.tolerance:
                 raise MotionError(f"{label}: stopped {error * 100:.1f} cm from the target")
 
+    def _within(self, done: Callable[[], bool], limit_s: float) -> bool:
+        """Call `done()` (a bounded wait) until it returns True, or False once `limit_s` s
+        of the robot's time have passed (or `WALL_BACKSTOP` times that of the wall's)."""
+        robot, _ = self._require()
+        began, backstop = robot.state.time.to_sec(), time.monotonic() + WALL_BACKSTOP * limit_s
+        while not done():
+            if robot.state.time.to_sec() - began > limit_s or time.monotonic() > backstop:
+                return False
+        return True
+
     def _announce_start(self, robot: franky.Robot, label: str) -> None:
         """Report motion start once the state shows the arm in control (bounded wait)."""
         if self.on_motion_start is None:
@@ -249,7 +263,7 @@ class FrankaArm:
         """Run a gripper command with a deadline; a hung gripper becomes a MotionError."""
         try:
             future = call()
-            if not future.wait(self.config.gripper.timeout_s):
+            if not self._within(lambda: future.wait(POLL_S * 5), self.config.gripper.timeout_s):
                 raise MotionError(f"{label}: gripper did not answer within "
                                   f"{self.config.gripper.timeout_s}s")
             return bool(future.get())

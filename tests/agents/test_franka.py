@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -21,7 +22,8 @@ pytest.importorskip("franky_sim")
 from agents.franka.adapter import FrankaAdapter  # noqa: E402
 from agents.franka.arm import ConnectionLost, FrankaArm, MotionError  # noqa: E402
 from agents.franka.config import ArmConfig, pose_matrix  # noqa: E402
-from agents.human import HumanProxy, ScriptedResponder  # noqa: E402
+from agents.human import FinishGate, HumanProxy, ScriptedResponder  # noqa: E402
+from agents.protocol import Outcome  # noqa: E402
 from runtime.bus.messages import Command, Knowledge  # noqa: E402
 from tests.support.franka_sim import FrankaSim, Mount, SimPart, free_loopback_address  # noqa: E402
 from tests.support.processes import CELL, Monitor, wait_until  # noqa: E402
@@ -30,6 +32,9 @@ pytestmark = pytest.mark.franka
 
 DEPLOY = Path(__file__).resolve().parents[2] / "deploy"
 CM = 0.01
+# How long a guiding worker waits, at most, for the gripper to get where they want it: they
+# watch the arm, not a clock, and the simulator's pace follows the machine's load.
+GUIDED_WITHIN = 60.0
 
 
 def fast(config: ArmConfig, host: str) -> ArmConfig:
@@ -101,8 +106,9 @@ def test_two_arms_pick_move_place_at_the_same_time(robot1, robot2):
     ]
     for t in threads:
         t.start()
-    for t in threads:
-        t.join(timeout=120)
+    for t in threads:  # each motion is bounded by the arm's own limits; this bounds the test
+        t.join(timeout=600)
+        assert not t.is_alive(), f"{t.name}: a cycle still running after 600 s"
     for arm_name, expected in (("robot1", 0.04), ("robot2", 0.03)):
         outcome = results[arm_name]
         if isinstance(outcome, BaseException):
@@ -114,14 +120,14 @@ def test_two_arms_pick_move_place_at_the_same_time(robot1, robot2):
 
 
 @pytest.mark.slow
-def test_arms_sharing_one_world_hand_parts_over(robot1, robot2):
+def test_arms_sharing_one_world_hand_parts_over():
     """robot1 leaves the base part on the workspace; robot2, in the same world, picks it up."""
     config1 = ArmConfig.load(DEPLOY / "franka_robot1.yaml")
     config2 = ArmConfig.load(DEPLOY / "franka_robot2.yaml")
     base = config1.locations["storage_1"].grasp[:3, 3]
     workspace = config1.locations["workspace"].grasp[:3, 3]
-    hosts = [free_loopback_address(exclude=[robot1[1].host, robot2[1].host])]
-    hosts.append(free_loopback_address(exclude=[robot1[1].host, robot2[1].host, hosts[0]]))
+    hosts = [free_loopback_address()]
+    hosts.append(free_loopback_address(exclude=hosts))
     mounts = [Mount(hosts[0], tuple(config1.base[:3, 3]), 0.0),
               Mount(hosts[1], tuple(config2.base[:3, 3]), 180.0)]
     with FrankaSim(mounts=mounts, parts=[SimPart("base_1", tuple(base), 0.04)],
@@ -172,7 +178,7 @@ def test_cooperate_learns_where_the_human_left_the_arm(robot2):
     def human() -> None:
         time.sleep(0.3)
         sim.guide(target_base)
-        deadline = time.monotonic() + 8
+        deadline = time.monotonic() + GUIDED_WITHIN
         # The worker says "finish" once the gripper is where they want it.
         while time.monotonic() < deadline:
             if arm.connected and np.linalg.norm(cell_xyz(arm) - target_cell) < 0.015:
@@ -250,6 +256,21 @@ def heartbeats_stop(monitor: Monitor, within: float = 5.0) -> bool:
     return False
 
 
+class GuidingWorker(ScriptedResponder):
+    """A worker who guides the arm and says "finish" once `arrived()` (at most after
+    `GUIDED_WITHIN` s), as a person watching the arm does."""
+
+    def __init__(self, arrived: Callable[[], bool]) -> None:
+        super().__init__(delay=0.0)
+        self.arrived = arrived
+
+    def order(self, cmd: Command, gate: FinishGate | None = None) -> Outcome:
+        deadline = time.monotonic() + GUIDED_WITHIN
+        while not self.arrived() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        return super().order(cmd, gate)
+
+
 @pytest.mark.slow
 def test_adapter_cooperates_with_a_worker_and_publishes_what_it_learned(bus_pair, robot2):
     daemon, agent_bus = bus_pair
@@ -258,8 +279,9 @@ def test_adapter_cooperates_with_a_worker_and_publishes_what_it_learned(bus_pair
     knowledge: list[Knowledge] = []
     daemon.subscribe(daemon.keys.knowledge("robot2"), knowledge.append)
     adapter = FrankaAdapter(agent_bus, arm.config, 0.1, arm=arm)
-    worker = HumanProxy(agent_bus, "worker", ScriptedResponder(delay=2.5), 0.1)
     target_cell = np.array([0.47, -0.04, 0.2])
+    worker = HumanProxy(agent_bus, "worker", GuidingWorker(
+        lambda: arm.connected and np.linalg.norm(cell_xyz(arm) - target_cell) < 0.015), 0.1)
     with adapter, worker:
         sim.guide(arm.config.to_base(pose_matrix(target_cell))[:3, 3])
         try:
@@ -268,7 +290,7 @@ def test_adapter_cooperates_with_a_worker_and_publishes_what_it_learned(bus_pair
                 daemon.publish(daemon.keys.cmd(agent), command(
                     agent, "c1", "cooperate", ["worker", "robot2"], location="workspace",
                     info="base_pose_at_workspace"))
-            final = monitor.wait_final("c1", timeout=30)
+            final = monitor.wait_final("c1", timeout=GUIDED_WITHIN + 60)
         finally:
             sim.release()
         reached = arm.config.to_cell(arm.pose())
@@ -301,7 +323,8 @@ def test_adapter_fails_clearly_reconnects_and_stops_heartbeats_when_the_arm_goes
             resumed = len(monitor.beats)
             wait_until(lambda: len(monitor.beats) >= resumed + 3, 5, "heartbeats to resume")
             monitor.send(command("robot1", "p2", "place", location="storage_1"))
-            assert monitor.wait_final("p2", timeout=30).state == "succeeded"
+            # Bounded by the arm's own limits, which count the simulator's time, not the wall's.
+            assert monitor.wait_final("p2", timeout=120).state == "succeeded"
             monitor.send(command("robot1", "p3", "pick", location="nowhere"))
             final = monitor.wait_final("p3", timeout=5)
             assert final.state == "failed" and "no poses configured" in final.reason

@@ -98,11 +98,31 @@ def address_is_free(host: str) -> bool:
     return True
 
 
+# The addresses this process handed out, each claimed until the process exits.
+_claims: dict[str, socket.socket] = {}
+
+
+def _claim(host: str) -> bool:
+    """Claim `host` against every other process on the machine (a test run beside this one
+    may be between choosing the same address and binding it): an abstract Unix socket named
+    after it, which the kernel lets one process bind and frees when that process exits."""
+    claim = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        claim.bind(f"\0shopfloor-franka-sim-{host}")
+    except OSError:
+        claim.close()
+        return False
+    _claims[host] = claim
+    return True
+
+
 def free_loopback_address(exclude: Sequence[str] = ()) -> str:
-    """A 127.0.0.x address whose libfranka ports are free (other tests may hold some)."""
+    """A 127.0.0.x address whose libfranka ports are free (other tests may hold some) and that
+    no other call, in this process or another, has handed out."""
     for last in range(2 + os.getpid() % 50, 255):
         host = f"127.0.0.{last}"
-        if host not in exclude and address_is_free(host):
+        if host not in exclude and host not in _claims and address_is_free(host) \
+                and _claim(host):
             return host
     raise RuntimeError("no free loopback address for a simulated Franka")
 
