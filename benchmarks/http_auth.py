@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import socket
 import ssl
 import statistics
 import subprocess
@@ -37,6 +38,15 @@ REPO = Path(__file__).resolve().parent.parent
 PAPER = REPO / "domains" / "paper_cell"
 CLI = [sys.executable, "-c", "import sys; from runtime.cli import main; sys.exit(main())"]
 CONTROL = {"command": "order_remove", "target": "o-none"}
+# As a browser does: without it, the client's request body waits for the ACK of its
+# headers (Nagle against delayed ACK), 40 ms on either server, whichever it hits.
+NODELAY = [(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)]
+
+
+def _client(url: str, **options) -> httpx.Client:
+    verify = options.pop("verify", True)
+    return httpx.Client(base_url=url, timeout=10, transport=httpx.HTTPTransport(
+        verify=verify, socket_options=NODELAY), **options)
 
 
 def _ms(samples: list[float]) -> dict[str, float]:
@@ -87,9 +97,8 @@ def _rounds(n: int, plain_url: str, secure_url: str, ca: Path, token: str) -> di
     context = ssl.create_default_context(cafile=ca)
     times: dict[str, list[float]] = {"plain": [], "secure": [], "secure, new connection": [],
                                      "login": []}
-    with httpx.Client(base_url=plain_url, timeout=10) as p, \
-            httpx.Client(base_url=secure_url, verify=context, timeout=10) as s, \
-            httpx.Client(base_url=secure_url, verify=context, timeout=10) as logins:
+    with _client(plain_url) as p, _client(secure_url, verify=context) as s, \
+            _client(secure_url, verify=context) as logins:
         login = {"name": "alice", "token": token}
         s.post("/api/login", json=login).raise_for_status()
         headers = {"X-CSRF-Token": s.cookies["shopfloor_csrf"], "Origin": secure_url}
@@ -102,8 +111,7 @@ def _rounds(n: int, plain_url: str, secure_url: str, ca: Path, token: str) -> di
             times["plain"].append(_timed(lambda: p.post(path, json=CONTROL)))
             times["secure"].append(_timed(lambda: s.post(path, json=CONTROL, headers=headers)))
         for _ in range(max(10, n // 10)):
-            with httpx.Client(base_url=secure_url, verify=context, timeout=10,
-                              cookies=s.cookies) as fresh:
+            with _client(secure_url, verify=context, cookies=s.cookies) as fresh:
                 times["secure, new connection"].append(
                     _timed(lambda: fresh.post(path, json=CONTROL, headers=headers)))
             times["login"].append(_timed(lambda: logins.post("/api/login", json=login)))

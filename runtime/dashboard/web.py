@@ -92,7 +92,9 @@ class ThreadedServer:
                  streams: Streams | None = None, tls: tuple[Path, Path] | None = None) -> None:
         self._streams = streams
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
-        self._socket = socket.socket(family, socket.SOCK_STREAM)
+        # IPPROTO_TCP named: asyncio sets TCP_NODELAY on accepted sockets only then, and
+        # without it each response's body waited ~40 ms for the ACK of its headers.
+        self._socket = socket.socket(family, socket.SOCK_STREAM, socket.IPPROTO_TCP)
         self._socket.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             self._socket.bind((host, port))
