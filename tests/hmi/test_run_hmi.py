@@ -23,6 +23,23 @@ def worker_steps(rep: dict) -> list[dict]:
     return [e for e in rep["executed"] if "worker" in e["agents"]]
 
 
+def finishes_checked(journal, channel: str) -> list[dict]:
+    """The worker's finishes the daemon journaled, after `shopfloor journal check` has
+    verified each against its delivery."""
+    check = subprocess.run([*SHOPFLOOR, "journal", "check", str(journal), "--json"], cwd=REPO,
+                           capture_output=True, text=True, timeout=120)
+    assert check.returncode == 0 and json.loads(check.stdout)["sound"], check.stdout[-2000:]
+    found = []
+    for line in journal.read_text().splitlines():
+        rec = json.loads(line)
+        evidence = rec["data"].get("evidence") or {}
+        if rec["kind"] == "status" and evidence.get("kind") == "finished":
+            found.append(evidence)
+    assert found and all(e["channel"] == channel and e["identity"] == "worker"
+                         and e["delay_s"] >= 0 for e in found)
+    return found
+
+
 def test_paper_cell_with_spoken_orders_and_finish_recordings(tmp_path, free_port):
     answers, spoken = tmp_path / "answers", tmp_path / "orders"
     answers.mkdir()
@@ -38,6 +55,10 @@ def test_paper_cell_with_spoken_orders_and_finish_recordings(tmp_path, free_port
     assert rep["goal_reached"], run.stderr[-3000:]
     steps = worker_steps(rep)
     assert steps and all(e["status"] == "succeeded" for e in steps)
+    finishes = finishes_checked(tmp_path / "j.journal", "speech")
+    assert len(finishes) == len(steps)
+    assert all(e["transcript"] and e["confidence"] in ("verified", "confirmed")
+               for e in finishes)
     orders = sorted(spoken.glob("*.wav"))
     assert len(orders) >= len(steps)  # every order spoken (plus the confirmations)
     for path in orders:
@@ -78,3 +99,4 @@ def test_paper_cell_with_the_text_console_in_tmux(tmp_path, free_port):
     assert rep["goal_reached"], screen[-2000:]
     assert answered == len(worker_steps(rep)) > 0
     assert "Got it, finished." in screen
+    assert len(finishes_checked(tmp_path / "j.journal", "console")) == answered
