@@ -340,3 +340,55 @@ def test_a_login_issued_again_ends_the_old_tokens_sessions(tmp_path):
             assert tablet.get("/api/screen").status_code == 200
     finally:
         screen.close()
+
+
+@pytest.mark.slow
+def test_a_workers_tablet_paired_by_link_answers_on_the_secure_screen(pki, tmp_path,
+                                                                       free_port):
+    """`shopfloor screen --secure DIR`: the tablet opens the pairing link once (the token
+    in its fragment), sees the order and presses Finish; the agent's status is the
+    worker's finish, with the screen's nonce and the worker's identity."""
+    import yaml
+
+    from runtime.bus.config import BusConfig
+    from runtime.bus.session import ZenohBus
+    from tests.runtime.dashboard.browser import chromium_page
+    from tests.support.processes import Monitor, read_line, spawn
+
+    pki_, tokens = pki
+    token = tokens["worker"]
+    port = free_port()
+    config = tmp_path / "worker.yaml"
+    config.write_text(yaml.safe_dump({
+        "cell": "paper_cell", "agent": "worker", "heartbeat_period": 0.2,
+        "journal": str(tmp_path / "worker.journal"),
+        "bus": {"mode": "peer", "listen": [f"tls/127.0.0.1:{port}"]}}))
+    proc = spawn([*SHOPFLOOR, "screen", "--config", str(config), "--http", "127.0.0.1:0",
+                  "--secure", str(pki_.directory)])
+    bus = None
+    try:
+        url = read_line(proc, 30).rpartition(" ")[2].strip()
+        assert url.startswith("https://127.0.0.1:")
+        assert "ready on cell" in read_line(proc, 30)
+        bus = ZenohBus.open(BusConfig(mode="peer", connect=[f"tls/127.0.0.1:{port}"]).secured(
+            pki_, "daemon"), "paper_cell")
+        monitor = Monitor(bus, "worker")
+        with chromium_page(1024, 768, ignore_https_errors=True) as page:
+            page.goto(f"{url}/login#worker:{token}")
+            page.wait_for_selector("#order.idle", timeout=15_000)
+            monitor.bus.wait_for_subscriber(bus.keys.cmd("worker"), 10)
+            monitor.send(order("p1"))
+            page.wait_for_selector("#order.current", timeout=10_000)
+            page.wait_for_function("document.getElementById('left').textContent"
+                                   ".includes('s left')", timeout=10_000)
+            page.click("#finish")
+            final = monitor.wait_final("p1", 10)
+        assert final.state == "succeeded"
+        delivered = [s for s in monitor.statuses if s.evidence and
+                     s.evidence["kind"] == "delivered"]
+        assert final.evidence["nonce"] == delivered[-1].evidence["nonce"]
+        assert (final.evidence["channel"], final.evidence["identity"]) == ("screen", "worker")
+    finally:
+        if bus is not None:
+            bus.close()
+        stop(proc)
