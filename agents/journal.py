@@ -64,6 +64,7 @@ class Execution:
     result: str | None = None
     reason: str | None = None
     learned: list[dict[str, Any]] = field(default_factory=list)
+    evidence: dict[str, Any] | None = None  # a worker's finish (runtime.bus.evidence)
 
 
 def journal_file(directory: str | Path, cell: str, agent: str) -> Path:
@@ -168,18 +169,19 @@ class ExecutionJournal:
                         sync=True)
 
     def end(self, action_id: str, result: str, reason: str | None,
-            learned: list[dict[str, Any]]) -> None:
-        """Record how an action ended; durable before this returns."""
+            learned: list[dict[str, Any]], evidence: dict[str, Any] | None = None) -> None:
+        """Record how an action ended (a worker's finish with its evidence, so a restarted
+        agent re-sends a finish the daemon can check); durable before this returns."""
         with self._lock:
-            self._end(self.entries[action_id], result, reason, learned)
+            self._end(self.entries[action_id], result, reason, learned, evidence)
 
     def _end(self, entry: Execution, result: str, reason: str | None,
-             learned: list[dict[str, Any]]) -> None:
-        entry.finished, entry.result, entry.reason, entry.learned = (
-            time.time(), result, reason, list(learned))
+             learned: list[dict[str, Any]], evidence: dict[str, Any] | None = None) -> None:
+        entry.finished, entry.result, entry.reason, entry.learned, entry.evidence = (
+            time.time(), result, reason, list(learned), evidence)
         self._write({"event": "end", "action_id": entry.action_id, "result": result,
-                     "reason": reason, "learned": entry.learned, "stamp": entry.finished},
-                    sync=True)
+                     "reason": reason, "learned": entry.learned, "stamp": entry.finished,
+                     **({"evidence": evidence} if evidence else {})}, sync=True)
 
     def _write(self, record: dict[str, Any], sync: bool) -> None:
         if self._fh is None:
@@ -249,3 +251,4 @@ def _apply(entries: dict[str, Execution], rec: Any) -> None:
         raise ValueError(f"end of {action_id} has no valid result")
     entry.finished, entry.result, entry.reason, entry.learned = (
         stamp, rec["result"], rec["reason"], rec["learned"])
+    entry.evidence = rec.get("evidence")

@@ -262,7 +262,7 @@ class Adapter:
         return Status(cell=self.bus.cell, action_id=entry.action_id,
                       plan_version=entry.plan_version, agent=self.agent_id,
                       state=entry.result or "failed", reason=entry.reason,
-                      learned=entry.learned)
+                      learned=entry.learned, evidence=entry.evidence)
 
     def _work(self) -> None:
         if self._announce:  # what a dead predecessor left open: say so once somebody listens
@@ -311,7 +311,8 @@ class Adapter:
         if self._dead:
             return
         # A journal that fails now cannot be helped: the truth still goes out on the bus.
-        self._journaled(lambda j: j.end(cmd.action_id, final.state, final.reason, final.learned))
+        self._journaled(lambda j: j.end(cmd.action_id, final.state, final.reason, final.learned,
+                                        final.evidence))
         self._record(final)
 
     def _status(self, cmd: Command, state: str, **fields: Any) -> Status:

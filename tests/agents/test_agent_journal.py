@@ -260,3 +260,22 @@ def test_a_killed_agent_process_answers_from_its_journal(tmp_path, free_port,
     runs = read_executions(tmp_path / "r1.journal")
     assert [(r["action_id"], r["result"]) for r in runs] == [("k1", "succeeded"),
                                                               ("k2", "failed")]
+
+
+def test_a_restarted_worker_answers_with_its_finish_and_the_evidence(net, tmp_path) -> None:
+    """A worker's finish is journaled with its evidence, so the agent restarted answers
+    the daemon's query with a finish the daemon can check, not a bare success."""
+    from agents.human import ScriptedResponder
+
+    monitor, bus = Monitor(net[0].bus, "worker"), net[1]
+    path = tmp_path / "worker.journal"
+    cmd = command("w1", agent="worker")
+    with HumanProxy(bus, "worker", ScriptedResponder(0.0), 0.05, journal=path):
+        monitor.send(cmd)
+        first = monitor.wait_final("w1")
+    assert first.evidence and first.evidence["identity"] == "worker"
+    with HumanProxy(bus, "worker", ScriptedResponder(0.0), 0.05, journal=path):
+        monitor.send(query("w1", agent="worker"))
+        wait_until(lambda: len([s for s in monitor.statuses if s.final]) == 2, 5, "the answer")
+    again = [s for s in monitor.statuses if s.final][-1]
+    assert (again.state, again.evidence) == ("succeeded", first.evidence)
