@@ -128,11 +128,11 @@ class HttpGuard:
     def describe(self, url: str) -> str:
         """Who can press what, for the start-up line."""
         if self.mode == "insecure":
-            return (f"{url}: --insecure-http: NO login, anyone who reaches it may send every "
-                    "control and answer for the worker")
+            return (f"{url}: --insecure-http: NO login, anyone who reaches it may press "
+                    "everything on it")
         if self.mode == "open":
-            return (f"{url}: no login (loopback only): anyone on this host may send every "
-                    "control and answer for the worker; --secure DIR adds TLS and logins")
+            return (f"{url}: no login (loopback only): anyone on this host may press "
+                    "everything on it; --secure DIR adds TLS and logins")
         roles = sorted({f"{x.name} ({x.role})" for x in self._logins.values()})
         return f"{url}: TLS and logins: {', '.join(roles)}"
 
