@@ -155,7 +155,8 @@ class ScreenResponder:
     def answer(self, word: str, nonce: str | None, reason: str = "",
                identity: str | None = None) -> str | None:
         """The worker pressed a button on the order shown as `nonce`, as `identity` (the
-        screen's login; default: the screen's own worker); None if taken, else why not."""
+        screen's login; default, with no logins: the worker the order is for); None if
+        taken, else why not."""
         if word not in ANSWERS:
             return f"unknown answer {word!r} (expected {', '.join(ANSWERS)})"
         with self._lock:
@@ -167,7 +168,7 @@ class ScreenResponder:
             finished = None
             if word == "finish":
                 try:
-                    finished = gate.finish(nonce, identity or self.agent)
+                    finished = gate.finish(nonce, identity or gate.agent)
                 except FinishRefused as err:
                     return f"not taken: {err}"
             if word == "repeat":
