@@ -307,9 +307,15 @@ class CellView:
 
     def _on_event(self, ev: Event) -> dict[str, Any]:
         data = ev.data if isinstance(ev.data, dict) else {}
+        delta: dict[str, Any] = {}
+        # another run's event starts that run before anything of it is kept
+        if ev.kind == "plan" and isinstance(data.get("plan_version", ev.plan_version), int):
+            self._first_plan(data.get("plan_version", ev.plan_version), "event")
+        elif ev.kind in ("dispatch", "done") and isinstance(data.get("action_id"), str):
+            self._same_run(data["action_id"], delta)
         row = {"stamp": ev.stamp, "kind": ev.kind, "version": ev.plan_version, "data": data}
         self._events.append(row)
-        delta: dict[str, Any] = {"events": [row]}
+        delta["events"] = [row]
         handler = getattr(self, f"_event_{ev.kind}", None)
         if handler is not None:
             handler(ev, data, delta)
@@ -322,7 +328,6 @@ class CellView:
         aid = data.get("action_id")
         if not isinstance(aid, str):
             return
-        self._same_run(aid, delta)
         version, index = _version_step(aid, ev.plan_version, data.get("step"))
         step = self._step(version, index)
         action = {"id": aid, "version": version, "index": index, "what": data.get("what"),
@@ -395,7 +400,6 @@ class CellView:
         version = data.get("plan_version", ev.plan_version)
         if not isinstance(version, int):
             return
-        self._first_plan(version, "event")
         plan = self._plans.setdefault(version, {"version": version})
         plan.update({k: data[k] for k in ("trigger", "cost_before", "cost", "proven", "lower_bound")
                      if k in data})

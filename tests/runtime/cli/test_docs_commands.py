@@ -155,7 +155,13 @@ class Scratch:
                 *argv]
 
     def start(self, cmd: Command, argv: list[str]) -> None:
-        """Start a server and wait until it says it is ready (its page answering)."""
+        """Start a server and wait until it says it is ready (its page answering). Agent
+        processes of one config are alternatives (the console, or the screen, for the
+        worker): the one before is stopped first."""
+        config = _option(argv, "--config")
+        for earlier, proc in self.servers:
+            if config and _option(earlier.argv, "--config") == config:
+                _end(proc)
         n = len(self.servers)
         out, err = self.root / f"server{n}.out", self.root / f"server{n}.err"
         with open(out, "w") as o, open(err, "w") as e:
@@ -190,14 +196,23 @@ class Scratch:
 
     def stop_all(self) -> None:
         for _, proc in reversed(self.servers):
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-                try:
-                    proc.wait(20)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(10)
+            _end(proc)
         self.servers = []
+
+
+def _end(proc: subprocess.Popen) -> None:
+    """SIGTERM a server and reap it (SIGKILL if it does not stop in time)."""
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(10)
+
+
+def _option(argv: list[str], option: str) -> str | None:
+    return argv[argv.index(option) + 1] if option in argv[:-1] else None
 
 
 def _without(argv: list[str], option: str) -> list[str]:
@@ -227,8 +242,10 @@ def _ready(cmd: Command, argv: list[str], said: str) -> str | None:
         if "--human" in argv and "screen" in argv:
             return url.group(1) if url and "the worker screen" in said else None
         return "" if "plan v1" in said else None
-    if name in ("dashboard", "screen"):
+    if name == "dashboard":
         return url.group(1) if url else None
+    if name == "screen":  # its page, once the agent is on the bus
+        return url.group(1) if url and "ready" in said else None
     if name in ("console", "hmi", "agent", "sim-agents"):
         return "" if "ready" in said else None
     return "" if said.strip() else None  # the router prints where it listens

@@ -226,11 +226,12 @@ def test_runs_one_after_another_are_kept_apart_and_earlier_ones_kept_as_history(
     assert view.snapshot()["agents"]["robot1"]["heartbeat_age"] == 11.0
     assert view.metrics()["heartbeat_age"]["robot1"] == 11.0
 
-    # the next run: its first plan starts an empty view, sent to the pages whole
+    # the next run: its first plan starts an empty view, sent to the pages whole (here
+    # its event comes before the plan itself: two keys, either order)
     view.apply_daemon([f"shopfloor/{CELL.name}/daemon/host-2"])
-    view.apply(plan(1, 1501.0))
-    assert "snapshot" in deltas[-2] and deltas[-2]["snapshot"]["replans"] == {}
     view.apply(event("plan", 1501.0, plan_version=1, trigger="start", cost=1.5, proven=True))
+    assert "snapshot" in deltas[-2] and deltas[-2]["snapshot"]["replans"] == {}
+    view.apply(plan(1, 1501.0))
     view.apply_state(state_of(second))
     now = view.snapshot()
     assert now["run"]["run_id"] == second and now["run"]["plan_version"] == 1
@@ -245,6 +246,7 @@ def test_runs_one_after_another_are_kept_apart_and_earlier_ones_kept_as_history(
     kept = view.past_run(first)
     assert kept["past"] and kept["run"]["plan_version"] == 2 and len(kept["replans"]) == 1
     assert list(kept["actions"]) == [f"{first}-v1s0"]
+    assert [e["kind"] for e in kept["events"]].count("plan") == 2  # its own two, not the next
     assert view.past_run("r0000000000") is None
 
     # a late answer from the run that is over changes nothing
