@@ -37,6 +37,7 @@ from urllib.parse import urlsplit
 
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerifyMismatchError
+from cryptography import x509
 from itsdangerous import BadSignature, URLSafeTimedSerializer
 from starlette.requests import Request
 from starlette.responses import FileResponse, JSONResponse, RedirectResponse, Response
@@ -297,8 +298,11 @@ def http_security(host: str, what: str, pki_dir: str | Path | None, identity: st
     """The guard and the TLS files (`identity`'s certificate and key from `pki_dir`) for a
     server on `host`; off loopback without --secure refused unless `insecure_http`."""
     check_exposure(host, what, secure=pki_dir is not None, insecure_http=insecure_http)
-    guard = HttpGuard.for_server(host, pki_dir, insecure_http=insecure_http)
-    if pki_dir is None:
-        return guard, None
+    if pki_dir is None or insecure_http:
+        return HttpGuard.for_server(host, None, insecure_http=insecure_http), None
     ident = CellPki.load(pki_dir).identity(identity)
-    return guard, (ident.cert, ident.key)
+    # the names the certificate vouches for are the names clients may use (Host, Origin)
+    cert = x509.load_pem_x509_certificate(ident.cert.read_bytes())
+    sans = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
+    names = [str(n.value) for n in sans]
+    return HttpGuard.for_server(host, pki_dir, names=names), (ident.cert, ident.key)

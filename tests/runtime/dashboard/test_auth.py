@@ -392,3 +392,27 @@ def test_a_workers_tablet_paired_by_link_answers_on_the_secure_screen(pki, tmp_p
         if bus is not None:
             bus.close()
         stop(proc)
+
+
+def test_the_names_in_the_servers_certificate_are_its_hosts(tmp_path):
+    """Served off loopback, a page is reached by the address its certificate names (pki
+    init --ip): that Host and Origin are its own; any other name is refused."""
+    cell = load_cell(PAPER)
+    pki = init_pki(cell.name, list(cell.agents), tmp_path / "pki")
+    pki.issue("worker", Role.AGENT, ips=["10.1.2.3"], dns=["station-4.floor"], renew=True)
+    token = issue_login(pki, "worker", "worker")
+    guard, tls = http_security("127.0.0.1", "--http", pki.directory, "worker")
+    screen = ScreenResponder(agent="worker", guard=guard, tls=tls)
+    ca = ssl.create_default_context(cafile=pki.ca_cert)
+    try:
+        port = screen.url.rpartition(":")[2]
+        with httpx.Client(base_url=screen.url, verify=ca, timeout=10) as tablet:
+            for name in ("10.1.2.3", "station-4.floor"):
+                login = tablet.post("/api/login", json={"name": "worker", "token": token},
+                                    headers={"Host": f"{name}:{port}",
+                                             "Origin": f"https://{name}:{port}"})
+                assert login.status_code == 200, login.text
+            assert tablet.get("/api/screen", headers={"Host": f"10.9.9.9:{port}"}
+                              ).status_code == 421
+    finally:
+        screen.close()
