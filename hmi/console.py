@@ -102,7 +102,9 @@ class ConsoleResponder:
         self._show(f"answer within {gate.left():.0f} s; {HELP}")
         if early:
             self._show(f"({' / '.join(early)}: {EARLY})")
-        reminders = sorted({gate.left() * f for f in REMIND_AT} | {REMIND_LAST_S}, reverse=True)
+        total = gate.left()
+        reminders = sorted((r for r in {total * f for f in REMIND_AT} | {REMIND_LAST_S}
+                            if r < total), reverse=True)
         while not self._cancel.is_set():
             left = gate.left()
             if left <= 0:

@@ -197,6 +197,7 @@ def test_a_timed_out_order_is_said_and_a_late_finish_is_not_published() -> None:
     assert [s.evidence["kind"] for s in delivered] == ["delivered"]
     screen = term.screen()
     assert "timed out: no answer within 0 s" in screen and "wait for the next order" in screen
+    assert "answer within 0 s" in screen and screen.count("0 s left to answer") == 2  # 1/2, 1/4
 
 
 def test_typed_ahead_finish_is_discarded_and_the_worker_told() -> None:
