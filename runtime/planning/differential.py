@@ -90,10 +90,11 @@ class Reference:
 
 def make_case(seed: int, *, agents: tuple[int, int] = (2, 4), kinds: tuple[int, int] = (1, 4),
               stages: tuple[int, int] = (1, 3), cycles: int = 1,
-              plan_limit: float = 10.0) -> Case:
+              plan_limit: float = 1.0) -> Case:
     """A random cell and a reachable state in it: with probability 1/4 the start, else after a
-    random prefix of a plan for it (our own, any valid one will do), with a ban on the step
-    that follows (a failure there) at probability 0.3 and a lost agent at 0.15."""
+    random prefix of a plan for it (our own, within `plan_limit` s: any valid one will do),
+    with a ban on the step that follows (a failure there) at probability 0.3 and a lost agent
+    at 0.15."""
     from runtime.planning.solve import solve
 
     rng = random.Random(seed * 7919 + 1)
@@ -104,7 +105,7 @@ def make_case(seed: int, *, agents: tuple[int, int] = (2, 4), kinds: tuple[int, 
     if rng.random() < 0.25:
         return case
     try:
-        plan = solve(cell, state, units, time_limit=plan_limit)
+        plan = solve(cell, state, units, time_limit=plan_limit, relaxation_first=True)
     except PlanningError:
         return case
     cut = rng.randint(0, len(plan.steps))

@@ -100,11 +100,17 @@ def test_no_plan_when_every_agent_is_unavailable():
 
 def test_a_failed_place_is_not_retried_because_the_time_ran_out():
     """Only a proof that avoiding it leaves no plan lets replanning retry a failed place; no
-    plan found in time proves nothing (the quick phase then tries again with more time)."""
+    plan found in time proves nothing (the quick phase then tries again with more time). With
+    a budget far too short for any search, the plan is the one constructed in milliseconds,
+    and it too avoids the place."""
     kb = fresh_kb()
     plan = first_plan(kb).plan  # cached now: planning with the place allowed takes no search
     # a place no other test bans, so that avoiding it needs a search of its own
-    kb.banned.add(cost_place(next(s for s in plan.steps if s.action == "place")))
+    failed = cost_place(next(s for s in plan.steps if s.action == "place"))
+    kb.banned.add(failed)
     decision = replan(kb, kb.state, None, planner="fd-opt", time_limit=0.05)
-    assert decision.outcome == ReplanOutcome.NO_PLAN and decision.timed_out
-    assert "within" in decision.reason
+    if decision.outcome == ReplanOutcome.NO_PLAN:
+        assert decision.timed_out and "within" in decision.reason
+    else:
+        assert decision.banned == frozenset({failed})
+        assert failed not in {cost_place(s) for s in decision.plan.steps}
