@@ -22,7 +22,9 @@ seconds. Other arms use damped-least-squares IK, about ten times slower (--solve
 ROBOT_OR_CELL is "panda", a URDF file (optionally FILE#FRAME to name the tool frame), or a
 cell directory (with cell.yaml). For a cell, every
 robot whose reachability is "computed" is mapped and D is shown at each of the cell's places
-(locations and path waypoints). Maps are cached under $SHOPFLOOR_CACHE
+(locations and path waypoints). A cell's robot is mapped among the cell's obstacles
+(`obstacles:` in cell.yaml) and the other robots, parked at their bases; the report names how
+many voxels they cost, and --plot draws them. Maps are cached under $SHOPFLOOR_CACHE
 (default ~/.cache/shopfloor/capability) and recomputed when the URDF or a parameter changes.
 """
 
@@ -86,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
         d = float(cmap.index_at(np.array([args.at]))[0])
         report["at"] = {"point": list(args.at), "D": d, "region": capability.region_of(d)}
     if args.plot:
-        _plot([(cmap.robot, cmap, {})], args.plot)
+        _plot([(cmap.robot, cmap, {}, None, ())], args.plot)
         report["plot"] = str(args.plot)
     if args.json:
         print(json.dumps(report, indent=2))
@@ -102,6 +104,7 @@ def _run_cell(args: argparse.Namespace, directory: Path, opts: dict) -> int:
     """Map each robot of a cell whose reachability is computed; show D at the cell's places."""
     from runtime.cell.loader import load_cell
     from runtime.robots import capability
+    from runtime.robots.obstacles import solids_for
 
     if not (directory / "cell.yaml").is_file():
         raise ShopfloorError(f"{directory}: no cell.yaml")
@@ -111,12 +114,22 @@ def _run_cell(args: argparse.Namespace, directory: Path, opts: dict) -> int:
         raise ShopfloorError(f"{directory}: no robot has 'reachability: computed'")
     reports, panels = [], []
     for agent in robots:
+        solids = solids_for(cell, agent)
         cmap = capability.load_or_compute(
-            agent.robot_model, progress=not args.quiet, workers=args.workers, **opts
+            agent.robot_model, progress=not args.quiet, workers=args.workers, solids=solids,
+            **opts
         )
+        alone = cmap
+        if solids:
+            alone = capability.load_or_compute(
+                agent.robot_model, progress=not args.quiet, workers=args.workers, **opts)
+        lost = (cmap.index < alone.index)
         report = _summary(cmap)
         report.update(agent=agent.name,
-                      base={"position": list(agent.base_position), "rpy": list(agent.base_rpy)})
+                      base={"position": list(agent.base_position), "rpy": list(agent.base_rpy)},
+                      obstacles=sorted({s.owner for s in solids}),
+                      voxels_lowered=int(lost.sum()),
+                      voxels_lost=int(np.count_nonzero((cmap.index == 0) & (alone.index > 0))))
         places, marks = {}, {}
         for place in [*cell.locations, *cell.paths]:
             points = np.asarray(cell.place_points(place), dtype=float)
@@ -132,7 +145,7 @@ def _run_cell(args: argparse.Namespace, directory: Path, opts: dict) -> int:
             d = float(cmap.index_at(base_pt)[0])
             report["at"] = {"point": list(args.at), "D": d, "region": capability.region_of(d)}
         reports.append(report)
-        panels.append((agent.name, cmap, marks))
+        panels.append((agent.name, cmap, marks, lost, solids))
     if args.plot:
         _plot(panels, args.plot)
     if args.json:
@@ -144,6 +157,9 @@ def _run_cell(args: argparse.Namespace, directory: Path, opts: dict) -> int:
     for report in reports:
         print(f"{report['agent']} ({report['robot']}) at base {_fmt(report['base']['position'])}")
         _print_summary(report)
+        if report["obstacles"]:
+            print(f"  among {', '.join(report['obstacles'])}: D lower in "
+                  f"{report['voxels_lowered']} voxels, {report['voxels_lost']} out of reach")
         for place, info in report["places"].items():
             values = ", ".join(f"{v:.1f}" for v in info["D"])
             print(f"  {place:<14} D {values:<24} {info['region']}")
@@ -180,7 +196,8 @@ def _fmt(point) -> str:
 
 
 def _plot(panels: list, path: Path) -> None:
-    """Three slices through each robot's base: y=0, x=0 and a top view (Fig. 4 colours)."""
+    """Three slices through each robot's base: y=0, x=0 and a top view (Fig. 4 colours), with
+    the obstacles cut by each slice in grey and the voxels whose D they lower hatched."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -190,7 +207,7 @@ def _plot(panels: list, path: Path) -> None:
 
     colours = ListedColormap(["white", "tab:red", "tab:orange", "tab:blue"])
     fig, axes = plt.subplots(len(panels), 3, figsize=(13, 4.2 * len(panels)), squeeze=False)
-    for row, (title, cmap, marks) in zip(axes, panels, strict=True):
+    for row, (title, cmap, marks, lost, solids) in zip(axes, panels, strict=True):
         category = np.digitize(cmap.index, [0.0, 20.0, 60.0], right=True)
         coords = [cmap.origin[i] + cmap.resolution * np.arange(n)
                   for i, n in enumerate(cmap.index.shape)]
@@ -198,16 +215,23 @@ def _plot(panels: list, path: Path) -> None:
         height = (float(np.median([p[2] for p in marks.values()])) if marks
                   else float(cmap.meta.get("reach_center", [0, 0, 0])[2]))
         top = _nearest(coords[2], height)
+        cuts = [(slice(None), _nearest(coords[1], 0.0), slice(None)),
+                (_nearest(coords[0], 0.0), slice(None), slice(None)),
+                (slice(None), slice(None), top)]
         slices = [
-            ("x", "z", 1, 0.0, category[:, _nearest(coords[1], 0.0), :], (0, 2)),
-            ("y", "z", 0, 0.0, category[_nearest(coords[0], 0.0), :, :], (1, 2)),
-            ("x", "y", 2, float(coords[2][top]), category[:, :, top], (0, 1)),
+            ("x", "z", 1, 0.0, cuts[0], (0, 2)),
+            ("y", "z", 0, 0.0, cuts[1], (1, 2)),
+            ("x", "y", 2, float(coords[2][top]), cuts[2], (0, 1)),
         ]
-        for ax, (h, v, cut_axis, cut, plane, (i, j)) in zip(row, slices, strict=True):
+        for ax, (h, v, cut_axis, cut, index, (i, j)) in zip(row, slices, strict=True):
             extent = (coords[i][0] - cmap.resolution / 2, coords[i][-1] + cmap.resolution / 2,
                       coords[j][0] - cmap.resolution / 2, coords[j][-1] + cmap.resolution / 2)
-            ax.imshow(plane.T, origin="lower", extent=extent, cmap=colours, vmin=0, vmax=3,
-                      interpolation="nearest")
+            ax.imshow(category[index].T, origin="lower", extent=extent, cmap=colours, vmin=0,
+                      vmax=3, interpolation="nearest")
+            if lost is not None and lost[index].any():
+                ax.contourf(coords[i], coords[j], lost[index].T.astype(float), levels=[0.5, 1.5],
+                            hatches=["////"], colors="none")
+            _draw_solids(ax, solids, cut_axis, cut, (i, j))
             for name, point in marks.items():
                 if cut_axis != 2 and abs(point[cut_axis] - cut) > 0.15:
                     continue  # far from this vertical slice
@@ -218,14 +242,38 @@ def _plot(panels: list, path: Path) -> None:
             ax.set_ylabel(f"{v} (m)")
             ax.set_title(f"{title}: {'xyz'[cut_axis]} = {cut:.2f} m")
             ax.set_aspect("equal")
-    fig.legend(handles=[Patch(color="tab:blue", label="best (D > 60)"),
-                        Patch(color="tab:orange", label="suitable (20 < D <= 60)"),
-                        Patch(color="tab:red", label="unsuitable (D <= 20)")],
-               loc="lower center", ncol=3)
+    handles = [Patch(color="tab:blue", label="best (D > 60)"),
+               Patch(color="tab:orange", label="suitable (20 < D <= 60)"),
+               Patch(color="tab:red", label="unsuitable (D <= 20)")]
+    if any(p[4] for p in panels):
+        handles += [Patch(color="0.4", alpha=0.6, label="obstacle (cut by the slice)"),
+                    Patch(facecolor="none", hatch="////", label="D lowered by obstacles")]
+    fig.legend(handles=handles, loc="lower center", ncol=len(handles))
     fig.tight_layout(rect=(0, 0.05, 1, 1))
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _draw_solids(ax, solids, cut_axis: int, cut: float, plane: tuple[int, int]) -> None:
+    """Each solid's bounding box where the slice cuts it, as a grey polygon."""
+    from matplotlib.patches import Polygon
+    from scipy.spatial import ConvexHull
+
+    from runtime.robots.obstacles import bounding_box
+
+    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)])
+    for solid in solids:
+        centre, axes, half = bounding_box(solid)
+        corners = centre + (signs * half) @ axes.T
+        if not corners[:, cut_axis].min() <= cut <= corners[:, cut_axis].max():
+            continue
+        flat = corners[:, list(plane)]
+        try:
+            hull = ConvexHull(flat)
+        except Exception:  # a box seen edge-on: nothing to fill
+            continue
+        ax.add_patch(Polygon(flat[hull.vertices], closed=True, color="0.4", alpha=0.6))
 
 
 def _nearest(axis: np.ndarray, value: float) -> int:

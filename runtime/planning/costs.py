@@ -234,6 +234,8 @@ class CostModel:
         source = None
         if ds:
             source = "capability map" if agent.computed_reachability else "cell file"
+            if place in agent.lowered_by:  # obstacles or other robots take directions away
+                source += f", lowered by {', '.join(agent.lowered_by[place])}"
         return Cost(agent_name, action, kind or "nothing", place, terms, origin, required, ds,
                     source)
 

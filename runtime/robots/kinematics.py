@@ -313,8 +313,19 @@ class KinematicChain:
         rot_err = np.linalg.norm(log3_batch(target_rot @ rot.transpose(0, 2, 1)), axis=1)
         return pos_err, rot_err
 
-    def _chain(self, q: np.ndarray) -> tuple[np.ndarray, ...]:
-        """Batched FK: joint origins and axes (world) plus the tool position and rotation."""
+    def joint_frames(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Rotations (B,n,3,3) and origins (B,n,3) of every joint's frame after its motion
+        (Pinocchio's `oMi`, where the links' collision geometry hangs), by batched FK."""
+        frames: list[tuple[np.ndarray, np.ndarray]] = []
+        self._chain(np.atleast_2d(q), frames)
+        return (np.stack([f[0] for f in frames], axis=1),
+                np.stack([f[1] for f in frames], axis=1))
+
+    def _chain(
+        self, q: np.ndarray, frames: list | None = None
+    ) -> tuple[np.ndarray, ...]:
+        """Batched FK: joint origins and axes (world) plus the tool position and rotation;
+        each joint's frame after its motion is appended to `frames` when one is given."""
         count = q.shape[0]
         rot = np.broadcast_to(np.eye(3), (count, 3, 3))
         pos = np.zeros((count, 3))
@@ -331,6 +342,8 @@ class KinematicChain:
                 rot = rot + s * times_fixed(rot, k) + (1.0 - c) * times_fixed(rot, k2)
             else:
                 pos = pos + zaxes[:, j] * q[:, j : j + 1]
+            if frames is not None:
+                frames.append((rot, pos))
         tip_pos = pos + apply_fixed(rot, self.tip_trans)
         tip_rot = times_fixed(rot, self.tip_rot)
         return origins, zaxes, tip_pos, tip_rot

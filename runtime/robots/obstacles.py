@@ -24,6 +24,7 @@ from pathlib import Path
 import coal
 import numpy as np
 import pinocchio as pin
+from scipy.spatial import Delaunay
 
 from runtime.cell.model import Agent, Cell, Obstacle
 from runtime.errors import ShopfloorError
@@ -160,8 +161,11 @@ def _robot_solids(robot: Agent, to_base: pin.SE3) -> list[Solid]:
     return out
 
 
-def _bounding_box(solid: Solid, geometry: coal.CollisionGeometry) -> tuple[np.ndarray, ...]:
-    """Centre (3,), axes (3,3) as columns and half extents (3,) of a box around the solid."""
+def bounding_box(
+    solid: Solid, geometry: coal.CollisionGeometry | None = None
+) -> tuple[np.ndarray, ...]:
+    """Centre (3,), axes (3,3) as columns and half extents (3,) of a box around the solid
+    (its own box for a box; `geometry` saves loading a mesh again)."""
     rot = np.array(solid.rotation).reshape(3, 3)
     pos = np.array(solid.translation)
     if solid.shape == "box":
@@ -171,7 +175,7 @@ def _bounding_box(solid: Solid, geometry: coal.CollisionGeometry) -> tuple[np.nd
         return pos, rot, np.array([r, r, length / 2])
     if solid.shape == "sphere":
         return pos, rot, np.full(3, solid.size[0])
-    box = geometry.aabb_local
+    box = (geometry or solid.geometry()).aabb_local
     lo, hi = np.array(box.min_), np.array(box.max_)
     return pos + rot @ ((lo + hi) / 2), rot, (hi - lo) / 2
 
@@ -184,6 +188,17 @@ class ObstacleChecker:
         self.geom = collision_model(chain)
         arm = [i for i, o in enumerate(self.geom.geometryObjects) if o.parentJoint != 0]
         self.cover = self._cover(arm) + 0.02
+        self.arm = arm
+        # Each arm body's bounding box in its joint's frame: (joint index, centre, axes, half).
+        self.arm_boxes = []
+        for i in arm:
+            obj = self.geom.geometryObjects[i]
+            obj.geometry.computeLocalAABB()
+            lo, hi = np.array(obj.geometry.aabb_local.min_), np.array(obj.geometry.aabb_local.max_)
+            # Copies: Pinocchio's arrays are views into a temporary.
+            rot, trans = obj.placement.rotation.copy(), obj.placement.translation.copy()
+            self.arm_boxes.append((obj.parentJoint - 1, trans + rot @ ((lo + hi) / 2), rot,
+                                   (hi - lo) / 2))
         self.owners: list[str] = []
         self.boxes = []
         groups: dict[str, list[int]] = {}
@@ -193,16 +208,74 @@ class ObstacleChecker:
             obj = pin.GeometryObject(f"obstacle_{k}_{solid.owner}", 0, 0, solid.placement(),
                                      geometry)
             index = self.geom.addGeometryObject(obj)
-            for i in arm:
+            for i in arm:  # pair k * len(arm) + (position of i in arm)
                 self.geom.addCollisionPair(pin.CollisionPair(i, index))
                 self.owners.append(solid.owner)
-            self.boxes.append(_bounding_box(solid, geometry))
+            self.boxes.append(bounding_box(solid, geometry))
         # Per owner (an obstacle, or all bodies of another robot) one axis-aligned box around
         # its members' boxes, tested first.
         self.groups = [(_enclosing_box([self.boxes[k] for k in members]), members)
                        for members in groups.values()]
         self.gdata = self.geom.createData()
         self.data = chain.model.createData()
+        self.inner = self._inner_points(arm)
+        self.primitives = [k for k, solid in enumerate(solids)
+                           if solid.shape in ("box", "cylinder", "sphere")]
+        self.solids = solids
+
+    def _inner_points(self, arm: list[int], samples: int = 11, per_hull: int = 60
+                      ) -> list[np.ndarray]:
+        """Per joint frame, points inside that joint's own collision hulls: rigid in the
+        frame, so found once. One of them inside an obstacle means a collision for certain,
+        without coal. They are the points of the segment to the next joint's origin (or to
+        the tool) that a hull holds, and each hull's vertices pulled 10 % towards its centroid
+        (inside it, since it is convex)."""
+        chain, out = self.chain, []
+        ends = [*chain.joint_trans[1:], chain.tip_trans]
+        for j, end in enumerate(ends):
+            segment = np.linspace(0.0, 1.0, samples)[:, None] * end
+            inside = np.zeros(samples, dtype=bool)
+            points = []
+            for i in arm:
+                obj = self.geom.geometryObjects[i]
+                if obj.parentJoint != j + 1 or not isinstance(obj.geometry, coal.ConvexBase):
+                    continue
+                rot, trans = obj.placement.rotation.copy(), obj.placement.translation.copy()
+                verts = np.array(obj.geometry.points())
+                inside |= Delaunay(verts).find_simplex((segment - trans) @ rot) >= 0
+                pick = verts[:: max(1, len(verts) // per_hull)]
+                centre = verts.mean(axis=0)
+                pulled = centre + 0.9 * (pick - centre)
+                points.append(pulled @ rot.T + trans)
+            out.append(np.concatenate([segment[inside], *points]))
+        return out
+
+    def surely_colliding(self, rot: np.ndarray, pos: np.ndarray, pairs: np.ndarray
+                         ) -> np.ndarray:
+        """(K,) bool: a point inside the arm's hulls is inside a box, cylinder or sphere, for
+        joint frames (K,n,3,3), (K,n,3); only joints whose bodies' boxes overlap the solid's
+        (`pairs`, as from `overlapping_pairs`) are looked at."""
+        out = np.zeros(len(rot), dtype=bool)
+        pairs = pairs.reshape(len(rot), len(self.boxes), len(self.arm_boxes))
+        for k in self.primitives:
+            solid = self.solids[k]
+            rot_k = np.array(solid.rotation).reshape(3, 3)
+            for j, pts in enumerate(self.inner):
+                bodies = [a for a, box in enumerate(self.arm_boxes) if box[0] == j]
+                rows = np.flatnonzero(pairs[:, k, bodies].any(axis=1) & ~out) if bodies else []
+                if len(pts) == 0 or len(rows) == 0:
+                    continue
+                world = pos[rows, j, None] + pts @ rot[rows, j].transpose(0, 2, 1)
+                local = (world - np.array(solid.translation)) @ rot_k
+                if solid.shape == "box":
+                    inside = np.all(np.abs(local) < np.array(solid.size) / 2, axis=-1)
+                elif solid.shape == "cylinder":
+                    inside = ((np.hypot(local[..., 0], local[..., 1]) < solid.size[0])
+                              & (np.abs(local[..., 2]) < solid.size[1] / 2))
+                else:
+                    inside = np.linalg.norm(local, axis=-1) < solid.size[0]
+                out[rows] |= inside.any(axis=1)
+        return out
 
     def _cover(self, arm: list[int], samples: int = 64) -> float:
         """Largest distance of any collision-mesh vertex of the arm from its joint polyline,
@@ -235,26 +308,53 @@ class ObstacleChecker:
         return np.concatenate([np.zeros_like(tip)[:, None], origins, tip[:, None]], axis=1)
 
     def near(self, line: np.ndarray) -> np.ndarray:
-        """(K,) bool: the arm may touch some solid (broad phase; False means it clears all)."""
+        """(K, owners) bool: the arm may touch one of that owner's solids (broad phase; False
+        means it clears them all)."""
         t = np.linspace(0.0, 1.0, SEGMENT_SAMPLES)[None, None, :, None]
         a, b = line[:, :-1, None], line[:, 1:, None]
         points = (a + t * (b - a)).reshape(len(line), -1, 3)
         spacing = np.linalg.norm(b - a, axis=-1).max() / (SEGMENT_SAMPLES - 1)
         margin = self.cover + spacing / 2
-        out = np.zeros(len(line), dtype=bool)
-        for outer, members in self.groups:
+        out = np.zeros((len(line), len(self.groups)), dtype=bool)
+        for g, (outer, members) in enumerate(self.groups):
             close = np.flatnonzero(_box_distance(points, *outer) <= margin)
             if len(members) == 1 or close.size == 0:
-                out[close] = True
+                out[close, g] = True
                 continue
+            hit = np.zeros(close.size, dtype=bool)
             for k in members:
-                out[close] |= _box_distance(points[close], *self.boxes[k]) <= margin
+                hit |= _box_distance(points[close], *self.boxes[k]) <= margin
+            out[close[hit], g] = True
         return out
 
-    def collides(self, q: np.ndarray) -> bool:
-        """Coal's verdict for one configuration."""
-        return bool(pin.computeCollisions(self.chain.model, self.data, self.geom, self.gdata,
-                                          self.chain.to_pinocchio_q(q), True))
+    def collides(self, q: np.ndarray, pairs: np.ndarray | None = None) -> bool:
+        """Coal's verdict for one configuration, on the given collision pairs (default all)."""
+        model, data, geom, gdata = self.chain.model, self.data, self.geom, self.gdata
+        if pairs is None:
+            return bool(pin.computeCollisions(model, data, geom, gdata,
+                                              self.chain.to_pinocchio_q(q), True))
+        pin.updateGeometryPlacements(model, data, geom, gdata, self.chain.to_pinocchio_q(q))
+        return any(pin.computeCollision(geom, gdata, int(k)) for k in pairs)
+
+    def overlapping_pairs(self, rot: np.ndarray, pos: np.ndarray, near: np.ndarray
+                          ) -> np.ndarray:
+        """(K, pairs) bool: whether each arm body's bounding box overlaps each solid's (an
+        exact separating-axis test on boxes; coal then decides the overlapping pairs), for
+        joint frames (K,n,3,3), (K,n,3) and the owners `near` (K, owners) says may be touched."""
+        out = np.zeros((len(rot), len(self.boxes), len(self.arm_boxes)), dtype=bool)
+        for a, (joint, centre, axes, half) in enumerate(self.arm_boxes):
+            c = pos[:, joint] + rot[:, joint] @ centre
+            r = rot[:, joint] @ axes
+            radius = float(np.linalg.norm(half))
+            for g, (_, members) in enumerate(self.groups):
+                rows = np.flatnonzero(near[:, g])
+                for k in members if rows.size else ():
+                    cb, rb, hb = self.boxes[k]
+                    # Bounding spheres first: most pairs are far apart.
+                    gap = np.linalg.norm(c[rows] - cb, axis=1) - radius - np.linalg.norm(hb)
+                    test = rows[gap <= 0]
+                    out[test, k, a] = _boxes_overlap(c[test], r[test], half, cb, rb, hb)
+        return out.reshape(len(rot), -1)
 
     def blockers(self, q: np.ndarray) -> set[str]:
         """Owners of every solid the arm touches in configuration q."""
@@ -267,13 +367,43 @@ class ObstacleChecker:
         """(K,) bool over candidate configurations of several poses (`rows`): True for those
         known to clear every solid. Candidates the broad phase clears count at once; for a
         pose without such a one, its others go to coal in order until one clears."""
-        free = ~self.near(line)
+        near = self.near(line)
+        free = ~near.any(axis=1)
+        close = np.flatnonzero(~free)
+        if close.size:
+            rot, pos = self.chain.joint_frames(q[close])
+            pairs = self.overlapping_pairs(rot, pos, near[close])
+            apart = ~pairs.any(axis=1)
+            free[close[apart]] = True
+            unsure = ~apart
+            unsure[unsure] = ~self.surely_colliding(rot[unsure], pos[unsure], pairs[unsure])
+            close, pairs = close[unsure], pairs[unsure]
         settled = np.zeros(int(rows.max()) + 1 if len(rows) else 0, dtype=bool)
         settled[rows[free]] = True
-        for i in np.flatnonzero(~free):
-            if not settled[rows[i]] and not self.collides(q[i]):
+        for i, touching in zip(close, pairs if close.size else []):
+            if not settled[rows[i]] and not self.collides(q[i], np.flatnonzero(touching)):
                 free[i] = settled[rows[i]] = True
         return free
+
+
+def _boxes_overlap(ca: np.ndarray, ra: np.ndarray, ha: np.ndarray, cb: np.ndarray,
+                   rb: np.ndarray, hb: np.ndarray) -> np.ndarray:
+    """(K,) bool: oriented boxes A (centres (K,3), axes as columns (K,3,3), half extents (3,))
+    and one box B (centre, axes, half extents) overlap: no separating axis among the 15."""
+    rel = ra.transpose(0, 2, 1) @ rb  # A's axes against B's
+    t = ((cb - ca)[:, None, :] @ ra)[:, 0]  # B's centre in A's frame
+    absr = np.abs(rel) + 1e-9
+    sep = np.any(np.abs(t) > ha + absr @ hb, axis=1)
+    tb = (t[:, None, :] @ rel)[:, 0]
+    sep |= np.any(np.abs(tb) > ha @ absr + hb, axis=1)
+    for i in range(3):
+        i1, i2 = (i + 1) % 3, (i + 2) % 3
+        for j in range(3):
+            j1, j2 = (j + 1) % 3, (j + 2) % 3
+            reach = (ha[i1] * absr[:, i2, j] + ha[i2] * absr[:, i1, j]
+                     + hb[j1] * absr[:, i, j2] + hb[j2] * absr[:, i, j1])
+            sep |= np.abs(t[:, i2] * rel[:, i1, j] - t[:, i1] * rel[:, i2, j]) > reach
+    return ~sep
 
 
 def _box_distance(points: np.ndarray, centre: np.ndarray, axes: np.ndarray,
