@@ -23,6 +23,7 @@ get stuck (a part no agent can reach from where they stand); the caller then sea
 
 from __future__ import annotations
 
+import bisect
 import heapq
 import itertools
 import math
@@ -50,13 +51,29 @@ class _World:
         self.agents = list(task.objects["agent"])
         self.at = {a[1]: a[2] for a in state if a[0] == "agent-at"}
         self.holding = {a[1]: a[2] for a in state if a[0] == "holding"}
+        self.held_by = {p: a for a, p in self.holding.items()}
         self.kind = {a[1]: a[2] for a in state if a[0] == "kind"}
         self.lies = {a[1]: a[2] for a in state if a[0] == "at"}
         self.knows = {(a[1], a[2]) for a in state if a[0] == "knows"}
+        # the parts lying at each (kind, place), in name order: which one is taken is a choice
+        # among equals, and the same choice run after run
+        self.pile: dict[tuple[str, str], list[str]] = defaultdict(list)
+        for part, loc in sorted(self.lies.items()):
+            if part in self.kind:
+                self.pile[(self.kind[part], loc)].append(part)
+        self._walks: dict[tuple[str, str, str, str], tuple[float, list[Step]] | None] = {}
         self.steps: list[Step] = []
 
     def holder(self, part: str) -> str | None:
-        return next((a for a, p in self.holding.items() if p == part), None)
+        return self.held_by.get(part)
+
+    def _lay(self, part: str, loc: str) -> None:
+        self.lies[part] = loc
+        bisect.insort(self.pile[(self.kind[part], loc)], part)
+
+    def _lift(self, part: str) -> None:
+        loc = self.lies.pop(part)
+        self.pile[(self.kind[part], loc)].remove(part)
 
     def info(self, pred: str, agent: str, loc: str) -> str | None:
         """The item `agent` needs for `pred` at `loc` if it knows it (NO_INFO when none is
@@ -67,6 +84,12 @@ class _World:
     def walk(self, agent: str, kind: str, goal: str) -> tuple[float, list[Step]] | None:
         """The cheapest way for `agent`, carrying `kind` (or nothing), from where it stands to
         `goal`: its cost and move steps, or None."""
+        key = (agent, self.at[agent], kind, goal)
+        if key not in self._walks:
+            self._walks[key] = self._walk(agent, kind, goal)
+        return self._walks[key]
+
+    def _walk(self, agent: str, kind: str, goal: str) -> tuple[float, list[Step]] | None:
         start = self.at[agent]
         best: dict[str, float] = {start: 0.0}
         back: dict[str, tuple[str, str]] = {}
@@ -95,17 +118,20 @@ class _World:
         if a == "move":
             self.at[args[0]] = args[4]
         elif a == "pick":
-            self.holding[args[0]] = args[1]
-            self.lies.pop(args[1], None)
+            self.holding[args[0]], self.held_by[args[1]] = args[1], args[0]
+            self._lift(args[1])
         elif a == "place":
-            del self.holding[args[0]]
-            self.lies[args[1]] = args[3]
+            del self.holding[args[0]], self.held_by[args[1]]
+            self._lay(args[1], args[3])
         else:  # assemble or cooperate: the part mounted, the host one stage on
             lead, part, host, result = (args[0], args[1], args[3], args[5]) if a == "assemble" \
                 else (args[1], args[2], args[4], args[6])
-            del self.holding[lead]
+            del self.holding[lead], self.held_by[part]
             self.kind.pop(part, None)
+            loc = self.lies[host]
+            self._lift(host)
             self.kind[host] = result
+            self._lay(host, loc)
             if a == "cooperate" and args[8] != NO_INFO:
                 self.knows.add((lead, args[8]))
         self.steps.append(step)
@@ -138,10 +164,13 @@ def _mount(world: _World, host: str, stage: tuple[str, ...], bound: set[str]) ->
     before, added, _, place = stage
     if world.lies.get(host) != place and not _route(world, host, place, "place"):
         return False
-    candidates = sorted(p for p, k in world.kind.items() if k == added and p not in bound
-                        and (p in world.lies or world.holder(p)))
+    # parts lying together are interchangeable: the first free one of each pile is routed
+    candidates = [next((p for p in pile if p not in bound), None)
+                  for (k, _), pile in sorted(world.pile.items()) if k == added]
+    candidates += sorted(p for p, a in world.held_by.items() if world.kind.get(p) == added
+                         and p not in bound)
     tried: list[tuple[float, str]] = []
-    for p in candidates:
+    for p in filter(None, candidates):
         cost = _route(world, p, place, "mount", host=host, dry=True)
         if cost is not None:
             tried.append((cost, p))

@@ -220,7 +220,7 @@ def _anytime(cell: Cell, model: CostModel, full: Task, state: State, units: list
             _settle(plan, lp, "the flow lower bound")
     left = deadline - time.monotonic()
     # a proven plan gets only a tie-break budget: a shorter schedule at equal cost
-    until = min(deadline, time.monotonic() + max(1.0, 2 * (time.monotonic() - start))) \
+    until = min(deadline, time.monotonic() + max(1.0, (time.monotonic() - start) / 2)) \
         if plan is not None and plan.optimal else deadline
     if left <= 0:
         if plan is None:
