@@ -20,11 +20,11 @@ for, at 1, 2, 5, 20 and 100 cycles: cart_line (four arms, one with a computed Pa
 workers, a three-stage cart, wheels on two shelves, a walkway only workers use, an arm guided
 once) and the synthetic lines of `runtime.cell.synthetic.benchmark_cell` with 8 arms + 8
 workers and 30 + 20 (50 agents). `first s` is when the first valid plan was in hand, `x paper`
-its ratio to the paper cell's time to a plan at 20 cycles in the same run (targets: 3x, and
-10x for 50 agents), `gap` the cost less the sound lower bound. Then one replan per cell: from
-the state after a few steps of a 5-cycle plan, the next step fails (and is banned there) and
-`solve(relaxation_first=True)` gets the daemon's quick budget (1 s): the time to a valid plan
-(target <= 1 s) and its cost and gap.
+its ratio to the paper cell's planning time at 20 cycles in the same run (targets: 3x, and
+10x for 50 agents; `!` where missed), `gap` the cost less the sound lower bound. Then one
+replan per cell: from the state after a few steps of a 5-cycle plan, the next step fails (and
+is banned there) and `solve(relaxation_first=True)` gets the daemon's quick budget (1 s): the
+time to a valid plan (target <= 1 s) and its cost and gap.
 """
 
 from __future__ import annotations
@@ -223,9 +223,10 @@ def general(args: argparse.Namespace) -> None:
     """The generality rows (see the module's docstring), then one replan per cell."""
     print("\n[bench] paper_cell 20 cycles: the reference time", file=sys.stderr, flush=True)
     paper = run("paper_cell", "fd-opt", "cost", 20, args.limit)
-    ref = paper["first_s"] or paper["plan_s"]
-    print(f"\npaper_cell at 20 cycles: first valid plan {ref:.2f} s (cost {paper['cost']:.4f}, "
-          f"optimal {paper['optimal']}); 'x paper' is a time over this one\n")
+    ref = paper["plan_s"]
+    print(f"\npaper_cell at 20 cycles: planned (proven: {paper['optimal']}) in {ref:.2f} s, cost "
+          f"{paper['cost']:.4f}, its first valid plan at {paper['first_s']:.2f} s; 'x paper' is "
+          "a first valid plan's time over the paper cell's planning time\n")
     print(GENERAL_HEADER, flush=True)
     for cell, target in GENERAL:
         agents = len(_cell(cell).agents)
