@@ -166,6 +166,7 @@ class SpeechResponder:
                                       confidence=confidence)
             except FinishRefused as err:  # the order timed out while the worker spoke
                 log.warning("finish not taken: %s", err)
+                self._say(self.phrasebook.reply("timed_out"))
                 return gate.timed_out()
             self._say(self.phrasebook.reply("confirm.finish"))
             return outcome
