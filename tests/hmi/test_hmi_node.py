@@ -3,6 +3,7 @@ worker's recorded answer is recognized (real pocketsphinx) and comes back as a s
 
 from __future__ import annotations
 
+import dataclasses
 import subprocess
 from pathlib import Path
 
@@ -128,3 +129,18 @@ def test_audio_in_directory_selects_speech(tmp_path) -> None:
                              audio_out=str(tmp_path / "headset"), silence_s=2.0)
     assert isinstance(chosen, SpeechResponder) and chosen.silence_s == 2.0
     assert chosen.next_audio() is None  # an empty directory has no answers
+
+
+@pytest.mark.slow
+def test_an_order_whose_time_runs_out_is_said_to_have_timed_out(tmp_path, recognizer) -> None:
+    """The order's time (wall clock, as the daemon counts it) runs out before the worker
+    answered: the HMI says it timed out and what happens next, and the order fails as not
+    answered in time. (WAV audio is read faster than real time, so the order's time is
+    made shorter than speaking it takes.)"""
+    answer(tmp_path, "1", "finish")
+    node = responder(tmp_path, recognizer)
+    outcome = node.order(dataclasses.replace(command("t1"), timeout=0.05))
+    assert (outcome.succeeded, outcome.reason) == (False, "the worker did not answer in time (0 s)")
+    said = [e.text for e in node.dialogue if e.speaker == "hmi"]
+    assert said[-1] == Phrasebook().reply("timed_out")
+    assert Phrasebook().reply("confirm.finish") not in said
