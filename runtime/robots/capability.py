@@ -38,7 +38,7 @@ from runtime.robots.panda_ik import PandaIk, panda_ik_for
 
 # Bump when the algorithm (including the IK constants in IkSettings) changes: old caches are
 # then recomputed.
-ALGORITHM_VERSION = 3
+ALGORITHM_VERSION = 4
 SOLVERS = ("auto", "analytic", "numerical")
 FK_TOL = 1e-6  # closed-form solutions must match Pinocchio's FK this closely (m and rad)
 BEST, SUITABLE = 60.0, 20.0  # region thresholds on D (paper Section IV)
@@ -638,8 +638,8 @@ def with_mapped_reachability(cell: Cell, *, progress: bool = True) -> Cell:
     """The cell with D from capability maps filled in for every robot whose reachability is
     `computed`: at each point of each location and path, 0 outside the robot's range. The
     map of each robot is the one among the cell's obstacles and the other robots; where they
-    lower D, the places name them (`Agent.lowered_by`). The cost model reads these values; it
-    never loads kinematics itself."""
+    take approach directions away, the places name them (`Agent.lowered_by`). The cost model
+    reads these values; it never loads kinematics itself."""
     agents = dict(cell.agents)
     places = [*cell.locations, *cell.paths]
     points = [cell.place_points(place) for place in places]
@@ -651,13 +651,9 @@ def with_mapped_reachability(cell: Cell, *, progress: bool = True) -> Cell:
         pose = (agent.robot_model, agent.base_position, agent.base_rpy, flat)
         d = reachability_for(*pose, progress=progress, solids=solids)
         blockers: list[set[str]] = [set() for _ in flat]
-        if solids:
-            lower = np.flatnonzero(d < reachability_for(*pose, progress=progress))
-            if lower.size:
-                found = blockers_at(agent.robot_model, MapParams(), solids, to_base_frame(
-                    agent.base_position, agent.base_rpy, flat[lower]))
-                for i, names in zip(lower, found):
-                    blockers[i] = names
+        if solids:  # at the places' points only: no second map of the robot alone
+            blockers = blockers_at(agent.robot_model, MapParams(), solids, to_base_frame(
+                agent.base_position, agent.base_rpy, flat))
         mapped, lowered, i = {}, {}, 0
         for place, pts in zip(places, points):
             mapped[place] = tuple(float(v) if agent.in_reach(p) else 0.0

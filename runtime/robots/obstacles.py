@@ -92,8 +92,9 @@ def park_q(chain: KinematicChain) -> np.ndarray:
     return np.clip(q, chain.lower, chain.upper)
 
 
-def collision_model(chain: KinematicChain) -> pin.GeometryModel:
-    """The arm's collision geometry from its URDF, on the chain's (reduced) model."""
+def collision_model(chain: KinematicChain, required: bool = True) -> pin.GeometryModel:
+    """The arm's collision geometry from its URDF, on the chain's (reduced) model; an error
+    when there is none and it is `required`."""
     dirs = [str(chain.urdf.parent), str(chain.urdf.parent.parent)]
     share = find_panda_urdf().parents[4]  # example-robot-data's package:// root
     try:
@@ -101,7 +102,7 @@ def collision_model(chain: KinematicChain) -> pin.GeometryModel:
                                      package_dirs=[*dirs, str(share)])
     except ValueError as err:  # a mesh the URDF names is missing
         raise ShopfloorError(f"{chain.urdf}: collision geometry: {err}") from err
-    if geom.ngeoms == 0:
+    if geom.ngeoms == 0 and required:
         raise ShopfloorError(f"{chain.urdf}: no collision geometry, which obstacles need")
     for obj in geom.geometryObjects:
         if isinstance(obj.geometry, coal.BVHModelBase):
@@ -134,9 +135,10 @@ def _obstacle_solid(obstacle: Obstacle, to_base: pin.SE3) -> Solid:
 
 
 def _robot_solids(robot: Agent, to_base: pin.SE3) -> list[Solid]:
-    """Every collision body of another robot at its parked pose, base link included."""
+    """Every collision body of another robot at its parked pose, base link included (none
+    when its URDF has no collision geometry: such a robot is no one's obstacle)."""
     chain = load_robot(robot.robot_model)
-    geom = collision_model(chain)
+    geom = collision_model(chain, required=False)
     data = chain.model.createData()
     gdata = geom.createData()
     pin.forwardKinematics(chain.model, data, chain.to_pinocchio_q(park_q(chain)))

@@ -127,6 +127,19 @@ def test_a_shelf_lowers_d_under_it_names_itself_and_keys_its_own_cache():
                                   base_point) == [{"shelf"}]
 
 
+def test_the_numerical_solver_keeps_clear_of_obstacles_too():
+    shelf = load_cell(SHELF)
+    agent = shelf.agents["robot1"]
+    params = capability.MapParams(resolution=0.2, directions=12, solver="numerical")
+    solids = solids_for(shelf, agent)
+    alone = capability.compute("panda", params, progress=False, workers=1)
+    among = capability.compute("panda", params, progress=False, workers=1, solids=solids)
+    point = capability.to_base_frame(agent.base_position, agent.base_rpy,
+                                     [shelf.locations["storage_3"].position])
+    assert among.meta["params"]["solver"] == "numerical"
+    assert among.index_at(point)[0] < alone.index_at(point)[0]
+
+
 @pytest.mark.slow
 def test_cli_reports_and_draws_the_obstacles(tmp_path, capsys):
     png = tmp_path / "shelf.png"
