@@ -250,8 +250,6 @@ def _anytime(cell: Cell, model: CostModel, full: Task, state: State, units: list
         _settle(searched, plan.lower_bound, "the flow lower bound")
     if objective != "cost" or _preferred(searched, plan, cell):
         searched.first_seconds = plan.first_seconds
-        if objective == "cost":
-            _settle(searched, plan.lower_bound, "the flow lower bound")
         return searched
     return plan
 
