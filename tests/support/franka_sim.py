@@ -98,21 +98,24 @@ def address_is_free(host: str) -> bool:
     return True
 
 
-# The addresses this process handed out, each claimed until the process exits.
+# What this process handed out (simulator addresses, test ports), each claimed until it exits.
 _claims: dict[str, socket.socket] = {}
 
 
-def _claim(host: str) -> bool:
-    """Claim `host` against every other process on the machine (a test run beside this one
-    may be between choosing the same address and binding it): an abstract Unix socket named
-    after it, which the kernel lets one process bind and frees when that process exits."""
-    claim = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-    try:
-        claim.bind(f"\0shopfloor-franka-sim-{host}")
-    except OSError:
-        claim.close()
+def claim(name: str) -> bool:
+    """Claim `name` against every other process on the machine (a test run beside this one
+    may be between choosing the same address or port and binding it): an abstract Unix
+    socket named after it, which the kernel lets one process bind and frees when that
+    process exits. False when another process (or this one) holds it."""
+    if name in _claims:
         return False
-    _claims[host] = claim
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    try:
+        sock.bind(f"\0shopfloor-test-{name}")
+    except OSError:
+        sock.close()
+        return False
+    _claims[name] = sock
     return True
 
 
@@ -121,8 +124,8 @@ def free_loopback_address(exclude: Sequence[str] = ()) -> str:
     no other call, in this process or another, has handed out."""
     for last in range(2 + os.getpid() % 50, 255):
         host = f"127.0.0.{last}"
-        if host not in exclude and host not in _claims and address_is_free(host) \
-                and _claim(host):
+        if host not in exclude and f"franka-sim-{host}" not in _claims \
+                and address_is_free(host) and claim(f"franka-sim-{host}"):
             return host
     raise RuntimeError("no free loopback address for a simulated Franka")
 

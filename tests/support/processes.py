@@ -20,21 +20,21 @@ import pytest
 from runtime.bus.config import free_port
 from runtime.bus.interface import Bus
 from runtime.bus.messages import Heartbeat, Message, Status
+from tests.support.franka_sim import claim
 
 REPO = Path(__file__).resolve().parents[2]
 # The CLI in a child process, independent of where the console script was installed.
 SHOPFLOOR = [sys.executable, "-c", "import sys; from runtime.cli import main; sys.exit(main())"]
 CELL = "testcell"
 
-_handed_out: set[int] = set()
-
-
 def _free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on now and that no other test got."""
+    """A TCP port on 127.0.0.1 that nothing listens on now and that no other test got, in
+    this process or in another test run beside it: a port is claimed machine-wide while this
+    process lives (a router restarted by a chaos test leaves its port free for a moment, and
+    a run beside it must not take it)."""
     for _ in range(100):
         port = free_port()
-        if port not in _handed_out:
-            _handed_out.add(port)
+        if claim(f"port-{port}"):
             return port
     raise RuntimeError("no free loopback port found")
 
