@@ -6,6 +6,7 @@ run, the end of the run, and the daemon's own page."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import statistics
@@ -14,6 +15,7 @@ import time
 from pathlib import Path
 
 import pytest
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
 from tests.runtime.dashboard.browser import chromium_page
 from tests.support.processes import REPO, SHOPFLOOR, read_line, spawn, stop, wait_until
@@ -285,6 +287,10 @@ def test_runs_one_after_another_kept_apart_on_a_desk_a_tablet_and_a_phone(tmp_pa
                 assert not layout["off"], layout
                 assert not layout["cut"], layout
                 assert layout["gantt"] > 100, layout  # the Gantt is a chart, not a line
+                # the timeline redraws after its window moves: on a loaded machine that takes
+                # longer than the 300 ms above, so wait for bars (bounded), then judge them
+                with contextlib.suppress(PlaywrightTimeout):
+                    page.wait_for_function(f"() => ({CUT_LABELS})().shown > 0", timeout=WAIT_MS)
                 labels = page.evaluate(CUT_LABELS)
                 assert labels["shown"] > 0, f"{width} px: Follow now shows an empty Gantt"
                 assert not labels["cut"], f"{width} px: labels cut: {labels['cut']}"
