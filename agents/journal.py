@@ -65,6 +65,7 @@ class Execution:
     reason: str | None = None
     learned: list[dict[str, Any]] = field(default_factory=list)
     evidence: dict[str, Any] | None = None  # a worker's finish (runtime.bus.evidence)
+    interrupted: bool = False  # stopped or restarted before it completed: not its failure
 
 
 def journal_file(directory: str | Path, cell: str, agent: str) -> Path:
@@ -142,7 +143,7 @@ class ExecutionJournal:
             if entry.result is None:
                 reason = (INTERRUPTED if entry.started is not None else NOT_STARTED).format(
                     agent=self.agent)
-                self._end(entry, "failed", reason, [])
+                self._end(entry, "failed", reason, [], interrupted=True)
                 closed.append(entry)
         return entries, closed
 
@@ -169,19 +170,23 @@ class ExecutionJournal:
                         sync=True)
 
     def end(self, action_id: str, result: str, reason: str | None,
-            learned: list[dict[str, Any]], evidence: dict[str, Any] | None = None) -> None:
+            learned: list[dict[str, Any]], evidence: dict[str, Any] | None = None,
+            interrupted: bool = False) -> None:
         """Record how an action ended (a worker's finish with its evidence, so a restarted
         agent re-sends a finish the daemon can check); durable before this returns."""
         with self._lock:
-            self._end(self.entries[action_id], result, reason, learned, evidence)
+            self._end(self.entries[action_id], result, reason, learned, evidence, interrupted)
 
     def _end(self, entry: Execution, result: str, reason: str | None,
-             learned: list[dict[str, Any]], evidence: dict[str, Any] | None = None) -> None:
+             learned: list[dict[str, Any]], evidence: dict[str, Any] | None = None,
+             interrupted: bool = False) -> None:
         entry.finished, entry.result, entry.reason, entry.learned, entry.evidence = (
             time.time(), result, reason, list(learned), evidence)
+        entry.interrupted = interrupted
         self._write({"event": "end", "action_id": entry.action_id, "result": result,
                      "reason": reason, "learned": entry.learned, "stamp": entry.finished,
-                     **({"evidence": evidence} if evidence else {})}, sync=True)
+                     **({"evidence": evidence} if evidence else {}),
+                     **({"interrupted": True} if interrupted else {})}, sync=True)
 
     def _write(self, record: dict[str, Any], sync: bool) -> None:
         if self._fh is None:
@@ -252,3 +257,4 @@ def _apply(entries: dict[str, Execution], rec: Any) -> None:
     entry.finished, entry.result, entry.reason, entry.learned = (
         stamp, rec["result"], rec["reason"], rec["learned"])
     entry.evidence = rec.get("evidence")
+    entry.interrupted = rec.get("interrupted") is True

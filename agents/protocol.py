@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import queue
+import secrets
 import threading
 import time
 from collections.abc import Callable
@@ -84,6 +85,7 @@ class Adapter:
         self._muted = False
         self._dead = False
         self._seq = 0
+        self._boot = secrets.token_hex(8)  # this process's heartbeats, told from any other's
         self._threads: list[threading.Thread] = []
         self._sub: Any = None
 
@@ -128,7 +130,8 @@ class Adapter:
             except queue.Empty:
                 break
             if cmd is not None:
-                self._end(cmd, self._status(cmd, "failed", reason="adapter stopped"))
+                self._end(cmd, self._status(cmd, "failed", reason="adapter stopped",
+                                            interrupted=True))
         if self._journal is not None:
             self._journal.close()
 
@@ -262,7 +265,8 @@ class Adapter:
         return Status(cell=self.bus.cell, action_id=entry.action_id,
                       plan_version=entry.plan_version, agent=self.agent_id,
                       state=entry.result or "failed", reason=entry.reason,
-                      learned=entry.learned, evidence=entry.evidence)
+                      learned=entry.learned, evidence=entry.evidence,
+                      interrupted=entry.interrupted)
 
     def _work(self) -> None:
         if self._announce:  # what a dead predecessor left open: say so once somebody listens
@@ -295,9 +299,11 @@ class Adapter:
             if not isinstance(outcome, Outcome):
                 raise TypeError(f"execute returned {type(outcome).__name__}, not Outcome")
             # Built here so that a malformed outcome (say, bad `learned`) also fails cleanly.
+            # Failing while being stopped is the stop's doing, not the action's.
             final = self._status(cmd, "succeeded" if outcome.succeeded else "failed",
                                  reason=outcome.reason, learned=outcome.learned,
-                                 evidence=outcome.evidence)
+                                 evidence=outcome.evidence,
+                                 interrupted=not outcome.succeeded and self.stopping.is_set())
             final.to_json()  # a value the bus cannot carry (NaN) fails here, not on the wire
         except Exception as err:
             log.exception("%s: %s %s raised", self.agent_id, cmd.action, cmd.action_id)
@@ -312,7 +318,7 @@ class Adapter:
             return
         # A journal that fails now cannot be helped: the truth still goes out on the bus.
         self._journaled(lambda j: j.end(cmd.action_id, final.state, final.reason, final.learned,
-                                        final.evidence))
+                                        final.evidence, final.interrupted))
         self._record(final)
 
     def _status(self, cmd: Command, state: str, **fields: Any) -> Status:
@@ -350,7 +356,7 @@ class Adapter:
             if self._beating.is_set():
                 self._seq += 1
                 self._send(Heartbeat(cell=self.bus.cell, agent=self.agent_id, seq=self._seq,
-                                     busy=self._busy))
+                                     busy=self._busy, boot=self._boot))
             self.stopping.wait(self.heartbeat_period)
 
 

@@ -191,7 +191,9 @@ class Query(Message):
 class Status(Message):
     """An adapter's report on one action. `reason` explains a failure or annotates progress;
     `learned` lists information the agent acquired, as {"item": str, "value": any};
-    `evidence` is a worker's order delivery or finish (runtime.bus.evidence)."""
+    `evidence` is a worker's order delivery or finish (runtime.bus.evidence); `interrupted`
+    marks a failure that is not the agent's: it was stopped or restarted before the action
+    completed, so the action may simply be tried again."""
 
     type: ClassVar[str] = "status"
     agent: str
@@ -200,6 +202,7 @@ class Status(Message):
     progress: float | None = None
     learned: list[dict[str, Any]] = field(default_factory=list)
     evidence: dict[str, Any] | None = None
+    interrupted: bool = False
 
     def validate(self) -> None:
         if self.state not in tuple(ActionState):
@@ -220,12 +223,15 @@ class Status(Message):
 
 @dataclass(kw_only=True)
 class Heartbeat(Message):
-    """Periodic liveness; `busy` is the action the agent is executing, if any."""
+    """Periodic liveness; `busy` is the action the agent is executing, if any. `boot` is
+    drawn afresh by every adapter process, so a restart shows as a new boot, whatever the
+    sequence number (which starts again at 1 but may not have got past it)."""
 
     type: ClassVar[str] = "heartbeat"
     agent: str
     seq: int
     busy: str | None = None
+    boot: str = ""
 
 
 @dataclass(kw_only=True)

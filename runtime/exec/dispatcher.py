@@ -690,7 +690,8 @@ class Dispatcher:
             return self._impostor(st, f"status for {aid} from {st.agent}, but it was "
                                       f"dispatched to {', '.join(owners)}")
         record = {"action_id": st.action_id, "agent": st.agent, "state": st.state,
-                  "reason": st.reason and short(st.reason), "plan_version": st.plan_version}
+                  "reason": st.reason and short(st.reason), "plan_version": st.plan_version,
+                  **({"interrupted": True} if st.interrupted else {})}
         flight = self._flights.get(aid)
         if flight is None:
             late = self._timed_out.get(aid)
@@ -712,7 +713,10 @@ class Dispatcher:
         flight.learned += st.learned
         if st.progress is not None:
             flight.progress = st.progress
-        if st.state == ActionState.FAILED:
+        if st.state == ActionState.FAILED and st.interrupted:  # stopped, not failing: retry
+            self._finish(flight, ActionState.FAILED, st.reason or "interrupted")
+            self._want("interrupted", f"{describe(flight.step)} interrupted: {st.reason}")
+        elif st.state == ActionState.FAILED:
             self._failed(flight, st.agent, st.reason or "failed")
         elif st.state == ActionState.UNKNOWN:  # the command never reached it: not its failure
             reason = " ".join(["not known to its agent", flight.requery]).strip()
@@ -751,7 +755,8 @@ class Dispatcher:
         self._health.unstick(st.agent, aid)
         if st.state == ActionState.FAILED:
             del self._timed_out[aid]
-            self._backoff(st.agent, st.reason or "failed")
+            if not st.interrupted:
+                self._backoff(st.agent, st.reason or "failed")
             self._say(f"{st.agent} answered {aid} after its timeout: failed", "warning")
             self._want("late_status", f"{st.agent} failed {aid} after its timeout")
             return
@@ -829,7 +834,11 @@ class Dispatcher:
             return self._impostor(hb, f"heartbeat from {agent!r}, not an agent of the cell")
         now = time.monotonic()
         outage = self._health.outage(agent, now)
-        change = self._health.beat(agent, hb.seq, now)
+        change = self._health.beat(agent, hb.seq, hb.boot, now)
+        if change == Change.STALE:
+            return self._noise.refuse(f"stale heartbeat {hb.seq} (boot {short(hb.boot, 20)!r}): "
+                                      "from a replaced process or back in its sequence",
+                                      security=False, msg_type=hb.type, agent=agent)
         if change == Change.BACK:
             self._say(f"{agent} is back")
             self._emit("back", agent=agent)

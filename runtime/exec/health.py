@@ -3,8 +3,11 @@
 An agent whose heartbeats stop is first *unreachable*: its actions stay in flight and it
 gets no new work, for `recovery_grace` seconds, because a router restart or a short network
 cut looks exactly like this. Only past the grace is it *lost* and planned around. An agent
-whose heartbeat sequence jumps (beats went missing) or starts again from 1 (its process
-restarted) may have lost statuses: the dispatcher asks it about its actions.
+whose heartbeat sequence jumps (beats went missing) or that comes with a new boot id (its
+process restarted) may have lost statuses: the dispatcher asks it about its actions. A
+restart is told by the boot id, not by the counter: a new process may not have counted past
+the old one yet, and a counter anyone with the key can reset. A heartbeat from a boot that
+was already replaced, or going back in its own sequence, is stale and changes nothing.
 
 An agent that fails gets new work only after a backoff (`retry_backoff`, doubling); failing
 the same way more than `max_retries` times in a row makes it *failing*: held out of the plan
@@ -14,7 +17,7 @@ action until it reports a final status for it.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 
 from runtime.cell.model import Cell
@@ -25,7 +28,8 @@ class Change(StrEnum):
 
     BACK = "back"  # it was lost
     REACHABLE = "reachable"  # it was unreachable, within the grace
-    RESTARTED = "restarted"  # its sequence began again
+    RESTARTED = "restarted"  # a new process: a new boot id
+    STALE = "stale"  # from a replaced boot, or back in the sequence: not believed
     MISSED = "missed"  # its sequence skipped: beats (and maybe statuses) were lost
     UNREACHABLE = "unreachable"  # silent for heartbeat_timeout: in its grace
     LOST = "lost"  # silent past the grace
@@ -35,6 +39,8 @@ class Change(StrEnum):
 class _Agent:
     seen: float | None = None  # monotonic time of the last heartbeat
     seq: int = 0
+    boot: str | None = None
+    retired: set[str] = field(default_factory=set)  # boots a restart replaced
     silent_since: float | None = None  # set while unreachable
     lost: bool = False
     failures: int = 0  # in a row, with the same cause
@@ -59,10 +65,15 @@ class Health:
     def heard(self, agent: str) -> bool:
         return self._agents[agent].seen is not None
 
-    def beat(self, agent: str, seq: int, now: float) -> Change | None:
+    def beat(self, agent: str, seq: int, boot: str, now: float) -> Change | None:
         a = self._agents[agent]
         first, last = a.seen is None, a.seq
-        a.seen, a.seq = now, seq
+        restarted = not first and boot != a.boot
+        if boot in a.retired or not restarted and not first and seq <= last:
+            return Change.STALE
+        if restarted:
+            a.retired.add(a.boot or "")
+        a.seen, a.seq, a.boot = now, seq, boot
         if a.lost:
             a.lost, a.silent_since = False, None
             self.lost.discard(agent)
@@ -72,7 +83,7 @@ class Health:
             return Change.REACHABLE
         if first:
             return None
-        if seq < last:
+        if restarted:
             a.failing, a.failures, a.cause = False, 0, None  # a new process: a fresh start
             return Change.RESTARTED
         return Change.MISSED if seq > last + 1 else None

@@ -114,10 +114,11 @@ def test_after_a_restart_finished_actions_are_answered_and_interrupted_ones_fail
     try:
         # Announced at once, without being asked: the daemon may be waiting for them.
         interrupted = monitor.wait_final("wait1")
-        assert (interrupted.state, interrupted.reason) == (
-            "failed", INTERRUPTED.format(agent="robot1"))
+        assert (interrupted.state, interrupted.reason, interrupted.interrupted) == (
+            "failed", INTERRUPTED.format(agent="robot1"), True)
         assert interrupted.plan_version == 3
-        assert monitor.wait_final("queued1").reason == NOT_STARTED.format(agent="robot1")
+        queued = monitor.wait_final("queued1")
+        assert (queued.reason, queued.interrupted) == (NOT_STARTED.format(agent="robot1"), True)
         for action_id in ("done1", "wait1", "queued1", "never"):
             monitor.send(query(action_id))
             monitor.send(command(action_id) if action_id != "never" else query(action_id))
@@ -149,10 +150,12 @@ def test_a_stopped_adapter_records_why_and_answers_so_after_restart(net, tmp_pat
     monitor.send(command("h1", duration=1.0))
     wait_until(lambda: "running" in monitor.states("h1"), 5, "h1 running")
     arm.stop()  # SIGTERM: the hung action is told to end
-    assert monitor.wait_final("h1").reason == "adapter stopped"
-    with SimArm(bus, "robot1", 0.05, journal=path):
+    final = monitor.wait_final("h1")
+    assert (final.reason, final.interrupted) == ("adapter stopped", True)
+    with SimArm(bus, "robot1", 0.05, journal=path) as again:
         monitor.send(command("h1", duration=1.0))
         wait_until(lambda: monitor.states("h1").count("failed") == 2, 5, "the recorded answer")
+        assert again.last_status("h1").interrupted  # not the arm's failure, after a restart too
     assert monitor.states("h1").count("running") == 1
     assert [r["reason"] for r in read_executions(path)] == ["adapter stopped"]
 

@@ -20,7 +20,7 @@ from typing import Any
 import pytest
 
 from agents.journal import journal_file
-from runtime.exec.journal import DONE, PLAN, REJECTED, START
+from runtime.exec.journal import DONE, PLAN, REJECTED, START, STATUS
 from tests.support.chaos import (
     KNOWLEDGE_FAULTS,
     MUTATIONS,
@@ -78,8 +78,12 @@ def test_daemon_killed_at_ten_random_moments_and_resumed(tmp_path, topology) -> 
 def test_agents_process_restarted_at_once(tmp_path, sig, topology) -> None:
     with cluster(tmp_path, topology, cycles=2) as c:
         result = play(c, agents_restarts, 2, sig, 3)
+        failed = [r["data"] for r in c.records()
+                  if r["kind"] == STATUS and r["data"].get("state") == "failed"]
     check(result, tmp_path)
     assert result.faults == 3
+    # A restart is not the agent's failure: nothing it was doing is banned or held against it.
+    assert all(d.get("interrupted") for d in failed), failed
     # A blip, not a loss: each new process was up before the daemon's heartbeat timeout.
     # How long it took (about half a second here) is the machine's start-up time.
     silence = c.cell.execution.heartbeat_timeout
