@@ -68,11 +68,21 @@ execution:
   heartbeat_period: 0.5    # s between an agent's heartbeats
   heartbeat_timeout: 3.0   # s without one and the agent is unreachable
   recovery_grace: 15       # s an unreachable agent keeps its actions before it is lost
-  max_retries: 3           # same failure in a row before an agent is held out of the plan
-  retry_backoff: 1.0       # s a failed agent waits for new work; doubles with each failure
   max_order_count: 100     # goal units one order may add
   max_open_goals: 1000     # goal units not yet reached, orders included
   human_timeout: 120       # wall-clock s a worker has to answer an order (not time-scaled)
+
+# What a failure costs an agent (these values are the defaults). An action that failed bans
+# its (agent, action, place) from plans until `after_actions` other actions succeeded or
+# `after_seconds` passed, whichever comes first (`ban: never`: until an operator lifts it
+# with `shopfloor unban` or `shopfloor service in`). The same failure `attempts` times in a
+# row holds the agent out of the plan until it succeeds, restarts or gets another chance.
+# An action interrupted by a restart of its agent is no failure: it is tried again.
+retry:
+  attempts: 3              # the same failure in a row before an agent is held out
+  backoff: 1.0             # s a failed agent waits for new work; doubles with each failure
+  ban: {after_actions: 10, after_seconds: 60}
+  # agents: {robot1: {attempts: 1, ban: never}}   # an agent's own rule
 
 # Table I of the paper, as printed. Several of its figures cannot be derived from the paper's
 # own equations (e.g. robot1's safety 0 at storage_1 although D > 60); pinning them makes

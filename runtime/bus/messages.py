@@ -276,6 +276,7 @@ class ControlCommand(StrEnum):
     ORDER_REMOVE = "order_remove"  # `target`: the order id the daemon gave it
     AGENT_OUT = "agent_out"  # `target`: the agent taken out of service (replans without it)
     AGENT_IN = "agent_in"  # `target`: the agent back in service
+    UNBAN = "unban"  # `target`: the agent whose bans are lifted (or "agent:action:place")
 
 
 @dataclass(kw_only=True)
@@ -296,7 +297,7 @@ class Control(Message):
                                   f"got {self.command!r}")
         self.command = ControlCommand(self.command)
         needs_target = (ControlCommand.ORDER_REMOVE, ControlCommand.AGENT_OUT,
-                        ControlCommand.AGENT_IN)
+                        ControlCommand.AGENT_IN, ControlCommand.UNBAN)
         if (self.command in needs_target) != (self.target is not None):
             raise BusMessageError(f"control: {self.command} "
                                   f"{'needs' if self.command in needs_target else 'takes no'} target")

@@ -29,6 +29,8 @@ from runtime.cell.model import (
     PartType,
     Pin,
     Product,
+    Retry,
+    RetryPolicy,
 )
 from runtime.config import FieldReader, load_yaml
 from runtime.errors import CellError
@@ -50,7 +52,7 @@ def parse_cell(data: Any, file: str) -> Cell:
     r = FieldReader(file, CellError)
     top = r.mapping(data, "(top level)")
     r.only(top, {"cell", "description", "gains", "locations", "paths", "parts", "products",
-                 "goal", "agents", "execution", "pinned", "templates", "obstacles"}, "")
+                 "goal", "agents", "execution", "retry", "pinned", "templates", "obstacles"}, "")
     name = r.text(r.get(top, "cell", ""), "cell")
     if id_problem(name):
         raise r.fail("cell", f"invalid cell id {name!r}: {id_problem(name)} (it names the "
@@ -148,6 +150,7 @@ def parse_cell(data: Any, file: str) -> Cell:
     _check_goal_supply(r, goal, parts, products)
 
     execution = _execution(r, top.get("execution", {}))
+    retry = _retry_policy(r, top.get("retry", {}), agents)
     pins = tuple(_pin(r, p, f"pinned[{i}]", agents, locations, paths)
                  for i, p in enumerate(r.seq(top.get("pinned", []), "pinned")))
     templates = r.mapping(top.get("templates", {}), "templates")
@@ -159,7 +162,47 @@ def parse_cell(data: Any, file: str) -> Cell:
 
     return Cell(name, file, str(top.get("description", "")), K_C, C_H, C_R, risk, locations,
                 paths, parts, products, tuple(goal), agents, execution, pins, dict(templates),
-                obstacles)
+                obstacles, retry)
+
+
+def _retry_policy(r: FieldReader, data: Any, agents: dict) -> RetryPolicy:
+    """`retry: {attempts, backoff, ban: {after_actions, after_seconds} | never, agents:
+    {NAME: {attempts, backoff, ban}}}`; an agent's rule starts from the cell's."""
+    data = r.mapping(data, "retry")
+    r.only(data, {"attempts", "backoff", "ban", "agents"}, "retry")
+    default = _retry(r, data, Retry(), "retry")
+    own = {}
+    for name, spec in r.mapping(data.get("agents", {}), "retry.agents").items():
+        where = f"retry.agents.{name}"
+        r.ref(name, where, agents, "agent")
+        spec = r.mapping(spec, where)
+        r.only(spec, {"attempts", "backoff", "ban"}, where)
+        own[name] = _retry(r, spec, default, where)
+    return RetryPolicy(default, own)
+
+
+def _retry(r: FieldReader, data: dict, base: Retry, where: str) -> Retry:
+    ban_actions, ban_seconds = base.ban_actions, base.ban_seconds
+    ban = data.get("ban", ...)
+    if ban == "never":
+        ban_actions = ban_seconds = None
+    elif ban is not ...:
+        ban = r.mapping(ban, f"{where}.ban")
+        r.only(ban, {"after_actions", "after_seconds"}, f"{where}.ban")
+        if not ban:
+            raise r.fail(f"{where}.ban", "give after_actions, after_seconds (or both), or "
+                         "write `ban: never` for a ban only an operator lifts")
+        ban_actions = ban_seconds = None
+        if "after_actions" in ban:
+            ban_actions = r.integer(ban["after_actions"], f"{where}.ban.after_actions",
+                                    minimum=1)
+        if "after_seconds" in ban:
+            ban_seconds = r.number(ban["after_seconds"], f"{where}.ban.after_seconds",
+                                   positive=True)
+    return Retry(
+        attempts=r.integer(data.get("attempts", base.attempts), f"{where}.attempts", minimum=0),
+        backoff=r.number(data.get("backoff", base.backoff), f"{where}.backoff", positive=True),
+        ban_actions=ban_actions, ban_seconds=ban_seconds)
 
 
 _SHAPE_SIZES = {"box": 3, "cylinder": 2, "sphere": 1}
@@ -364,9 +407,13 @@ def _check_goal_supply(r: FieldReader, goal: list[Goal], parts: dict, products: 
 
 def _execution(r: FieldReader, data: Any) -> Execution:
     data = r.mapping(data, "execution")
+    for old, new in (("max_retries", "attempts"), ("retry_backoff", "backoff")):
+        if old in data:
+            raise r.fail(f"execution.{old}", f"moved to the retry policy: write it as "
+                         f"`retry: {{{new}: ...}}` (see docs/cells.md)")
     r.only(data, {"durations", "timeout_factor", "heartbeat_period", "heartbeat_timeout",
-                  "recovery_grace", "max_retries", "retry_backoff", "max_order_count",
-                  "max_open_goals", "human_timeout"}, "execution")
+                  "recovery_grace", "max_order_count", "max_open_goals", "human_timeout"},
+           "execution")
     durations = dict(DEFAULT_DURATIONS)
     for action, d in r.mapping(data.get("durations", {}), "execution.durations").items():
         if action not in ACTION_NAMES:
@@ -391,9 +438,6 @@ def _execution(r: FieldReader, data: Any) -> Execution:
         period, timeout,
         recovery_grace=r.number(data.get("recovery_grace", 15.0), "execution.recovery_grace",
                                 minimum=0),
-        max_retries=r.integer(data.get("max_retries", 3), "execution.max_retries", minimum=0),
-        retry_backoff=r.number(data.get("retry_backoff", 1.0), "execution.retry_backoff",
-                               positive=True),
         max_order_count=order, max_open_goals=open_goals,
         human_timeout=r.number(data.get("human_timeout", 120.0), "execution.human_timeout",
                                positive=True))

@@ -139,11 +139,42 @@ class Execution:
     heartbeat_period: float
     heartbeat_timeout: float
     recovery_grace: float = 15.0  # s an unreachable agent keeps its actions before it is lost
-    max_retries: int = 3  # same failure of one agent in a row before it is held out
-    retry_backoff: float = 1.0  # s before a failed agent gets work again; doubles per failure
     max_order_count: int = 100  # goal units one order may add
     max_open_goals: int = 1000  # goal units not yet reached, orders included
     human_timeout: float = 120.0  # wall-clock s a worker has for an order (never time-scaled)
+
+
+@dataclass(frozen=True)
+class Retry:
+    """What one agent's failure costs it. `attempts`: the same failure in a row before the
+    agent is held out of the plan (until it succeeds, restarts, or an operator or an order
+    gives it another chance); `backoff`: seconds before a failed agent gets work again,
+    doubling per failure; a failure bans its (agent, action, place) from plans until
+    `ban_actions` other actions have succeeded or `ban_seconds` have passed, whichever
+    comes first (both None: until an operator lifts it)."""
+
+    attempts: int = 3
+    backoff: float = 1.0
+    ban_actions: int | None = 10
+    ban_seconds: float | None = 60.0
+
+    def describe(self) -> str:
+        until = [f"{self.ban_actions} other actions succeeded"] if self.ban_actions else []
+        until += [f"{self.ban_seconds:g} s passed"] if self.ban_seconds else []
+        ban = " or ".join(until) if until else "an operator lifts it"
+        return (f"held out after {self.attempts} failure(s) in a row; back-off "
+                f"{self.backoff:g} s, doubling; a failed place banned until {ban}")
+
+
+@dataclass(frozen=True)
+class RetryPolicy:
+    """The cell's retry policy (`retry:` in the cell file): one rule, and agents' own."""
+
+    default: Retry = field(default_factory=Retry)
+    agents: dict[str, Retry] = field(default_factory=dict)
+
+    def of(self, agent: str) -> Retry:
+        return self.agents.get(agent, self.default)
 
 
 @dataclass(frozen=True)
@@ -165,6 +196,7 @@ class Cell:
     pins: tuple[Pin, ...]
     hmi_templates: dict[str, str]
     obstacles: dict[str, Obstacle] = field(default_factory=dict)
+    retry: RetryPolicy = field(default_factory=RetryPolicy)
 
     def weight(self, kind: str) -> float:
         """Weight of a part kind, including every stage of a product (host plus mounted parts)."""

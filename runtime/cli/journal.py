@@ -35,7 +35,7 @@ def verdict(path: Path, cell_path: str | None = None) -> dict[str, Any]:
     # here, not at the top: every `shopfloor` call imports this module to build its parser
     from runtime.exec.finish import journal_problems
     from runtime.exec.knowledge import KnowledgeBase
-    from runtime.exec.recovery import restore
+    from runtime.exec.run_state import RunState
 
     result = J.scan(path)
     problems = [p.describe(path) for p in result.problems]
@@ -53,7 +53,7 @@ def verdict(path: Path, cell_path: str | None = None) -> dict[str, Any]:
         else:
             kb = KnowledgeBase.at_start(cell, start["cycles"], start["computed"])
             try:
-                restore(kb, records, str(path))
+                RunState.replay(kb, records, str(path))
                 replayed = True
             except J.JournalError as err:
                 problems.append(str(err))

@@ -27,10 +27,10 @@ from runtime.bus.messages import ActionState
 from runtime.cell.model import Cell
 from runtime.errors import ShopfloorError
 from runtime.exec import journal as J
-from runtime.exec.dispatcher import QUICK_LIMIT, Dispatcher, Executed, History, Say, new_run_id
+from runtime.exec.dispatcher import QUICK_LIMIT, Dispatcher, Say, new_run_id
 from runtime.exec.knowledge import KnowledgeBase
 from runtime.exec.lock import DaemonLock, describe, holder, lock_path
-from runtime.exec.recovery import restore
+from runtime.exec.run_state import Executed, RunState
 from runtime.signals import Shutdown
 
 AUTO = "auto"
@@ -142,9 +142,9 @@ class Daemon:
         else:
             self._cycles, self._computed = self.options.cycles, self.options.computed
         self.kb = KnowledgeBase.at_start(self.cell, self._cycles, self._computed)
-        self._history = restore(self.kb, records, str(self.journal_path)) if self.resuming \
-            else History()
-        self.run_id = self._history.run_id or new_run_id()
+        self._state = RunState.replay(self.kb, records, str(self.journal_path)) \
+            if self.resuming else RunState(self.kb)
+        self.run_id = self._state.run_id or new_run_id()
         self.identity["run_id"] = self.run_id
 
     @property
@@ -171,9 +171,10 @@ class Daemon:
                                       planner=o.planner, time_limit=o.time_limit,
                                       quick_limit=o.quick_limit, time_scale=o.time_scale,
                                       keep_running=o.keep_running, say=self._say,
-                                      identity=dict(self.identity), on_tick=self._on_tick)
+                                      identity=dict(self.identity), on_tick=self._on_tick,
+                                      state=self._state)
         if self.resuming:
-            self._dispatcher.resume(self._history)
+            self._dispatcher.resume()
 
     def _claim(self, bus: Bus) -> None:
         """One daemon per cell on a bus: refuse to start beside a live token, then declare
@@ -247,19 +248,19 @@ class Daemon:
     def _begin(self) -> None:
         """A new run is journaled and planned; a resumed one asks the agents about the
         actions that were in flight, and replans."""
-        d, journal = self.dispatcher, self._journal
+        d = self.dispatcher
         who = {k: self.identity[k] for k in ("host", "pid")}
         if self.resuming:
-            journal.append(J.RESUME, {"run_id": self.run_id, **who})
+            d.record(J.RESUME, {"run_id": self.run_id, **who})
             self._say(f"resumed run {self.run_id} from {self.journal_path}: "
                       f"{len(d.executed)} actions recorded, {len(d.in_flight)} in flight")
             d.query_in_flight(timeout=self.cell.execution.heartbeat_timeout)
             d.replan("resume", f"restart with {len(d.in_flight)} actions still running")
             return
-        journal.append(J.START, {"run_id": self.run_id, "cell": self.cell.name,
-                                 "source": self.cell.source, "cycles": self._cycles,
-                                 "computed": self._computed,
-                                 "goal": [[u.kind, u.at] for u in self.kb.goal], **who})
+        d.record(J.START, {"run_id": self.run_id, "cell": self.cell.name,
+                           "source": self.cell.source, "cycles": self._cycles,
+                           "computed": self._computed,
+                           "goal": [[u.kind, u.at] for u in self.kb.goal], **who})
         self._say(f"run {self.run_id}: journal {self.journal_path}")
         d.first_plan()
 

@@ -34,7 +34,6 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from typing import Any
 
 from runtime.bus.interface import Bus
@@ -59,22 +58,22 @@ from runtime.cell.actions import NO_INFO, bindings, ground
 from runtime.errors import PlanningError
 from runtime.exec import journal as J
 from runtime.exec.anytime import Background, Problem, QuickJob
-from runtime.exec.controls import Controls, without
+from runtime.exec.controls import Controls
 from runtime.exec.finish import LATE_FINISH, FinishCheck
 from runtime.exec.health import Change, Health
 from runtime.exec.knowledge import KnowledgeBase
 from runtime.exec.replan import ReplanOutcome, improvement, valid_from
+from runtime.exec.run_state import Executed, Flight, Place, RunState
 from runtime.exec.screening import Noise, order_problem, short
 from runtime.planning.plan import PlanStep, cost_place, describe
 from runtime.planning.schedule import precedence
 from runtime.planning.solve import gap_closed
-from runtime.planning.task import State, Unit, with_supply
+from runtime.planning.task import State, Unit
 
 log = logging.getLogger(__name__)
 
 MAX_BATCH = 10_000  # events handled before the plan is redone, at most
 BATCH_SECONDS = 0.25  # and for at most this long
-MAX_TIMED_OUT = 100  # timed-out actions remembered, for their late statuses
 RETRY_FIRST, RETRY_LONGEST = 0.25, 5.0  # waits between attempts to write a held journal, s
 HOLDING_EVERY = 10.0  # s between the lines that say who the daemon is waiting for
 QUICK_LIMIT = 1.0  # s: the budget of the plan adopted at once (anytime replanning)
@@ -90,68 +89,6 @@ def _num(value: float | None) -> str:
 def new_run_id() -> str:
     """A fresh run's id: `r` and 10 hex digits."""
     return "r" + secrets.token_hex(5)
-
-
-@dataclass
-class Flight:
-    """A step in execution: one command per participant."""
-
-    action_id: str
-    step: PlanStep
-    plan_version: int
-    timeout: float
-    deadline: float
-    states: dict[str, ActionState | None]  # agent -> last state, None until it reports
-    learned: list[dict[str, Any]] = field(default_factory=list)
-    progress: float | None = None  # the last fraction done its lead reported
-    asked: bool = False  # its agents were asked about it once its deadline passed
-    requery: str = ""  # when its agents were last asked about it ("after restart", ...)
-
-    @classmethod
-    def sent(cls, action_id: str, step: PlanStep, plan_version: int, timeout: float) -> Flight:
-        """A step whose commands are leaving now (or, after a restart, left earlier)."""
-        return cls(action_id, step, plan_version, timeout, time.monotonic() + timeout,
-                   dict.fromkeys(step.agents))
-
-
-@dataclass
-class Executed:
-    """A step that ended, as the run report lists it."""
-
-    action_id: str
-    step: PlanStep
-    plan_version: int
-    status: ActionState  # succeeded or failed
-    reason: str | None = None
-
-    def to_json(self) -> dict[str, Any]:
-        return {"action_id": self.action_id, "action": self.step.action,
-                "agents": list(self.step.agents), "args": list(self.step.args),
-                "status": self.status, "plan_version": self.plan_version, "cost": self.step.cost,
-                "reason": self.reason}
-
-
-@dataclass
-class History:
-    """What a dispatcher did before a restart, rebuilt from its journal
-    (`runtime.exec.recovery`): the run id, the last plan version, the replans, the steps that
-    ended, those still in flight, those that timed out (a late status may still come), which
-    agents each action was sent to, how many messages were refused, every plan version's
-    status, and what the operator asked (paused, cancelled, agents out of service, orders)."""
-
-    run_id: str | None = None
-    version: int = 0
-    replans: list[dict[str, Any]] = field(default_factory=list)
-    plan_versions: list[dict[str, Any]] = field(default_factory=list)
-    controls: Controls = field(default_factory=Controls)
-    executed: list[Executed] = field(default_factory=list)
-    in_flight: list[Flight] = field(default_factory=list)
-    timed_out: list[Flight] = field(default_factory=list)
-    dispatched: dict[str, tuple[str, ...]] = field(default_factory=dict)
-    refused: int = 0
-    security: int = 0
-    ended: bool = False
-    evidence: list[dict[str, Any]] = field(default_factory=list)  # workers' status records
 
 
 _DETAILS = {"?p": "part", "?k": "kind", "?h": "host", "?r": "result", "?l": "location",
@@ -196,8 +133,13 @@ class Dispatcher:
                  quick_limit: float = QUICK_LIMIT, time_scale: float = 1.0,
                  keep_running: bool = False, say: Say | None = None,
                  identity: dict[str, Any] | None = None,
-                 on_tick: Callable[[], None] | None = None) -> None:
+                 on_tick: Callable[[], None] | None = None,
+                 state: RunState | None = None) -> None:
         self._kb, self._bus, self._journal = kb, bus, journal
+        # Everything the journal determines changes only through `_record` (run_state.py).
+        self._run = state if state is not None else RunState(kb)
+        if self._run.kb is not kb:
+            raise ValueError("the run state must hold the dispatcher's knowledge base")
         self._run_id, self._identity = run_id, identity or {}
         self._planner, self._time_limit, self._time_scale = planner, time_limit, time_scale
         self._quick_limit = min(quick_limit, time_limit)
@@ -206,21 +148,8 @@ class Dispatcher:
         self._on_tick = on_tick or (lambda: None)
         self._hb_timeout = kb.cell.execution.heartbeat_timeout
         self._items = kb.items()
-        self._version = 0
-        self._steps: dict[int, PlanStep] = {}
-        self._after: dict[int, set[int]] = {}
-        self._waits: dict[int, set[str]] = {}  # new step -> in-flight action ids it waits for
-        self._pending: list[int] = []
-        self._done_steps: set[int] = set()
-        self._flights: dict[str, Flight] = {}
-        self._timed_out: dict[str, Flight] = {}  # oldest first, at most MAX_TIMED_OUT
-        self._dispatched: dict[str, tuple[str, ...]] = {}  # this run's action ids -> agents
         self._outbox: list[tuple[PlanStep, list[tuple[str, Command]]]] = []  # not sent yet
         self._wanted: list[tuple[str, str, bool]] = []  # replan triggers not acted on yet
-        self._executed: list[Executed] = []
-        self._replans: list[dict[str, Any]] = []
-        self._versions: list[dict[str, Any]] = []  # every plan version's status, in order
-        self._controls = Controls()
         self._answers: deque[dict[str, Any]] = deque(maxlen=ANSWERS_KEPT)  # to controls
         self._job: QuickJob | None = None  # a plan being made; nothing new leaves meanwhile
         self._job_for: dict[str, Any] = {}  # what that plan answers: trigger, detail, ...
@@ -233,7 +162,7 @@ class Dispatcher:
         self._stop = threading.Event()
         self._health = Health(kb.cell, kb.lost)
         self._finishes = FinishCheck(kb.cell)  # a worker's finish, checked again here
-        self._noise = Noise(journal, self._emit, self._say)
+        self._noise = Noise(self._record, self._emit, self._say)
         self._events: queue.Queue[Message | Rejected] = bus.queue_subscribe(
             [bus.keys.all_status(), bus.keys.all_heartbeats(), bus.keys.all_knowledge(),
              bus.keys.order(), bus.keys.control()])
@@ -249,38 +178,38 @@ class Dispatcher:
     @property
     def version(self) -> int:
         """The current plan version (0 before the first plan)."""
-        return self._version
+        return self._run.version
 
     @property
     def plan(self) -> list[PlanStep]:
         """The steps of the current plan, dispatched or not."""
-        return list(self._steps.values())
+        return list(self._run.steps.values())
 
     @property
     def replans(self) -> list[dict[str, Any]]:
         """Every plan adopted after the first: {plan_version, trigger, detail}."""
-        return list(self._replans)
+        return list(self._run.replans)
 
     @property
     def executed(self) -> list[Executed]:
         """The steps that ended, in the order they ended."""
-        return list(self._executed)
+        return list(self._run.executed)
 
     @property
     def in_flight(self) -> list[str]:
         """The action ids dispatched and not yet ended."""
-        return list(self._flights)
+        return list(self._run.flights)
 
     @property
     def plan_versions(self) -> list[dict[str, Any]]:
         """Every plan version's status: {version, trigger, detail, cost_before, cost, proven,
         lower_bound}; a later proof or bound updates its version's entry."""
-        return [dict(v) for v in self._versions]
+        return [dict(v) for v in self._run.versions]
 
     @property
     def controls(self) -> Controls:
         """What the operator has asked of the run."""
-        return self._controls
+        return self._run.controls
 
     @property
     def planning_seconds(self) -> float:
@@ -291,6 +220,21 @@ class Dispatcher:
     def no_plan(self) -> str | None:
         """Why there is no plan, while there is none."""
         return self._no_plan
+
+    @property
+    def state(self) -> RunState:
+        """The run's journaled state (read it on the dispatcher's thread only)."""
+        return self._run
+
+    def record(self, kind: str, data: dict[str, Any], *, sync: bool = True) -> dict[str, Any]:
+        """Journal a record, then apply it to the run state: the one way that state changes,
+        live as on replay."""
+        rec = self._journal.append(kind, data, sync=sync)
+        self._run.apply(rec)
+        return rec
+
+    def _record(self, kind: str, data: dict[str, Any], sync: bool = True) -> None:
+        self.record(kind, data, sync=sync)
 
     # -- planning ------------------------------------------------------------------
 
@@ -321,7 +265,7 @@ class Dispatcher:
         """Start the quick plan for a trigger; a better plan being sought for the current
         version is moot now."""
         self._cancel_background()
-        remaining = [self._steps[i] for i in self._pending] if trigger != "start" else None
+        remaining = [self._run.steps[i] for i in self._run.pending] if trigger != "start" else None
         problem = Problem.of(self._kb, self._projected(), self._unavailable())
         # The quick budget is fixed: the planner is anytime and hands back the best valid
         # plan it has when the budget ends, so the floor never idles for a proof (the proof,
@@ -335,7 +279,7 @@ class Dispatcher:
                              relaxation_first=trigger != "start")
         self._job_for = {"trigger": trigger, "detail": short(detail), "events": events,
                          "cost_before": round(sum(s.cost for s in remaining), 6)
-                         if remaining and self._steps else None}
+                         if remaining and self._run.steps else None}
 
     def _want(self, trigger: str, detail: str, keep_if_no_worse: bool = False) -> None:
         """Ask for a replan once the events that arrived together are all applied."""
@@ -388,21 +332,19 @@ class Dispatcher:
             status = {"cost_before": meta["cost_before"],
                       "cost_after": meta["cost_before"] if outcome == ReplanOutcome.KEPT else cost,
                       "proven": proven, "lower_bound": bound}
-            self._journal.append(J.REPLAN, {"trigger": trigger, "detail": detail,
-                                            "events": meta["events"], "outcome": outcome,
-                                            "reason": reason, "seconds": round(d.seconds, 4),
-                                            **status})
+            self._record(J.REPLAN, {"trigger": trigger, "detail": detail,
+                                    "events": meta["events"], "outcome": outcome,
+                                    "reason": reason, "seconds": round(d.seconds, 4), **status})
             self._emit("replan", trigger=trigger, detail=detail, events=meta["events"],
                        outcome=outcome, reason=reason, seconds=round(d.seconds, 4), **status)
         if outcome == ReplanOutcome.KEPT:
-            self._say(f"replan ({trigger}: {detail}): kept plan v{self._version}, {reason}")
+            self._say(f"replan ({trigger}: {detail}): kept plan v{self._run.version}, {reason}")
             return
         if outcome == ReplanOutcome.SUPERSEDED:
             self._say(f"replan ({trigger}: {detail}): plan dropped, {reason}", "warning")
             return
         if outcome == ReplanOutcome.NO_PLAN:
-            self._no_plan = reason
-            self._pending, self._steps, self._after = [], {}, {}
+            self._no_plan = reason  # the replan record cleared the plan (a first one had none)
             self._say(f"{'' if trigger == 'start' else f'replan ({trigger}: {detail}): '}"
                       f"NO PLAN: {reason}; holding", "warning")
             return
@@ -411,7 +353,7 @@ class Dispatcher:
                     cost_before=meta["cost_before"])
         if not proven and job.budget < self._time_limit:
             self._start_background(dataclasses.replace(job.problem, banned=d.banned))
-            self._say(f"plan v{self._version} not proven optimal (bound {_num(bound)}): "
+            self._say(f"plan v{self._run.version} not proven optimal (bound {_num(bound)}): "
                       f"searching on in the background for up to {self._time_limit:g} s")
 
     def _start_background(self, problem: Problem, restart: bool = False) -> None:
@@ -420,44 +362,47 @@ class Dispatcher:
         start could not be used."""
         self._cancel_background()
         self._background = Background(problem, planner=self._planner,
-                                      time_limit=self._time_limit, plan_version=self._version)
+                                      time_limit=self._time_limit, plan_version=self._run.version)
         self._bg_for = {"banned": problem.banned, "restart": restart,
                         "before": self._dispatched_ids()}
 
     def _dispatched_ids(self) -> set[str]:
         """The action ids dispatched so far (a background search's start state has them)."""
-        return set(self._flights) | {e.action_id for e in self._executed}
+        return set(self._run.flights) | {e.action_id for e in self._run.executed}
 
     def _judge(self, background: Background) -> None:
         """The background search from S0 is back: record what it proves about the current
         plan version, or adopt its better plan's remainder as a new version ("improved")."""
         out, version = background.outcome, background.plan_version
-        if version != self._version or not self._versions:
+        if version != self._run.version or not self._run.versions:
             return  # a later plan replaced the one it worked for
-        entry, restart, before = self._versions[-1], self._bg_for["restart"], self._bg_for["before"]
+        entry, restart, before = self._run.versions[-1], self._bg_for["restart"], self._bg_for["before"]
         if out.plan is None:
             self._record_proof(entry, "failed", out.seconds, reason=short(out.error),
                                restart=restart)
             return
         better = out.plan
-        pending = [self._steps[i] for i in self._pending]
+        pending = [self._run.steps[i] for i in self._run.pending]
+        bound = entry["lower_bound"]
         if not restart:  # a plan from the version's own start: its bound bounds the version
             bounds = [b for b in (entry["lower_bound"], better.lower_bound) if b is not None]
-            entry["lower_bound"] = round(min(max(bounds), entry["cost"]), 6) if bounds else None
+            bound = round(min(max(bounds), entry["cost"]), 6) if bounds else None
             if better.total_cost >= entry["cost"] - 1e-6:
-                entry["proven"] = gap_closed(entry["cost"], entry["lower_bound"])
-                self._record_proof(entry, "proven" if entry["proven"] else "bound",
-                                   out.seconds, better_cost=round(better.total_cost, 6))
+                proven = gap_closed(entry["cost"], bound)
+                self._record_proof(entry, "proven" if proven else "bound", out.seconds,
+                                   better_cost=round(better.total_cost, 6), proven=proven,
+                                   lower_bound=bound)
                 return
-        dispatched = [f.step for a, f in self._flights.items()
+        dispatched = [f.step for a, f in self._run.flights.items()
                       if f.plan_version == version and a not in before] + [
-            e.step for e in self._executed if e.plan_version == version
+            e.step for e in self._run.executed if e.plan_version == version
             and e.status == ActionState.SUCCEEDED and e.action_id not in before]
         found = improvement(self._kb, self._projected(), better, dispatched, pending,
                             self._unavailable(), self._bg_for["banned"])
         if isinstance(found, str):
             self._record_proof(entry, "discarded", out.seconds, reason=found,
-                               better_cost=round(better.total_cost, 6), restart=restart)
+                               better_cost=round(better.total_cost, 6), restart=restart,
+                               lower_bound=bound)
             if not restart and pending:  # once: search on from where the run stands now
                 now = Problem.of(self._kb, self._projected(), self._unavailable())
                 self._start_background(dataclasses.replace(now, banned=self._bg_for["banned"]),
@@ -465,16 +410,16 @@ class Dispatcher:
                 self._say(f"plan v{version}: searching on from the state the run is in now")
             return
         self._record_proof(entry, "improved", out.seconds, better_cost=round(better.total_cost, 6),
-                           restart=restart)
+                           restart=restart, lower_bound=bound)
         left = round(sum(s.cost for s in pending), 6)
         detail = (f"the background search found a plan of {better.total_cost:.3f} from the "
                   f"{'state of its restart' if restart else 'same start'} (this one "
                   f"{entry['cost']:.3f})")
         status = {"cost_before": left, "cost_after": round(found.cost, 6),
                   "proven": better.optimal, "lower_bound": found.lower_bound}
-        self._journal.append(J.REPLAN, {"trigger": "improved", "detail": detail, "events": 0,
-                                        "outcome": ReplanOutcome.ADOPTED, "reason": "",
-                                        "seconds": round(out.seconds, 4), **status})
+        self._record(J.REPLAN, {"trigger": "improved", "detail": detail, "events": 0,
+                                "outcome": ReplanOutcome.ADOPTED, "reason": "",
+                                "seconds": round(out.seconds, 4), **status})
         self._emit("replan", trigger="improved", detail=detail, events=0,
                    outcome=ReplanOutcome.ADOPTED, reason="", seconds=round(out.seconds, 4),
                    **status)
@@ -483,14 +428,17 @@ class Dispatcher:
 
     def _record_proof(self, entry: dict[str, Any], outcome: str, seconds: float, *,
                       reason: str = "", better_cost: float | None = None,
-                      restart: bool = False) -> None:
+                      restart: bool = False, proven: bool | None = None,
+                      lower_bound: float | None | object = ...) -> None:
         """Journal and announce what a background search found about a plan version
-        (`restart`: a search from a later state, which proves nothing of the version)."""
-        data = {"plan_version": entry["version"], "outcome": outcome, "proven": entry["proven"],
-                "lower_bound": entry["lower_bound"], "cost": entry["cost"],
-                "better_cost": better_cost, "reason": reason, "seconds": round(seconds, 4),
-                "restart": restart}
-        self._journal.append(J.PROOF, data)
+        (`restart`: a search from a later state, which proves nothing of the version);
+        `proven` and `lower_bound` are the version's now (default: as they were)."""
+        data = {"plan_version": entry["version"], "outcome": outcome,
+                "proven": entry["proven"] if proven is None else proven,
+                "lower_bound": entry["lower_bound"] if lower_bound is ... else lower_bound,
+                "cost": entry["cost"], "better_cost": better_cost, "reason": reason,
+                "seconds": round(seconds, 4), "restart": restart}
+        self._record(J.PROOF, data)
         self._emit("proof", **data)
         what = {"proven": "proven optimal", "bound": f"not proven, lower bound "
                 f"{_num(entry['lower_bound'])}", "improved": f"a cheaper plan ({better_cost})",
@@ -507,73 +455,66 @@ class Dispatcher:
 
     def _unavailable(self) -> frozenset[str]:
         """Agents planning must do without besides the lost: held out or out of service."""
-        return self._health.held_out() | frozenset(self._controls.out_of_service)
+        return self._health.held_out() | frozenset(self._run.controls.out_of_service)
 
     def _projected(self) -> State:
         """The state once every action in flight has succeeded."""
         state = self._kb.state
-        for f in self._flights.values():
+        for f in self._run.flights.values():
             state = ground(f.step.action, f.step.args).apply(state)
         return state
 
     def _adopt(self, steps: list[PlanStep], trigger: str, detail: str, cost: float, *,
                proven: bool = False, lower_bound: float | None = None,
                cost_before: float | None = None) -> None:
-        self._version += 1
-        self._steps = {s.index: s for s in steps}
-        self._after = {i: set(p) for i, p in precedence(steps).items()}
+        after = {i: set(p) for i, p in precedence(steps).items()}
         # New steps wait for the in-flight steps they interfere with (same agent or atoms).
-        flying = list(self._flights.values())
-        self._waits = {}
+        flying = list(self._run.flights.values())
+        waits: dict[int, list[str]] = {}
         if flying:
             carried = [PlanStep(-k - 1, f.step.action, f.step.args, f.step.agents, f.step.cost)
                        for k, f in enumerate(flying)]
             order = precedence(carried + steps)
             for s in steps:
-                self._waits[s.index] = {flying[-i - 1].action_id for i in order[s.index] if i < 0}
-                self._after[s.index] = {i for i in order[s.index] if i > 0}
-        self._pending = [s.index for s in steps]
-        self._done_steps = set()
-        if trigger != "start":
-            self._replans.append({"plan_version": self._version, "trigger": trigger,
-                                  "detail": detail})
+                waits[s.index] = [flying[-i - 1].action_id for i in order[s.index] if i < 0]
+                after[s.index] = {i for i in order[s.index] if i > 0}
+        version = self._run.version + 1
         status = {"cost_before": cost_before, "cost": cost, "proven": proven,
                   "lower_bound": None if lower_bound is None else round(lower_bound, 6)}
-        self._versions.append({"version": self._version, "trigger": trigger, "detail": detail,
-                               **status})
         doc = [{"index": s.index, "action": s.action, "agents": list(s.agents),
-                "args": list(s.args), "cost": s.cost, "after": sorted(self._after[s.index])}
+                "args": list(s.args), "cost": s.cost, "after": sorted(after[s.index])}
                for s in steps]
-        self._journal.append(J.PLAN, {"plan_version": self._version, "trigger": trigger,
-                                      "detail": detail, **status, "steps": doc})
+        self._record(J.PLAN, {"plan_version": version, "trigger": trigger, "detail": detail,
+                              **status, "steps": doc,
+                              "waits": {str(i): w for i, w in waits.items() if w}})
         self._bus.publish(self._bus.keys.plan(), PlanUpdate(
-            cell=self._bus.cell, plan_version=self._version, steps=doc, cost=cost))
-        self._emit("plan", plan_version=self._version, trigger=trigger, steps=len(steps),
+            cell=self._bus.cell, plan_version=version, steps=doc, cost=cost))
+        self._emit("plan", plan_version=self._run.version, trigger=trigger, steps=len(steps),
                    **status)
         proof = "proven optimal" if proven else f"not proven (bound {_num(lower_bound)})"
-        self._say(f"plan v{self._version} ({trigger}{': ' + detail if detail else ''}): "
+        self._say(f"plan v{self._run.version} ({trigger}{': ' + detail if detail else ''}): "
                   f"{len(steps)} steps, cost {cost:.3f}, {proof}")
 
     # -- dispatch ------------------------------------------------------------------
 
     def _busy(self) -> set[str]:
-        return {a for f in self._flights.values() for a in f.step.agents}
+        return {a for f in self._run.flights.values() for a in f.step.agents}
 
     def _dispatch_ready(self) -> None:
         """Send every step that may start now. Their dispatch records are made durable
         together, before any command leaves (write-ahead). Nothing leaves while paused,
         cancelling, or while a plan is being made (the current one is about to go)."""
         if self._journal.fault is not None or self._outbox or self._job is not None \
-                or self._controls.paused or self._controls.cancelled:
+                or self._run.controls.paused or self._run.controls.cancelled:
             return
-        out = self._controls.out_of_service
+        out = self._run.controls.out_of_service
         now = time.monotonic()
         busy = self._busy()
         ready = []
-        for index in self._pending:
-            step = self._steps[index]
-            if not self._after[index] <= self._done_steps or self._waits.get(index, set()) & set(
-                    self._flights):
+        for index in self._run.pending:
+            step = self._run.steps[index]
+            if not self._run.after[index] <= self._run.done_steps or self._run.waits.get(index, set()) & set(
+                    self._run.flights):
                 continue
             if set(step.agents) & busy or not all(self._health.ready(a, now) and a not in out
                                                   for a in step.agents):
@@ -583,8 +524,6 @@ class Dispatcher:
         if not ready:
             return
         self._outbox = [(step, self._prepare(step)) for step in ready]
-        for step in ready:
-            self._pending.remove(step.index)
         self._send_outbox()
 
     def _send_outbox(self) -> None:
@@ -594,7 +533,7 @@ class Dispatcher:
             return
         now = time.monotonic()
         for step, batch in self._outbox:
-            flight = self._flights.get(batch[0][1].action_id)
+            flight = self._run.flights.get(batch[0][1].action_id)
             if flight is not None:
                 flight.deadline = now + flight.timeout  # from when it really leaves
             for key, cmd in batch:
@@ -606,7 +545,7 @@ class Dispatcher:
 
     def _prepare(self, step: PlanStep) -> list[tuple[str, Command]]:
         """Record a step as in flight and build its commands (one per participant)."""
-        aid = action_id(self._run_id, self._version, step.index)
+        aid = action_id(self._run_id, self._run.version, step.index)
         cell = self._kb.cell
         # The one place durations are scaled: an adapter runs a command's duration as given.
         duration = cell.duration(step.action) * self._time_scale
@@ -616,14 +555,12 @@ class Dispatcher:
         details = command_details(self._kb, step)
         roles = {step.agents[0]: Role.PARTNER, step.agents[1]: Role.LEAD} if \
             step.action == "cooperate" else {step.agents[0]: Role.LEAD}
-        self._flights[aid] = Flight.sent(aid, step, self._version, timeout)
-        self._dispatched[aid] = step.agents
-        self._journal.append(J.DISPATCH, {"action_id": aid, "plan_version": self._version,
-                                          "index": step.index, "action": step.action,
-                                          "args": list(step.args), "agents": list(step.agents),
-                                          "cost": step.cost, "timeout": timeout}, sync=False)
+        self._record(J.DISPATCH, {"action_id": aid, "plan_version": self._run.version,
+                                  "index": step.index, "action": step.action,
+                                  "args": list(step.args), "agents": list(step.agents),
+                                  "cost": step.cost, "timeout": timeout}, sync=False)
         return [(self._bus.keys.cmd(agent), Command(
-            cell=self._bus.cell, action_id=aid, plan_version=self._version, agent=agent,
+            cell=self._bus.cell, action_id=aid, plan_version=self._run.version, agent=agent,
             action=step.action, args=list(step.args), agents=list(step.agents), role=role,
             duration=duration, timeout=timeout, details=details)) for agent, role in roles.items()]
 
@@ -636,13 +573,13 @@ class Dispatcher:
     def _requery(self, agent: str, why: str) -> None:
         """Ask an agent about its actions in flight (and one it timed out on): statuses may
         have been lost while it could not be heard."""
-        for flight in self._flights.values():
+        for flight in self._run.flights.values():
             if agent in flight.step.agents:
                 flight.requery = why
                 self._query(flight, [agent])
         stuck = self._health.stuck().get(agent)
-        if stuck in self._timed_out:
-            self._query(self._timed_out[stuck], [agent])
+        if stuck in self._run.timed_out:
+            self._query(self._run.timed_out[stuck], [agent])
 
     # -- events --------------------------------------------------------------------
 
@@ -685,19 +622,19 @@ class Dispatcher:
         aid = st.action_id or ""
         if st.agent not in self._kb.cell.agents:
             return self._impostor(st, f"status from {st.agent!r}, not an agent of the cell")
-        owners = self._dispatched.get(aid)
+        owners = self._run.dispatched.get(aid)
         if owners is not None and st.agent not in owners:
             return self._impostor(st, f"status for {aid} from {st.agent}, but it was "
                                       f"dispatched to {', '.join(owners)}")
         record = {"action_id": st.action_id, "agent": st.agent, "state": st.state,
                   "reason": st.reason and short(st.reason), "plan_version": st.plan_version,
                   **({"interrupted": True} if st.interrupted else {})}
-        flight = self._flights.get(aid)
+        flight = self._run.flights.get(aid)
         if flight is None:
-            late = self._timed_out.get(aid)
+            late = self._run.timed_out.get(aid)
             if late is not None and st.plan_version == late.plan_version:
-                self._journal.append(J.STATUS, {**record, "ignored": False, "late": True},
-                                     sync=False)
+                self._record(J.STATUS, {**record, "ignored": False, "late": True,
+                                        "learned": st.learned}, sync=False)
                 return self._on_late(late, st)
         if flight is None or st.plan_version != flight.plan_version:
             return self._noise.ignored(J.STATUS, {**record, "ignored": True})
@@ -708,11 +645,8 @@ class Dispatcher:
         if self._finishes.delivered(st) is not None or st.state == ActionState.SUCCEEDED \
                 and self._finishes.is_worker(st.agent):
             record["evidence"] = st.evidence  # checked: the order's delivery, or its finish
-        self._journal.append(J.STATUS, {**record, "ignored": False}, sync=False)
-        flight.states[st.agent] = st.state
-        flight.learned += st.learned
-        if st.progress is not None:
-            flight.progress = st.progress
+        self._record(J.STATUS, {**record, "ignored": False, "learned": st.learned,
+                                "progress": st.progress}, sync=False)
         if st.state == ActionState.FAILED and st.interrupted:  # stopped, not failing: retry
             self._finish(flight, ActionState.FAILED, st.reason or "interrupted")
             self._want("interrupted", f"{describe(flight.step)} interrupted: {st.reason}")
@@ -732,9 +666,35 @@ class Dispatcher:
     def _failed(self, flight: Flight, agent: str, reason: str) -> None:
         """An action failed: record it, avoid what failed, slow down a failing agent."""
         self._finish(flight, ActionState.FAILED, reason)
-        self._kb.banned.add(cost_place(flight.step))
+        self._ban(flight.step, agent, reason)
         self._backoff(agent, reason)
         self._want("failure", f"{describe(flight.step)} failed: {reason}")
+
+    def _ban(self, step: PlanStep, agent: str, reason: str) -> None:
+        """Keep plans off what failed, for as long as the agent's retry rule says."""
+        rule, place = self._kb.cell.retry.of(agent), cost_place(step)
+        until_done = None if rule.ban_actions is None else self._run.succeeded + rule.ban_actions
+        until = None if rule.ban_seconds is None else round(time.time() + rule.ban_seconds, 3)
+        self._record(J.BAN, {"agent": place[0], "action": place[1], "place": place[2],
+                             "reason": short(reason), "until_done": until_done, "until": until},
+                     sync=False)
+        self._emit("ban", **self._run.bans[place].to_json())
+
+    def _lift_bans(self, places: list[Place], why: str, by: str = "") -> None:
+        """Lift bans (expired, or an operator's); the plan may use those places again."""
+        if not places:
+            return
+        self._record(J.UNBAN, {"places": [list(p) for p in places], "why": short(why),
+                               "by": short(by, 60)}, sync=False)
+        what = ", ".join(" ".join(p) for p in places)
+        self._emit("unban", places=[list(p) for p in places], why=short(why), by=short(by, 60))
+        self._say(f"ban lifted ({why}): {what}")
+        self._want("unban", f"ban lifted ({why}): {what}", True)
+
+    def _expire_bans(self) -> None:
+        done, now = self._run.succeeded, time.time()
+        self._lift_bans([p for p, b in self._run.bans.items() if b.expired(done, now)],
+                        "expired by the retry policy")
 
     def _backoff(self, agent: str, reason: str) -> None:
         if self._health.failed(agent, reason, time.monotonic()) is None:
@@ -747,14 +707,11 @@ class Dispatcher:
         """A status for an action that timed out: its agent is free once it is final, and a
         success is applied (the work was done) when the state still allows it."""
         aid = flight.action_id
-        flight.states[st.agent] = st.state
-        flight.learned += st.learned
         if not st.final:
             self._health.stick(st.agent, aid)  # still at it (as its agent says after a restart)
             return
         self._health.unstick(st.agent, aid)
-        if st.state == ActionState.FAILED:
-            del self._timed_out[aid]
+        if st.state == ActionState.FAILED:  # its status record ended its wait
             if not st.interrupted:
                 self._backoff(st.agent, st.reason or "failed")
             self._say(f"{st.agent} answered {aid} after its timeout: failed", "warning")
@@ -762,27 +719,22 @@ class Dispatcher:
             return
         if not all(s == ActionState.SUCCEEDED for s in flight.states.values()):
             return
-        del self._timed_out[aid]
         for agent in flight.step.agents:
             self._health.unstick(agent, aid)
             self._health.succeeded(agent)
         step = flight.step
         problem = self._late_conflict(step)
-        self._journal.append(J.LATE, {"action_id": aid, "applied": problem is None,
-                                      "reason": problem, "plan_version": flight.plan_version,
-                                      "action": step.action, "args": list(step.args),
-                                      "agents": list(step.agents), "cost": step.cost,
-                                      "learned": flight.learned}, sync=False)
+        self._record(J.LATE, {"action_id": aid, "applied": problem is None,
+                              "reason": problem, "plan_version": flight.plan_version,
+                              "action": step.action, "args": list(step.args),
+                              "agents": list(step.agents), "cost": step.cost,
+                              "learned": flight.learned}, sync=False)
         self._emit("late", action_id=aid, what=describe(step), applied=problem is None,
                    reason=problem)
         if problem is not None:
             self._say(f"<- {aid} succeeded after its timeout, NOT applied: {problem}", "warning")
             self._want("late_status", f"{describe(step)} succeeded after its timeout")
             return
-        self._kb.apply(step)
-        self._learn(flight)
-        self._executed.append(Executed(aid, step, flight.plan_version, ActionState.SUCCEEDED,
-                                       "late: after its timeout"))
         self._say(f"<- {aid} succeeded after its timeout: applied")
         self._want("late_success", f"{describe(step)} succeeded after its timeout")
 
@@ -796,32 +748,18 @@ class Dispatcher:
         if unmet:
             return "its preconditions no longer hold: " + ", ".join(" ".join(a) for a in unmet)
         after = ground(step.action, step.args).apply(self._kb.state)
-        for f in self._flights.values():
+        for f in self._run.flights.values():
             if self._kb.unmet(f.step, after):
                 return f"it conflicts with {f.action_id} ({describe(f.step)}), in flight"
         return None
 
-    def _learn(self, flight: Flight) -> None:
-        for entry in flight.learned:
-            self._kb.values[(flight.step.agents[-1], entry["item"])] = entry.get("value")
-
     def _finish(self, flight: Flight, result: ActionState, reason: str | None = None) -> None:
-        del self._flights[flight.action_id]
-        if result == ActionState.SUCCEEDED:
-            self._kb.apply(flight.step)
-            self._learn(flight)
-            if flight.plan_version == self._version:
-                self._done_steps.add(flight.step.index)
         reason = reason and short(reason)
-        self._executed.append(Executed(flight.action_id, flight.step, flight.plan_version,
-                                       result, reason))
-        self._journal.append(J.DONE, {"action_id": flight.action_id, "result": result,
-                                      "reason": reason, "plan_version": flight.plan_version,
-                                      "action": flight.step.action,
-                                      "args": list(flight.step.args),
-                                      "agents": list(flight.step.agents),
-                                      "cost": flight.step.cost, "learned": flight.learned},
-                             sync=False)
+        self._record(J.DONE, {"action_id": flight.action_id, "result": result,
+                              "reason": reason, "plan_version": flight.plan_version,
+                              "action": flight.step.action, "args": list(flight.step.args),
+                              "agents": list(flight.step.agents), "cost": flight.step.cost,
+                              "learned": flight.learned}, sync=False)
         self._emit("done", action_id=flight.action_id, result=result, reason=reason,
                    what=describe(flight.step), agents=list(flight.step.agents),
                    action_version=flight.plan_version)
@@ -844,7 +782,7 @@ class Dispatcher:
             self._emit("back", agent=agent)
             self._want("agent_back", f"{agent} sends heartbeats again", self._no_plan is None)
         elif change == Change.REACHABLE:
-            for flight in self._flights.values():
+            for flight in self._run.flights.values():
                 if agent in flight.step.agents:
                     flight.deadline += outage  # the time it could not be heard is not its fault
             self._say(f"{agent} answers again after {outage:.1f} s: asking about its actions")
@@ -867,11 +805,11 @@ class Dispatcher:
                                       "the cell knows or requires", security=False,
                                       msg_type=k.type, agent=k.agent)
         old = self._kb.values.get((k.agent, k.item))
-        changed = self._kb.learn(k.agent, k.item, k.known, k.value)
+        changed = k.known != (("knows", k.agent, k.item) in self._kb.state)
         data = {"agent": k.agent, "item": k.item, "known": k.known, "value": k.value,
                 "source": short(k.source, 120)}
         if changed or (k.value is not None and k.value != old):
-            self._journal.append(J.KNOWLEDGE, data, sync=False)
+            self._record(J.KNOWLEDGE, data, sync=False)
         else:  # nothing new: a repeat, journaled within the budget for such
             self._noise.ignored(J.KNOWLEDGE, data)
         self._emit("knowledge", agent=k.agent, item=k.item, known=k.known, changed=changed)
@@ -882,7 +820,7 @@ class Dispatcher:
     def _on_order(self, o: Order) -> None:
         """An order on the `order` key: an `order_add` control by its older name."""
         problem = order_problem(self._kb, o)
-        if problem is None and self._controls.cancelled:
+        if problem is None and self._run.controls.cancelled:
             problem = "the run is being cancelled"
         if problem is not None:
             self._noise.refuse(problem, security=False, msg_type=o.type, event="order_rejected")
@@ -892,12 +830,9 @@ class Dispatcher:
 
     def _add_order(self, goal: list[dict[str, Any]], by: str, stamp: float) -> None:
         units = [Unit(g["kind"], g["at"]) for g in goal for _ in range(g["count"])]
-        order_id = self._controls.next_order_id()
-        self._journal.append(J.GOAL, {"units": [[u.kind, u.at] for u in units],
-                                      "order": order_id, "goal": goal, "by": short(by, 60)})
-        self._kb.add_goal(units)
-        self._kb.state = with_supply(self._kb.cell, self._kb.state, units)
-        self._controls.add_order(order_id, goal, units, by)
+        order_id = self._run.controls.next_order_id()
+        self._record(J.GOAL, {"units": [[u.kind, u.at] for u in units], "order": order_id,
+                              "goal": goal, "by": short(by, 60)})
         cleared = self._health.clear_failing()
         if cleared:
             self._say(f"the order gives {', '.join(cleared)} another chance")
@@ -932,51 +867,49 @@ class Dispatcher:
         why = f" ({short(c.reason, 120)})" if c.reason else ""
         match c.command:
             case ControlCommand.PAUSE:
-                self._journal.append(J.CONTROL, record)
-                self._controls.pause()
-                detail = f"paused: nothing new is dispatched; {len(self._flights)} in flight finish"
+                self._record(J.CONTROL, record)
+                detail = f"paused: nothing new is dispatched; {len(self._run.flights)} in flight finish"
                 self._emit("paused", reason=record["reason"], by=record["by"],
-                           in_flight=len(self._flights))
+                           in_flight=len(self._run.flights))
             case ControlCommand.RESUME:
-                self._journal.append(J.CONTROL, record)
-                self._controls.resume()
+                self._record(J.CONTROL, record)
                 detail = "resumed"
                 self._emit("resumed", reason=record["reason"], by=record["by"])
             case ControlCommand.CANCEL:
-                self._journal.append(J.CONTROL, record)
-                self._controls.cancelled = True
+                self._record(J.CONTROL, record)
                 self._cancel_background()
-                detail = f"cancelling: the run ends once {len(self._flights)} in flight finish"
+                detail = f"cancelling: the run ends once {len(self._run.flights)} in flight finish"
             case ControlCommand.ORDER_REMOVE:
-                units, left = self._controls.removable(self._kb, self._projected(), c.target)
-                self._journal.append(J.CONTROL, {**record,
-                                                 "units": [[u.kind, u.at] for u in units]})
-                self._kb.goal[:] = without(self._kb.goal, units)
-                self._controls.remove(c.target, units)
+                units, left = self._run.controls.removable(self._kb, self._projected(), c.target)
+                self._record(J.CONTROL, {**record, "units": [[u.kind, u.at] for u in units]})
                 detail = f"order {c.target}: {len(units)} unit(s) removed" + (
                     f"; {left}" if left else "")
                 self._want("order_removed", detail + why)
             case ControlCommand.AGENT_OUT:
-                self._journal.append(J.CONTROL, record)
-                self._controls.out_of_service[c.target] = record["reason"]
-                busy = [f.action_id for f in self._flights.values() if c.target in f.step.agents]
+                self._record(J.CONTROL, record)
+                busy = [f.action_id for f in self._run.flights.values() if c.target in f.step.agents]
                 detail = f"{c.target} out of service" + (
                     f"; {', '.join(busy)} in flight finishes" if busy else "")
                 self._emit("agent_out", agent=c.target, reason=record["reason"], by=record["by"])
                 self._want("agent_out", f"{c.target} out of service{why}")
             case ControlCommand.AGENT_IN:
-                self._journal.append(J.CONTROL, record)
-                del self._controls.out_of_service[c.target]
+                self._record(J.CONTROL, record)
+                self._lift_bans(self._bans_of(c.target), f"{c.target} back in service", c.by)
                 detail = f"{c.target} back in service"
                 self._emit("agent_in", agent=c.target, reason=record["reason"], by=record["by"])
                 self._want("agent_in", f"{c.target} back in service{why}", self._no_plan is None)
+            case ControlCommand.UNBAN:
+                places = self._bans_of(c.target)
+                self._record(J.CONTROL, record)
+                self._lift_bans(places, "lifted by an operator", c.by)
+                detail = f"{len(places)} ban(s) lifted: " + ", ".join(" ".join(p) for p in places)
         self._say(f"{who}: {detail}{why}", "warning" if c.command in (
             ControlCommand.CANCEL, ControlCommand.AGENT_OUT) else "info")
         self._answer(c.command, c.target, True, c.reason, c.by, c.stamp, detail)
 
     def _control_problem(self, c: Control) -> str | None:
         """Why a control cannot be honoured now, or None."""
-        controls, agents = self._controls, self._kb.cell.agents
+        controls, agents = self._run.controls, self._kb.cell.agents
         if controls.cancelled and c.command != ControlCommand.AGENT_IN:
             return "the run is being cancelled" if c.command != ControlCommand.CANCEL else \
                 "already cancelling"
@@ -993,6 +926,10 @@ class Dispatcher:
                     return f"unknown order {short(c.target, 60)!r} (orders: {known})"
                 units, why = controls.removable(self._kb, self._projected(), c.target)
                 return None if units else why
+            case ControlCommand.UNBAN:
+                if not self._bans_of(c.target):
+                    banned = ", ".join(" ".join(p) for p in self._run.bans) or "none"
+                    return f"nothing banned for {short(c.target, 60)!r} (bans: {banned})"
             case ControlCommand.AGENT_OUT | ControlCommand.AGENT_IN:
                 if c.target not in agents:
                     return f"unknown agent {short(c.target, 60)!r} (agents: {', '.join(agents)})"
@@ -1003,9 +940,14 @@ class Dispatcher:
                     return f"{c.target} is not out of service"
         return None
 
+    def _bans_of(self, target: str | None) -> list[Place]:
+        """The bans an unban names: an agent's, or one "agent:action:place"."""
+        wanted = tuple((target or "").split(":"))
+        return [p for p in self._run.bans if p == wanted or p[0] == target]
+
     def _check_time(self, now: float) -> None:
         unreachable = set(self._health.unreachable())
-        for flight in list(self._flights.values()):
+        for flight in list(self._run.flights.values()):
             if now <= flight.deadline or set(flight.step.agents) & unreachable:
                 continue  # an unreachable agent's actions wait for it, through its grace
             if not flight.asked:  # its final status may have been lost: ask before giving up
@@ -1015,7 +957,7 @@ class Dispatcher:
                 continue
             self._time_out(flight)
         for agent, change, silent in self._health.check(now):
-            mine = [f for f in self._flights.values() if agent in f.step.agents]
+            mine = [f for f in self._run.flights.values() if agent in f.step.agents]
             if change == Change.UNREACHABLE:
                 self._say(f"{agent} unreachable: no heartbeat for {silent:.1f} s; its "
                           f"{len(mine)} action(s) stay in flight for up to "
@@ -1027,17 +969,15 @@ class Dispatcher:
             for flight in mine:
                 self._finish(flight, ActionState.FAILED, f"{agent} lost")
             self._want("agent_lost", f"no heartbeat from {agent} for {silent:.1f} s")
+        self._expire_bans()
         self._noise.tick(now)
 
     def _time_out(self, flight: Flight) -> None:
         for agent in flight.step.agents:
             if flight.states.get(agent) != ActionState.SUCCEEDED:
                 self._health.stick(agent, flight.action_id)
-        self._finish(flight, ActionState.FAILED, "timeout")
-        self._timed_out[flight.action_id] = flight
-        while len(self._timed_out) > MAX_TIMED_OUT:
-            del self._timed_out[next(iter(self._timed_out))]
-        self._kb.banned.add(cost_place(flight.step))
+        self._finish(flight, ActionState.FAILED, "timeout")  # now waiting for a late status
+        self._ban(flight.step, flight.step.agents[-1], "timeout")
         self._want("timeout", f"{describe(flight.step)} timed out")
 
     # -- the loop ------------------------------------------------------------------
@@ -1084,7 +1024,7 @@ class Dispatcher:
             self._handle(msg)
 
     def _idle(self) -> bool:
-        return not self._flights and not self._pending and self._job is None
+        return not self._run.flights and not self._run.pending and self._job is None
 
     def _cycle(self) -> None:
         """One turn of the loop after dispatching: hear what came, watch the clock, take up
@@ -1104,7 +1044,7 @@ class Dispatcher:
                 if ended:
                     return ended
             self._dispatch_ready()
-            if self._controls.cancelled and not self._flights:
+            if self._run.controls.cancelled and not self._run.flights:
                 return "cancelled"
             if self._idle():
                 if self._no_plan is not None:
@@ -1118,7 +1058,7 @@ class Dispatcher:
                         return "goal reached"
                     if not self._wanted:
                         self._want("failure", "plan finished but the goal is not reached")
-            if time.monotonic() > deadline + self._controls.paused_seconds():
+            if time.monotonic() > deadline + self._run.controls.paused_seconds():
                 return "deadline reached"
             self._cycle()
         return "stopped"
@@ -1166,7 +1106,7 @@ class Dispatcher:
                     return "stopped"
             wait = min(wait * 2, RETRY_LONGEST)
         held = time.monotonic() - began
-        for flight in self._flights.values():
+        for flight in self._run.flights.values():
             flight.deadline += held  # nothing was watched meanwhile
         self._held = None
         self._say(f"journal {self._journal.path} writable again after {held:.1f} s: going on")
@@ -1176,35 +1116,29 @@ class Dispatcher:
 
     # -- after a restart -----------------------------------------------------------
 
-    def resume(self, history: History) -> None:
-        """Take over what the journal says happened before a restart; the actions it shows
-        in flight are in flight again, to be asked about (`query_in_flight`)."""
-        self._version = max(self._version, history.version)
-        self._replans += history.replans
-        self._versions += [dict(v) for v in history.plan_versions]
-        self._controls = history.controls
-        self._executed += history.executed
-        self._flights.update((f.action_id, f) for f in history.in_flight)
-        self._timed_out.update((f.action_id, f) for f in history.timed_out)
-        self._dispatched.update(history.dispatched)
-        self._noise.restore(history.refused, history.security)
-        self._finishes.restore(history.evidence)
+    def resume(self) -> None:
+        """Take up a run replayed from its journal (the state given at construction): its
+        refusal counts and the workers' evidence it holds; the actions it shows in flight
+        are to be asked about (`query_in_flight`)."""
+        self._noise.restore(self._run.refused, self._run.security)
+        self._finishes.restore(self._run.evidence)
 
     def query_in_flight(self, timeout: float) -> None:
         """After a restart: ask each agent about the actions the journal shows in flight
         (and those that timed out, whose success may have come meanwhile)."""
-        for flight in self._flights.values():
+        for flight in self._run.flights.values():
             flight.requery = "after restart"
+            flight.states = dict.fromkeys(flight.step.agents)  # what they say now counts
             self._query(flight, flight.step.agents)
-        for flight in self._timed_out.values():
+        for flight in self._run.timed_out.values():
             self._query(flight, [a for a in flight.step.agents
                                  if flight.states.get(a) != ActionState.SUCCEEDED])
         deadline = time.monotonic() + timeout
-        while self._flights and time.monotonic() < deadline and not self._stop.is_set() and any(
-                s is None for f in self._flights.values() for s in f.states.values()):
+        while self._run.flights and time.monotonic() < deadline and not self._stop.is_set() and any(
+                s is None for f in self._run.flights.values() for s in f.states.values()):
             self._on_tick()
             self._drain(timeout=0.05)
-        for flight in list(self._flights.values()):
+        for flight in list(self._run.flights.values()):
             if None in flight.states.values():
                 self._finish(flight, ActionState.FAILED, "not known to its agent after restart")
 
@@ -1214,8 +1148,8 @@ class Dispatcher:
         """The run is over: journal its end (a later `--resume auto` starts afresh) and tell
         monitors (`shopfloor watch` ends on this event)."""
         self._noise.close()
-        self._journal.append(J.END, {"run_id": self._run_id, "reason": short(reason),
-                                     "goal_reached": self._kb.goal_reached()})
+        self._record(J.END, {"run_id": self._run_id, "reason": short(reason),
+                             "goal_reached": self._kb.goal_reached()})
         self.announce_end(reason)
 
     def announce_end(self, reason: str) -> None:
@@ -1224,7 +1158,7 @@ class Dispatcher:
 
     def _emit(self, kind: str, **data: Any) -> None:
         self._bus.publish(self._bus.keys.events(), Event(cell=self._bus.cell, kind=kind,
-                                                         plan_version=self._version, data=data))
+                                                         plan_version=self._run.version, data=data))
 
     def snapshot(self) -> dict[str, Any]:
         """The daemon's state as `shopfloor status` shows it."""
@@ -1236,12 +1170,12 @@ class Dispatcher:
         return self._snapshot()
 
     def _snapshot(self) -> dict[str, Any]:
-        done = [e for e in list(self._executed) if e.status == ActionState.SUCCEEDED]
-        flights = list(self._flights.values())
+        done = [e for e in list(self._run.executed) if e.status == ActionState.SUCCEEDED]
+        flights = list(self._run.flights.values())
         now = time.monotonic()
         return {"cell": self._kb.cell.name, "run_id": self._run_id, "daemon": self._identity,
-                "plan_version": self._version,
-                "done": len(done), "total": len(done) + len(flights) + len(self._pending),
+                "plan_version": self._run.version,
+                "done": len(done), "total": len(done) + len(flights) + len(self._run.pending),
                 "cost_so_far": round(sum(e.step.cost for e in done), 6),
                 "running": [{"action_id": f.action_id, "what": describe(f.step)}
                             for f in flights],
@@ -1251,11 +1185,11 @@ class Dispatcher:
                 "held": self._held, "rejected": self._noise.snapshot(),
                 "goal": [[u.kind, u.at] for u in list(self._kb.goal)], "state": self._kb.atoms(),
                 "agents": self._agents_snapshot(flights, now),
-                "paused": self._controls.paused, "cancelling": self._controls.cancelled,
+                "paused": self._run.controls.paused, "cancelling": self._run.controls.cancelled,
                 "planning": self._planning_snapshot(now),
                 "planning_seconds": round(self._planning_seconds, 4),
-                "plan_versions": [dict(v) for v in list(self._versions)],
-                "orders": self._controls.order_states(self._kb),
+                "plan_versions": [dict(v) for v in list(self._run.versions)],
+                "orders": self._run.controls.order_states(self._kb),
                 "controls": list(self._answers)}
 
     def _agents_snapshot(self, flights: list[Flight], now: float) -> dict[str, Any]:
@@ -1263,7 +1197,7 @@ class Dispatcher:
         action in flight, what it is, how far along (as its lead reported), how old its
         last heartbeat is, and whether it is out of service."""
         lost, unreachable = self._kb.lost, set(self._health.unreachable())
-        held, out = self._health.held_out(), self._controls.out_of_service
+        held, out = self._health.held_out(), self._run.controls.out_of_service
         doing = {a: f for f in flights for a in f.step.agents}
         agents = {}
         for name in self._kb.cell.agents:
@@ -1293,7 +1227,7 @@ class Dispatcher:
     def _missing(self, now: float) -> dict[str, str]:
         """Every agent the cell waits for, and why: the health's, and those out of service."""
         missing = self._health.missing(now)
-        for agent, reason in self._controls.out_of_service.items():
+        for agent, reason in self._run.controls.out_of_service.items():
             missing.setdefault(agent, "out of service" + (f": {reason}" if reason else ""))
         return missing
 

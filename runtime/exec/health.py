@@ -9,9 +9,10 @@ restart is told by the boot id, not by the counter: a new process may not have c
 the old one yet, and a counter anyone with the key can reset. A heartbeat from a boot that
 was already replaced, or going back in its own sequence, is stale and changes nothing.
 
-An agent that fails gets new work only after a backoff (`retry_backoff`, doubling); failing
-the same way more than `max_retries` times in a row makes it *failing*: held out of the plan
-until it succeeds again, restarts, or an order comes. A timed-out agent is *stuck* on that
+An agent that fails gets new work only after a backoff (`retry.backoff`, doubling); failing
+the same way more than `retry.attempts` times in a row makes it *failing*: held out of the
+plan until it succeeds again, restarts, an order comes or an operator lifts it (the cell's
+retry policy, `runtime.cell.model.RetryPolicy`, per agent). A timed-out agent is *stuck* on that
 action until it reports a final status for it.
 """
 
@@ -56,7 +57,7 @@ class Health:
     def __init__(self, cell: Cell, lost: set[str]) -> None:
         e = cell.execution
         self.heartbeat_timeout, self.grace = e.heartbeat_timeout, e.recovery_grace
-        self.max_retries, self.backoff = e.max_retries, e.retry_backoff
+        self.retry = cell.retry
         self.lost = lost
         self._agents = {name: _Agent() for name in cell.agents}
 
@@ -126,13 +127,13 @@ class Health:
     def failed(self, agent: str, cause: str, now: float) -> float | None:
         """Count a failure; the seconds until the agent gets work again, or None when it
         has failed the same way too often and is now failing."""
-        a = self._agents[agent]
+        a, rule = self._agents[agent], self.retry.of(agent)
         a.failures = a.failures + 1 if cause == a.cause else 1
         a.cause = cause
-        if a.failures > self.max_retries:
+        if a.failures > rule.attempts:
             a.failing = True
             return None
-        delay = self.backoff * 2 ** (a.failures - 1)
+        delay = rule.backoff * 2 ** (a.failures - 1)
         a.retry_at = now + delay
         return delay
 

@@ -44,8 +44,10 @@ LATE = "late"  # a timed-out action's late success: its effects applied (or why 
 REJECTED = "rejected"  # a message refused, or a count of those not journaled
 CONTROL = "control"  # an operator's control honoured: pause, resume, cancel, order removed, ...
 PROOF = "proof"  # what a background search found about a plan version: proof, bound, better
+BAN = "ban"  # a failed (agent, action, place) is avoided, and until when (the retry policy)
+UNBAN = "unban"  # bans lifted: expired by the policy, or by an operator
 KINDS = (START, RESUME, END, DISPATCH, STATUS, KNOWLEDGE, PLAN, REPLAN, GOAL, DONE, LATE,
-         REJECTED, CONTROL, PROOF)
+         REJECTED, CONTROL, PROOF, BAN, UNBAN)
 
 _FIELDS = {"seq", "stamp", "kind", "data", "crc"}
 # Unsynced records are made durable at the latest after this many (group commit's bound).

@@ -44,7 +44,7 @@ from runtime.exec.journal import (
     replay,
 )
 from runtime.exec.knowledge import KnowledgeBase
-from runtime.exec.recovery import restore
+from runtime.exec.run_state import RunState
 from runtime.planning.task import goal_units, initial_state
 from tests.support.processes import REPO, SHOPFLOOR, _free_port, endpoint
 from tests.support.raw_publisher import Forge, RawPublisher, bad_messages, wire
@@ -326,7 +326,7 @@ class Cluster:
             return None
         kb = KnowledgeBase(self.cell, initial_state(self.cell, start["cycles"]),
                            goal_units(self.cell, start["cycles"]), computed=start["computed"])
-        restore(kb, records)
+        RunState.replay(kb, records)
         return kb.atoms()
 
     def recovery_times(self, faults: list[float], journal: Path | None = None) -> list[float]:

@@ -25,7 +25,7 @@ from typing import Any
 from agents.human import FinishGate
 from runtime.bus.messages import ActionState, Command, Event, Heartbeat, Message, Query, Status
 from runtime.cell.loader import load_cell
-from runtime.cell.model import AgentKind, Cell
+from runtime.cell.model import AgentKind, Cell, RetryPolicy
 from runtime.exec.dispatcher import Dispatcher, new_run_id
 from runtime.exec.journal import Journal
 from runtime.exec.knowledge import KnowledgeBase
@@ -39,17 +39,22 @@ BEAT_PERIOD = 0.05
 
 # What in-process tests change of the paper cell's execution fields: waits a test would
 # otherwise sit through (a failed agent's backoff, an unreachable agent's grace).
-QUICK = {"retry_backoff": 0.02, "recovery_grace": 0.2}
+QUICK = {"recovery_grace": 0.2}
+QUICK_BACKOFF = 0.02
 
 
-def paper_cell(heartbeat_timeout: float | None = None, **execution: float) -> Cell:
+def paper_cell(heartbeat_timeout: float | None = None, *, retry: dict[str, Any] | None = None,
+               **execution: float) -> Cell:
     """The paper's cell with QUICK waits; a short `heartbeat_timeout` makes losses and
-    timeouts quick; other `execution` fields (recovery_grace, max_order_count, ...) as given."""
+    timeouts quick; other `execution` fields (recovery_grace, max_order_count, ...) as given;
+    `retry` changes the retry policy's rule for every agent (attempts, ban_actions, ...)."""
     cell = load_cell(PAPER_CELL)
     changes: dict = {**QUICK, **execution}
     if heartbeat_timeout is not None:
         changes["heartbeat_timeout"] = heartbeat_timeout
-    return dataclasses.replace(cell, execution=dataclasses.replace(cell.execution, **changes))
+    rule = dataclasses.replace(cell.retry.default, **{"backoff": QUICK_BACKOFF, **(retry or {})})
+    return dataclasses.replace(cell, execution=dataclasses.replace(cell.execution, **changes),
+                               retry=RetryPolicy(rule))
 
 
 class ScriptedAgent:

@@ -20,8 +20,8 @@ from runtime.exec.daemon import Daemon, RunOptions
 from runtime.exec.dispatcher import Dispatcher, cost_place, new_run_id
 from runtime.exec.journal import PLAN, PROOF, Journal, replay
 from runtime.exec.knowledge import KnowledgeBase
-from runtime.exec.recovery import restore
 from runtime.exec.replan import Improvement, improvement, valid_from
+from runtime.exec.run_state import RunState
 from runtime.planning import solve as solving
 from runtime.planning.solve import gap_closed, solve
 from runtime.signals import Shutdown
@@ -150,7 +150,7 @@ def test_every_plan_versions_status_agrees_in_report_journal_and_events(tmp_path
         assert not v["proven"] or gap_closed(v["cost"], v["lower_bound"])
     # the journal rebuilds the same statuses, and its plan records are the plan events
     kb = KnowledgeBase.at_start(cell, 1)
-    assert restore(kb, replay(journal)).plan_versions == history
+    assert RunState.replay(kb, replay(journal)).versions == history
     assert verdict(journal)["sound"], verdict(journal)["problems"]
     planned = [r["data"] for r in replay(journal) if r["kind"] == PLAN]
     assert [(p["cost"], p["proven"]) for p in planned] == [

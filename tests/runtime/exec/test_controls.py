@@ -13,7 +13,7 @@ from runtime.exec.controls import Controls
 from runtime.exec.daemon import Daemon, RunOptions, RunReport
 from runtime.exec.journal import CONTROL, END, GOAL, replay
 from runtime.exec.knowledge import KnowledgeBase
-from runtime.exec.recovery import restore
+from runtime.exec.run_state import RunState
 from runtime.planning.task import Unit, goal_units, initial_state, with_supply
 from runtime.signals import Shutdown
 from tests.runtime.exec.scripted import EventLog, ScriptedTeam, dispatcher, finish, paper_cell, start
@@ -155,7 +155,7 @@ def test_orders_get_ids_and_one_is_removed_before_any_work_for_it(tmp_path):
     assert [r["trigger"] for r in report.replans] == ["order"]  # the five came together
     # a restarted daemon rebuilds the same goal and orders, and `journal check` agrees
     kb = KnowledgeBase.at_start(cell, 1)
-    history = restore(kb, replay(journal))
+    history = RunState.replay(kb, replay(journal))
     assert len(kb.goal) == 2 and kb.goal_reached()
     assert {o.id: len(o.removed) for o in history.controls.orders.values()} == {"o1": 0, "o2": 2}
     assert [o["state"] for o in history.controls.order_states(kb)] == ["done", "removed"]
@@ -196,7 +196,7 @@ def test_an_agent_out_of_service_gets_nothing_new_until_it_is_back(tmp_path):
     replans = [r for r in log.of("replan") if r["trigger"] == "agent_out"]
     assert replans and replans[0]["outcome"] == "no_plan"
     kb = KnowledgeBase.at_start(cell, 1)
-    assert restore(kb, replay(journal)).controls.out_of_service == {}
+    assert RunState.replay(kb, replay(journal)).controls.out_of_service == {}
 
 
 def test_a_restarted_daemon_is_still_paused_and_short_of_the_agent_out(tmp_path):
@@ -211,7 +211,7 @@ def test_a_restarted_daemon_is_still_paused_and_short_of_the_agent_out(tmp_path)
 
     assert daemon_run(network, cell, journal, controls).reason == "stopped"
     kb = KnowledgeBase.at_start(cell, 1)
-    controls = restore(kb, replay(journal)).controls
+    controls = RunState.replay(kb, replay(journal)).controls
     assert controls.paused and controls.out_of_service == {"robot1": "gripper"}
     assert verdict(journal)["sound"]
     # and it is: the resumed daemon dispatches nothing, and says why in its state

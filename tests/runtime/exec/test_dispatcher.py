@@ -61,7 +61,8 @@ def test_a_run_reaches_the_goal_with_every_step_dispatched_once(tmp_path):
 
 
 def test_a_failed_step_is_replanned_around_and_its_place_banned(tmp_path):
-    network, cell = MemoryNetwork(), paper_cell()
+    never = {"ban_actions": None, "ban_seconds": None}  # `ban: never`
+    network, cell = MemoryNetwork(), paper_cell(retry=never)
     with ScriptedTeam(network, cell, {"robot1": {1: "fail"}}):
         d = dispatcher(network, cell, tmp_path / "cell.journal")
         assert run(d) == "goal reached"

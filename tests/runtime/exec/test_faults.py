@@ -9,7 +9,7 @@ import threading
 from runtime.bus.messages import ActionState, Event, Knowledge, Status
 from runtime.exec.journal import DISPATCH, LATE, replay
 from runtime.exec.knowledge import KnowledgeBase
-from runtime.exec.recovery import restore
+from runtime.exec.run_state import RunState
 from runtime.planning.task import goal_units, initial_state
 from tests.runtime.exec.scripted import EventLog, Said, ScriptedTeam, dispatcher, paper_cell, run
 from tests.support.memory_bus import MemoryNetwork
@@ -93,7 +93,7 @@ def test_holding_ends_at_the_deadline_when_the_agent_never_returns(tmp_path):
 
 
 def test_an_agent_failing_the_same_way_is_retried_with_backoff_then_held_out(tmp_path):
-    network, cell = MemoryNetwork(), paper_cell(retry_backoff=0.02, max_retries=3)
+    network, cell = MemoryNetwork(), paper_cell(retry={"attempts": 3})
     journal = tmp_path / "cell.journal"
     said = Said()
     monitor = network.bus(cell.name)
@@ -154,7 +154,7 @@ def late_run(tmp_path, when) -> tuple:
         d.close()
     assert sent
     kb = KnowledgeBase(cell, initial_state(cell), goal_units(cell))
-    restore(kb, replay(journal))
+    RunState.replay(kb, replay(journal))
     assert kb.state == d.kb.state, "the journal proves the state the run reached"
     return d, team, journal, hung[0]
 

@@ -14,7 +14,7 @@ from runtime.bus.messages import ActionState, Knowledge, Order
 from runtime.exec.dispatcher import Dispatcher, new_run_id
 from runtime.exec.journal import DISPATCH, DONE, PLAN, Journal, JournalError, replay
 from runtime.exec.knowledge import KnowledgeBase
-from runtime.exec.recovery import restore
+from runtime.exec.run_state import RunState
 from runtime.planning.task import goal_units, initial_state
 from tests.runtime.exec.scripted import ScriptedTeam, dispatcher, finish, paper_cell, run, start
 from tests.support.memory_bus import MemoryNetwork
@@ -62,13 +62,15 @@ def test_a_journal_written_mid_run_restores_state_executed_and_in_flight(interru
     done = {r["data"]["action_id"] for r in replay(journal) if r["kind"] == DONE}
     assert dispatched - done == {hung}
     kb = fresh_kb()
-    history = restore(kb, replay(journal))
+    history = RunState.replay(kb, replay(journal))
     assert kb.state == before.kb.state and kb.state != fresh_kb().state
     assert [(e.action_id, e.status, e.step.args) for e in history.executed] == \
         [(e.action_id, e.status, e.step.args) for e in before.executed]
-    assert [f.action_id for f in history.in_flight] == [hung]
-    (flight,) = history.in_flight
-    assert flight.step.agents == ("robot2",) and flight.states == {"robot2": None}
+    assert list(history.flights) == [hung]
+    (flight,) = history.flights.values()
+    # what its agent last said of it, as the live dispatcher heard it
+    assert flight.step.agents == ("robot2",)
+    assert flight.states == before.state.flights[hung].states == {"robot2": "running"}
     assert history.version == 1 and history.replans == []
 
 
@@ -79,9 +81,9 @@ def test_query_in_flight_fails_actions_unknown_to_the_agent(interrupted, answer)
     network, kb = MemoryNetwork(), fresh_kb()
     with ScriptedTeam(network, kb.cell) as team:
         d = Dispatcher(kb, network.bus(kb.cell.name), Journal(journal), run_id=new_run_id(),
-                       time_scale=0.0)
+                       time_scale=0.0, state=RunState.replay(kb, replay(journal)))
         d.wait_for_agents(timeout=2.0)
-        d.resume(restore(kb, replay(journal)))
+        d.resume()
         state = kb.state
         team["robot2"].alive = answer != "silent"
         d.query_in_flight(timeout=0.3)
@@ -101,9 +103,9 @@ def test_a_restarted_dispatcher_neither_redoes_nor_forgets_an_action(interrupted
     with ScriptedTeam(network, kb.cell) as team:
         team["robot2"].remember(hung, 1, ActionState.SUCCEEDED)  # it finished meanwhile
         d = Dispatcher(kb, network.bus(kb.cell.name), Journal(journal), run_id=new_run_id(),
-                       time_scale=0.0)
+                       time_scale=0.0, state=RunState.replay(kb, replay(journal)))
         d.wait_for_agents(timeout=2.0)
-        d.resume(restore(kb, replay(journal)))
+        d.resume()
         d.query_in_flight(timeout=1.0)
         assert d.in_flight == [] and d.executed[-1].action_id == hung
         assert d.executed[-1].status == ActionState.SUCCEEDED
@@ -137,13 +139,13 @@ def test_knowledge_and_orders_are_replayed_from_the_journal(tmp_path):
         assert finish(d) == "goal reached"
         d.close()
     kb = fresh_kb()
-    history = restore(kb, replay(journal))
+    history = RunState.replay(kb, replay(journal))
     assert kb.goal == d.kb.goal and len(kb.goal) == 2
     assert kb.state == d.kb.state and ("knows", "robot2", "base_pose_at_workspace") in kb.state
     # the knowledge and the order arrived together: one replan answered both
     assert history.replans == d.replans and history.version == d.version == 2
     assert "(and 1 more: order)" in d.replans[0]["detail"]
-    assert history.in_flight == [] and len(history.executed) == len(d.executed)
+    assert history.flights == {} and len(history.executed) == len(d.executed)
 
 
 def rewritten(journal: Path, out: Path, edit) -> list[dict]:
@@ -164,19 +166,23 @@ def first_of(records: list[dict], kind: str, what: str) -> int:
 
 @pytest.mark.parametrize("edit, problem", [
     (lambda rs: [r for r in rs if r["kind"] != DISPATCH or r["data"]["action"] != "pick"],
-     r"done \S+-v1s\d+ without its dispatch"),
+     r"(a status for|done) \S+-v1s\d+(, which is not in flight| without its dispatch)"),
     (lambda rs: rs + [r for r in rs if r["kind"] == DONE][:1],
      r"done \S+ a second time"),
     (lambda rs: [moved_first(r) if i == first_of(rs, DONE, "pick") else r
                  for i, r in enumerate(rs)],
+     r"done \S+ says robot1 moves storage_1 -> workspace along path_1 carrying base, but "
+     r"robot1 picks \S+ \(base\) at storage_1 was dispatched"),
+    (lambda rs: [moved_first(r) if i in (first_of(rs, DISPATCH, "pick"), first_of(rs, DONE, "pick"))
+                 else r for i, r in enumerate(rs)],
      r"robot1 moves storage_1 -> workspace along path_1 carrying base\) succeeded, but its "
-     r"preconditions do not hold in the replayed state: carries robot1 base"),
+     r"preconditions do not hold: carries robot1 base"),
 ])
 def test_a_journal_that_does_not_prove_its_state_is_refused(tmp_path, interrupted, edit,
                                                            problem):
     bad = rewritten(interrupted[0], tmp_path / "bad.journal", edit)
     with pytest.raises(JournalError, match=problem) as err:
-        restore(fresh_kb(), bad, "bad.journal")
+        RunState.replay(fresh_kb(), bad, "bad.journal")
     assert re.match(r"bad\.journal:(\d+): seq \1: ", str(err.value))
 
 

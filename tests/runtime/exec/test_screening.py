@@ -10,7 +10,7 @@ import json
 from runtime.bus.messages import ActionState, Event, Knowledge, Order, Status
 from runtime.exec.journal import KNOWLEDGE, REJECTED, REPLAN, STATUS, replay
 from runtime.exec.knowledge import KnowledgeBase
-from runtime.exec.recovery import restore
+from runtime.exec.run_state import RunState
 from runtime.exec.screening import PER_MINUTE
 from runtime.planning.task import goal_units, initial_state
 from tests.runtime.exec.scripted import EventLog, ScriptedTeam, dispatcher, finish, paper_cell, start
@@ -150,5 +150,5 @@ def test_knowledge_toggled_4000_times_at_once_makes_a_few_replans_and_resumes(tm
     assert not any(e.step.action == "cooperate" for e in d.executed)
     cell = d.kb.cell
     kb = KnowledgeBase(cell, initial_state(cell), goal_units(cell))
-    restore(kb, replay(journal))  # a journal full of such messages still resumes
+    RunState.replay(kb, replay(journal))  # a journal full of such messages still resumes
     assert kb.state == d.kb.state

@@ -17,7 +17,10 @@ position_two_values: 'locations.storage_3.position: expected [x, y, z], got 2 va
 reachability_missing: 'agents.robot1.reachability: no D for workspace'
 reachability_over_100: 'agents.robot1.reachability.storage_1: a reachability index is a percentage'
 recovery_grace_negative: 'execution.recovery_grace: must be >= 0'
-retry_backoff_zero: 'execution.retry_backoff: must be positive'
+retry_backoff_zero: 'retry.backoff: must be positive'
+retry_in_execution: 'execution.max_retries: moved to the retry policy'
+retry_unknown_agent: "retry.agents.robot9: unknown agent 'robot9'"
+retry_empty_ban: 'retry.ban: give after_actions'
 unknown_agent_kind: 'agents.worker.kind: unknown agent kind ''cyborg'''
 unknown_location: 'agents.robot1.at: unknown location ''storage_9'''
 unknown_top_field: 'agnets: unknown field'

@@ -1,4 +1,4 @@
-# Malformed on purpose: expect "execution.retry_backoff: must be positive"
+# Malformed on purpose: expect "retry.backoff: must be positive"
 cell: paper_cell
 description: Two arms and one worker assemble base + ring and store the finished part.
 gains:
@@ -127,7 +127,8 @@ execution:
   timeout_factor: 4.0
   heartbeat_period: 0.5
   heartbeat_timeout: 3.0
-  retry_backoff: 0
+retry:
+  backoff: 0
 pinned:
 - agents:
   - robot1
