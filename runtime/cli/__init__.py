@@ -26,8 +26,8 @@ from runtime.errors import ShopfloorError
 # run, then the bus and its security, then the agents and the worker's side. A command
 # not named here is listed after these, alphabetically.
 ORDER = ("validate", "costs", "plan", "pddl", "run", "sim-agents", "status", "watch",
-         "dashboard", "report", "pause", "resume", "cancel", "order", "service", "journal",
-         "router", "pki", "agent", "console", "screen", "hmi", "say", "hear", "enroll",
+         "dashboard", "report", "pause", "resume", "cancel", "order", "service", "unban",
+         "journal", "router", "pki", "agent", "console", "screen", "hmi", "say", "hear", "enroll",
          "capability")
 CELL_HELP = ("the cell: its folder (holding cell.yaml, e.g. domains/paper_cell) or the YAML "
              "file itself")

@@ -59,6 +59,10 @@ def status_lines(state: dict[str, Any]) -> list[str]:
         lines += [f"  running {r['action_id']}: {r['what']}" for r in state.get("running") or []]
     for agent, why in sorted((state.get("missing") or {}).items()):
         lines.append(f"  waiting for {agent}: {why}")
+    for ban in state.get("bans") or []:
+        lines.append(f"  banned {ban['agent']} {ban['action']} {ban['place']} ({ban['reason']}) "
+                     f"{ban_until(ban)}: `shopfloor unban {state['cell']} {ban['agent']}` "
+                     "lifts it")
     if state.get("no_plan"):
         lines.append(f"  NO PLAN: {state['no_plan']}")
     if state.get("held"):
@@ -216,6 +220,13 @@ def _event_text(kind: str, data: dict[str, Any]) -> str:
             return f"control {data['command']}{target}{by}: {verdict}"
         case "failing":
             return f"{data['agent']} keeps failing: {data['cause']}"
+        case "ban":
+            return (f"banned {data['agent']} {data['action']} {data['place']} "
+                    f"({data['reason']}) {ban_until(data)}")
+        case "unban":
+            by = f" by {data['by']}" if data.get("by") else ""
+            return (f"ban lifted ({data['why']}){by}: "
+                    + ", ".join(" ".join(p) for p in data["places"]))
         case "holding":
             who = ", ".join(f"{a} ({why})" for a, why in sorted(data["missing"].items()))
             return f"holding: no plan without {who}"
@@ -226,6 +237,13 @@ def _event_text(kind: str, data: dict[str, Any]) -> str:
         case "finished":
             return f"finished: {data['reason']}"
     return f"{kind}: {json.dumps(data)}"
+
+
+def ban_until(ban: dict[str, Any]) -> str:
+    """`until 3 more actions succeed or 14:02:10`, as a ban's record says."""
+    until = [f"{ban['until_done']} actions succeeded in all"] if ban.get("until_done") else []
+    until += [_clock(ban["until"])] if ban.get("until") else []
+    return "until " + " or ".join(until) if until else "until an operator lifts it"
 
 
 def _num(value: Any) -> str:

@@ -1,4 +1,5 @@
-"""`shopfloor pause | resume | cancel | order | service`: an operator's controls of a running daemon.
+"""`shopfloor pause | resume | cancel | order | service | unban`: an operator's controls of a
+running daemon.
 
 Each command sends one `Control` on the cell's `control` key and waits (bounded by
 `--timeout`) for the daemon's answer, the `control` event that carries the control's own
@@ -103,6 +104,29 @@ def register(sub: argparse._SubParsersAction) -> None:
         q.add_argument("agent")
         _common(q)
         q.set_defaults(handler=cmd_service, command=command)
+
+
+    p = sub.add_parser("unban", help="let plans use what an agent failed at again",
+                       description="A failed action bans its (agent, action, place) from "
+                       "plans until the cell's retry policy lets it expire (`retry:` in the "
+                       "cell file; `shopfloor status` lists the bans, why and until when). "
+                       "Lift them now: every ban of AGENT, or one ban given as "
+                       "AGENT:ACTION:PLACE. `shopfloor service in AGENT` lifts an agent's "
+                       "bans too. Journaled, and the daemon replans.")
+    p.add_argument("cell")
+    p.add_argument("target", metavar="AGENT[:ACTION:PLACE]")
+    _common(p)
+    p.set_defaults(handler=cmd_unban)
+
+
+def cmd_unban(args: argparse.Namespace) -> int:
+    cell = open_cell(args.cell)
+    parts = args.target.split(":")
+    if parts[0] not in cell.agents or len(parts) not in (1, 3):
+        raise ShopfloorError(f"unban {args.target!r}: give an agent ({', '.join(cell.agents)}) "
+                             "or AGENT:ACTION:PLACE")
+    return _send(args, cell, Control(cell=cell.name, command=ControlCommand.UNBAN,
+                                     target=args.target, reason=args.reason, by=_by(args)))
 
 
 def cmd_simple(args: argparse.Namespace) -> int:

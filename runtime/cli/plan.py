@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -89,6 +90,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
         "products": list(cell.products),
         "goal_per_cycle": [{"kind": g.kind, "at": g.at, "count": g.count} for g in cell.goal],
         "pinned": len(cell.pins),
+        "retry": {"default": dataclasses.asdict(cell.retry.default),
+                  "agents": {a: dataclasses.asdict(r) for a, r in cell.retry.agents.items()}},
     }
     if args.json:
         print(json.dumps(summary, indent=2))
@@ -105,6 +108,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
     print(f"  products   {', '.join(cell.products) or 'none'}")
     print(f"  goal       {goal} per cycle")
     print(f"  pinned     {len(cell.pins)} term overrides")
+    print(f"  retry      {cell.retry.default.describe()}")
+    for agent, rule in cell.retry.agents.items():
+        print(f"    {agent}: {rule.describe()}")
     return 0
 
 

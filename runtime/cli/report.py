@@ -70,12 +70,13 @@ def cmd_report(args: argparse.Namespace) -> int:
                           "parts_made": len(shift.parts), "units": shift.units,
                           "parts_per_hour": shift.per_hour, "hours": shift.hours(),
                           "replans": len(shift.replans), "failures": shift.failures,
+                          "bans": shift.bans,
                           "confirmations": len(shift.confirmations),
                           "controls": len(shift.controls), "written": written}, indent=2))
     else:
         counts = ", ".join(f"{n} {word}{'' if n == 1 else 's'}" for n, word in (
             (len(shift.parts), "part"), (len(shift.replans), "replan"),
-            (len(shift.failures), "failure")))
+            (len(shift.failures), "failure"), (len(shift.bans), "ban")))
         print(f"shift report of run {shift.run_id} ({shift.cell}): {counts}; written to "
               f"{', '.join(written)}")
     return 0

@@ -35,7 +35,7 @@ from runtime.cell.actions import ground
 from runtime.cell.model import Cell
 from runtime.dashboard.model import planned_steps
 from runtime.errors import ShopfloorError
-from runtime.planning.plan import PlanStep, cost_place, describe
+from runtime.planning.plan import PlanStep, describe
 from runtime.planning.task import Unit, achieved, bind_units, initial_state
 
 LINE_S = 60.0  # nominal seconds of the cell's time on one line of the Gantt: labels fit
@@ -76,6 +76,7 @@ class Shift:
     planned: list[Bar] = field(default_factory=list)
     replans: list[dict[str, Any]] = field(default_factory=list)
     failures: list[dict[str, Any]] = field(default_factory=list)
+    bans: list[dict[str, Any]] = field(default_factory=list)  # the ban records, and lifts
     confirmations: list[dict[str, Any]] = field(default_factory=list)
     controls: list[dict[str, Any]] = field(default_factory=list)
     plans: list[dict[str, Any]] = field(default_factory=list)
@@ -98,6 +99,12 @@ class Shift:
         made = Counter(int(t // 3600) for t in self.parts)
         return [(time.strftime("%Y-%m-%d %H:00", time.localtime(h * 3600)), made[h])
                 for h in range(hour, last + 1)]
+
+
+def _ban_until(ban: dict[str, Any]) -> str:
+    until = [f"{ban['until_done']} actions succeeded"] if ban.get("until_done") else []
+    until += [_clock(ban["until"])] if ban.get("until") else []
+    return " or ".join(until) or "an operator lifts it"
 
 
 def shift_from(records: list[dict[str, Any]], cell: Cell) -> Shift:
@@ -134,6 +141,14 @@ def shift_from(records: list[dict[str, Any]], cell: Cell) -> Shift:
                         plan.update(proven=d.get("proven"), lower_bound=d.get("lower_bound"))
             case "dispatch":
                 dispatched[d["action_id"]] = {**d, "stamp": stamp}
+            case "ban":
+                shift.bans.append({"stamp": stamp, **d, "lifted": None})
+            case "unban":
+                for ban in shift.bans:
+                    if ban["lifted"] is None and [ban["agent"], ban["action"], ban["place"]] \
+                            in d.get("places", []):
+                        ban["lifted"] = {"stamp": stamp, "why": d.get("why", ""),
+                                         "by": d.get("by", "")}
             case "done" | "late" if r["kind"] == "done" or d.get("applied"):
                 sent = dispatched.get(d.get("action_id"), {})
                 step = _step(d)
@@ -150,10 +165,8 @@ def shift_from(records: list[dict[str, Any]], cell: Cell) -> Shift:
                         took.append((stamp - began) / nominal)
                     _count_parts(cell, state, units, shift.parts, stamp)
                 else:
-                    agent, action, place = cost_place(step)
                     shift.failures.append({"stamp": stamp, "action_id": d.get("action_id"),
-                                           "what": what, "reason": d.get("reason") or "",
-                                           "ban": f"{agent} {action} at {place}"})
+                                           "what": what, "reason": d.get("reason") or ""})
                 dispatched.pop(d.get("action_id"), None)
             case "status" if d.get("state") == "succeeded" and not d.get("ignored") \
                     and d.get("agent") in cell.agents and not cell.agents[d["agent"]].is_robot:
@@ -294,10 +307,17 @@ def html(shift: Shift) -> str:
                  f"{_num(r.get('cost_before'))} → {_num(r.get('cost_after'))}", _proof(r),
                  f"{r['seconds']:.2f} s" if isinstance(r.get("seconds"), int | float) else ""]
                 for r in shift.replans]),
-        "<h2>Failures and bans</h2>",
-        _table(["time", "action", "what failed", "why", "banned from then on"],
-               [[_clock(f["stamp"]), f["action_id"] or "", f["what"], f["reason"],
-                 f["ban"] + " (until no plan avoids it)"] for f in shift.failures]),
+        "<h2>Failures</h2>",
+        _table(["time", "action", "what failed", "why"],
+               [[_clock(f["stamp"]), f["action_id"] or "", f["what"], f["reason"]]
+                for f in shift.failures]),
+        "<h2>Bans (the retry policy)</h2>",
+        _table(["banned", "agent, action, place", "why", "until", "lifted"],
+               [[_clock(b["stamp"]), f"{b['agent']} {b['action']} at {b['place']}", b["reason"],
+                 _ban_until(b), "not lifted" if b["lifted"] is None else
+                 f"{_clock(b['lifted']['stamp'])}: {b['lifted']['why']}"
+                 + (f" by {b['lifted']['by']}" if b["lifted"]["by"] else "")]
+                for b in shift.bans]),
         "<h2>Who confirmed what</h2>",
         _table(["time", "who", "confirmed", "how", "after the order"],
                [[_clock(c["stamp"]), c["agent"], c["what"], _how(c["evidence"]),

@@ -760,6 +760,8 @@ class Dispatcher:
                               "action": flight.step.action, "args": list(flight.step.args),
                               "agents": list(flight.step.agents), "cost": flight.step.cost,
                               "learned": flight.learned}, sync=False)
+        if result == ActionState.SUCCEEDED:  # a ban may count successes down
+            self._expire_bans()
         self._emit("done", action_id=flight.action_id, result=result, reason=reason,
                    what=describe(flight.step), agents=list(flight.step.agents),
                    action_version=flight.plan_version)
@@ -1190,6 +1192,8 @@ class Dispatcher:
                 "planning_seconds": round(self._planning_seconds, 4),
                 "plan_versions": [dict(v) for v in list(self._run.versions)],
                 "orders": self._run.controls.order_states(self._kb),
+                "bans": [b.to_json() for b in list(self._run.bans.values())],
+                "retry": self._kb.cell.retry.default.describe(),
                 "controls": list(self._answers)}
 
     def _agents_snapshot(self, flights: list[Flight], now: float) -> dict[str, Any]:

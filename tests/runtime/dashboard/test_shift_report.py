@@ -50,7 +50,10 @@ def test_the_shift_report_says_what_the_run_did_in_html_and_pdf(run):
     assert [f["action_id"] for f in figures["failures"]] == [e["action_id"] for e in failed]
     for f, e in zip(figures["failures"], failed, strict=True):
         assert f["reason"] == e["reason"] == "injected failure"
-        assert f["ban"].startswith(f"{e['agents'][0]} {e['action']} at ")
+    # each failure banned its place, for as long as the retry policy says, and it was lifted
+    assert [(b["agent"], b["reason"]) for b in figures["bans"]] == [
+        (e["agents"][0], "injected failure") for e in failed]
+    assert all(b["lifted"] and "expired" in b["lifted"]["why"] for b in figures["bans"])
     worker_done = [e for e in report["executed"]
                    if "worker" in e["agents"] and e["status"] == "succeeded"]
     assert figures["confirmations"] == len(worker_done)
@@ -71,7 +74,8 @@ def test_the_shift_report_says_what_the_run_did_in_html_and_pdf(run):
     assert len(reader.pages) >= 2
     printed = " ".join(p.extract_text() for p in reader.pages)
     assert f"Shift report: paper_cell, run {report['run_id']}" in printed
-    assert "injected failure" in printed and figures["failures"][0]["ban"] in printed
+    ban = figures["bans"][0]
+    assert "injected failure" in printed and f"{ban['agent']} {ban['action']} at" in printed
     assert f"{CYCLES} of {CYCLES}" in printed
 
 
