@@ -48,8 +48,8 @@ from hmi.asr.recognizer import Recognizer, make_recognizer
 from hmi.audio import read_wav
 from hmi.node import SpeechResponder
 from hmi.phrasing import Phrasebook
+from lab import speechgen  # the corpus generator, shared with the tests
 from runtime.bus.messages import Command
-from tests.support import speechgen  # the corpus generator, shared with the tests
 
 HELD_OUT_SHA256 = "af46cd452993e1ea5169f2335b6684dcaaf9eb0cffbdc8ee1080050390f203b7"  # v10
 EARLIER_SHA256 = {  # the sets in speechgen.EARLIER_MANIFESTS, as they were frozen

@@ -2,7 +2,7 @@
 
     .venv/bin/python -m benchmarks.chaos [--seeds N] [--only NAME ...] [--json]
 
-Every scenario of tests/support/chaos.py (the chaos suite's harness) runs once per seed
+Every scenario of lab/chaos.py (the chaos suite's harness) runs once per seed
 in a fresh cluster (`shopfloor router`, `shopfloor run`, `shopfloor sim-agents` as separate
 processes, the paper cell at --time-scale 0.02, the daemon-kill class at 0.05 over three
 cycles), and the table counts, per fault class:
@@ -28,7 +28,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from tests.support.chaos import SCENARIOS, ChaosError, Result, run_scenario
+from lab.chaos import SCENARIOS, ChaosError, Result, run_scenario
 
 # Runs long enough for its ten kills (and for a second daemon to meet the first).
 CLUSTERS: dict[str, dict[str, Any]] = {

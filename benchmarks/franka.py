@@ -28,10 +28,10 @@ import numpy as np
 from agents.franka.adapter import FrankaAdapter
 from agents.franka.arm import FrankaArm
 from agents.franka.config import ArmConfig, pose_matrix
+from lab.franka_sim import FrankaSim, SimPart
 from runtime.bus.config import BusConfig, free_port
 from runtime.bus.messages import Command, Message, Status
 from runtime.bus.session import ZenohBus
-from tests.support.franka_sim import FrankaSim, SimPart
 
 REPO = Path(__file__).resolve().parent.parent
 MOVED_M = 0.001

@@ -68,7 +68,7 @@ from hmi.asr.detector import (
 )
 from hmi.asr.recognizer import Recognizer
 from hmi.audio import PcmSource, read_wav
-from tests.support import speechgen
+from lab import speechgen
 
 # The frozen held-out set's espeak-ng variants and languages, never drawn; its other
 # voices are shifted beyond PITCH_LIMIT.

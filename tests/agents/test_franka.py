@@ -24,8 +24,8 @@ from agents.franka.arm import ConnectionLost, FrankaArm, MotionError  # noqa: E4
 from agents.franka.config import ArmConfig, pose_matrix  # noqa: E402
 from agents.human import FinishGate, HumanProxy, ScriptedResponder  # noqa: E402
 from agents.protocol import Outcome  # noqa: E402
+from lab.franka_sim import FrankaSim, Mount, SimPart, free_loopback_address  # noqa: E402
 from runtime.bus.messages import Command, Knowledge  # noqa: E402
-from tests.support.franka_sim import FrankaSim, Mount, SimPart, free_loopback_address  # noqa: E402
 from tests.support.processes import CELL, Monitor, wait_until  # noqa: E402
 
 pytestmark = pytest.mark.franka

@@ -14,8 +14,8 @@ pytest.importorskip("franky")
 pytest.importorskip("franky_sim")
 
 from agents.franka.config import ArmConfig  # noqa: E402
+from lab.franka_sim import FrankaSim, Mount, SimPart, free_loopback_address  # noqa: E402
 from runtime.exec.journal import DONE, replay  # noqa: E402
-from tests.support.franka_sim import FrankaSim, Mount, SimPart, free_loopback_address  # noqa: E402
 from tests.support.processes import REPO, SHOPFLOOR, endpoint  # noqa: E402
 
 pytestmark = [pytest.mark.franka, pytest.mark.slow]

@@ -1,7 +1,7 @@
 """The chaos suite: the multi-process topology of the README on loopback (`shopfloor
 router`, `shopfloor run`, `shopfloor sim-agents`), one fault class per test, every moment
 drawn from a seeded `random.Random`, every process killed by pid when the test ends
-(tests/support/chaos.py). Each run must end with the goal reached, or with a clean refusal
+(lab/chaos.py). Each run must end with the goal reached, or with a clean refusal
 naming the fault, and every plan step physically executed exactly once, counted from the
 agents' own journals, never from the daemon's.
 
@@ -20,8 +20,7 @@ from typing import Any
 import pytest
 
 from agents.journal import journal_file
-from runtime.exec.journal import DONE, PLAN, REJECTED, START, STATUS
-from tests.support.chaos import (
+from lab.chaos import (
     KNOWLEDGE_FAULTS,
     MUTATIONS,
     Cluster,
@@ -35,6 +34,7 @@ from tests.support.chaos import (
     router_down,
     two_daemons,
 )
+from runtime.exec.journal import DONE, PLAN, REJECTED, START, STATUS
 
 pytestmark = [pytest.mark.slow, pytest.mark.chaos]
 SEED = 20240611  # one base seed; each test offsets it, so every run can be replayed

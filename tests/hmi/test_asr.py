@@ -13,8 +13,8 @@ import pytest
 from hmi.asr import VOSK_MODEL_ENV, command_for
 from hmi.asr.recognizer import Recognizer, make_recognizer
 from hmi.audio import PcmSource
+from lab import speechgen
 from runtime.errors import ShopfloorError
-from tests.support import speechgen
 from tests.support.processes import SHOPFLOOR
 
 

@@ -16,8 +16,8 @@ from hmi.audio import DirectorySink, PcmSource
 from hmi.node import SpeechResponder, directory_input
 from hmi.phrasing import Phrasebook
 from hmi.tts import Pyttsx3Speaker
+from lab import speechgen
 from runtime.bus.messages import Command
-from tests.support import speechgen
 from tests.support.processes import CELL
 
 pytestmark = pytest.mark.slow

@@ -13,8 +13,8 @@ import pytest
 from hmi.asr.detector import FinishDetector, features, load_detector
 from hmi.asr.recognizer import Recognizer, make_recognizer
 from hmi.audio import PcmSource, read_wav
+from lab import speechgen
 from runtime.errors import ShopfloorError
-from tests.support import speechgen
 from tools import train_finish_detector as training
 
 NOISY = speechgen.Condition(16.0, 50.0, "none", 2)

@@ -16,8 +16,8 @@ from hmi.node import SpeechResponder, directory_input
 from hmi.phrasing import Phrasebook, order_request
 from hmi.responders import build_responder
 from hmi.tts import Pyttsx3Speaker
+from lab import speechgen
 from runtime.bus.messages import Command
-from tests.support import speechgen
 from tests.support.processes import CELL, Monitor
 
 VOICE = speechgen.Voice("flite", "slt", 1.0)

@@ -13,8 +13,8 @@ import wave
 
 import pytest
 
+from lab.speechgen import some_voices, synthesize
 from tests.support.processes import REPO, SHOPFLOOR, endpoint, wait_until
-from tests.support.speechgen import some_voices, synthesize
 
 pytestmark = pytest.mark.slow
 

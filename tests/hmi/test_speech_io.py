@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.support import speechgen
+from lab import speechgen
 from tests.support.processes import REPO, SHOPFLOOR, endpoint
 
 ALSA_CONF = Path("/usr/share/alsa/alsa.conf")

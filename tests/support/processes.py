@@ -9,38 +9,23 @@ import os
 import selectors
 import signal
 import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable
-from pathlib import Path
 
 import pytest
 
-from runtime.bus.config import free_port
+from lab import REPO, SHOPFLOOR
+from lab.loopback import claim_port as _free_port
+from lab.loopback import endpoint
 from runtime.bus.interface import Bus
 from runtime.bus.messages import Heartbeat, Message, Status
-from tests.support.franka_sim import claim
 
-REPO = Path(__file__).resolve().parents[2]
-# The CLI in a child process, independent of where the console script was installed.
-SHOPFLOOR = [sys.executable, "-c", "import sys; from runtime.cli import main; sys.exit(main())"]
+# The lab's names the tests import from here with the helpers below.
+__all__ = ["CELL", "REPO", "SHOPFLOOR", "Monitor", "_free_port", "endpoint", "read_line", "spawn",
+           "stop", "wait_until"]
+
 CELL = "testcell"
-
-def _free_port() -> int:
-    """A TCP port on 127.0.0.1 that nothing listens on now and that no other test got, in
-    this process or in another test run beside it: a port is claimed machine-wide while this
-    process lives (a router restarted by a chaos test leaves its port free for a moment, and
-    a run beside it must not take it)."""
-    for _ in range(100):
-        port = free_port()
-        if claim(f"port-{port}"):
-            return port
-    raise RuntimeError("no free loopback port found")
-
-
-def endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{port}"
 
 
 def wait_until(predicate: Callable[[], object], timeout: float, what: str) -> None:

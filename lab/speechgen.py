@@ -336,7 +336,7 @@ def tuning_finish_items() -> list[Item]:
             for j, condition in enumerate(TUNING_CONDITIONS)]
 
 
-CORPORA = Path(__file__).resolve().parents[1] / "corpora"
+CORPORA = Path(__file__).resolve().parents[1] / "tests" / "corpora"  # data the tests own
 HELD_OUT_MANIFEST = CORPORA / "held_out_v10.json"  # frozen; reported once (docs/speech.md)
 # The earlier held-out sets, tuning data now: v1 and v3-v9 were reported once each, v2 was
 # looked at during tuning.

@@ -30,6 +30,9 @@ from pathlib import Path
 from typing import Any
 
 from agents.journal import journal_file, read_executions
+from lab import REPO, SHOPFLOOR
+from lab.loopback import claim_port, endpoint
+from lab.raw_publisher import Forge, RawPublisher, bad_messages, wire
 from runtime.bus.config import BusConfig
 from runtime.cell.loader import load_cell
 from runtime.exec.journal import (
@@ -46,8 +49,6 @@ from runtime.exec.journal import (
 from runtime.exec.knowledge import KnowledgeBase
 from runtime.exec.recovery import restore
 from runtime.planning.task import goal_units, initial_state
-from tests.support.processes import REPO, SHOPFLOOR, _free_port, endpoint
-from tests.support.raw_publisher import Forge, RawPublisher, bad_messages, wire
 
 PAPER_CELL = "domains/paper_cell"
 TOPOLOGIES = ("router", "peer")
@@ -163,7 +164,7 @@ class Cluster:
         self.cycles, self.time_scale, self.max_seconds = cycles, time_scale, max_seconds
         self.agent_dir = tmp / "agents"
         self.journal = tmp / "daemon.journal"
-        self.endpoint = endpoint(_free_port())
+        self.endpoint = endpoint(claim_port())
         self.children: list[Child] = []
         self.router: Child | None = None
         self.agents: Child | None = None

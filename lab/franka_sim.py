@@ -11,7 +11,7 @@ nothing), and a "human hand": a spring force on the gripper toward a target sent
 process's stdin, which is how a COOPERATE guidance is injected into the simulator.
 
 Run the paper cell's two arms in one world by hand (see docs/franka.md):
-    python -m tests.support.franka_sim --arm 127.0.0.2:0,0,0,0 --arm 127.0.0.3:1,0,0,180 \
+    python -m lab.franka_sim --arm 127.0.0.2:0,0,0,0 --arm 127.0.0.3:1,0,0,180 \
         --part base_1:0.2,-0.4,0.12,0.04 --part ring_1:0.8,-0.4,0.115,0.03 --surface 0.5,0,0.1
 """
 
