@@ -1,7 +1,8 @@
 """Shared fixtures: free loopback ports, loopback bus configs, connected buses, a router.
 
-The helpers behind them live in `tests/support/` (processes, the in-memory bus, franky-sim,
-synthesized speech).
+The helpers behind them live in `tests/support/` (processes, the in-memory bus) and in `lab/`
+(claimed loopback ports, franky-sim, synthesized speech, the chaos harness), which the
+benchmarks and tools share.
 """
 
 from __future__ import annotations

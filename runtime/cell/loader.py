@@ -18,6 +18,7 @@ from runtime.cell.model import (
     DEFAULT_DURATIONS,
     OBSTACLE_SHAPES,
     TERMS,
+    AdapterChoice,
     Agent,
     AgentKind,
     Cell,
@@ -30,7 +31,7 @@ from runtime.cell.model import (
     Pin,
     Product,
 )
-from runtime.config import FieldReader, load_yaml
+from runtime.config import FieldReader, describe, load_yaml
 from runtime.errors import CellError
 
 
@@ -240,7 +241,7 @@ _TERMS_OF_OTHER_KIND = {AgentKind.HUMAN: {"F_I", "F_R", "R_R"}, AgentKind.ROBOT:
 def _agent(r: FieldReader, name: str, spec: dict, where: str, locations: dict,
            paths: dict) -> Agent:
     r.only(spec, {"kind", "payload", "strength", "reach", "base", "at", "knows", "requires",
-                  "risk", "reachability", "model", "urdf"}, where)
+                  "risk", "reachability", "model", "urdf", "adapter"}, where)
     kind = r.text(r.get(spec, "kind", where), f"{where}.kind")
     if kind not in AGENT_KINDS:
         raise r.fail(f"{where}.kind", f"unknown agent kind '{kind}' (allowed: robot, human)")
@@ -258,8 +259,9 @@ def _agent(r: FieldReader, name: str, spec: dict, where: str, locations: dict,
             raise r.fail(f"{where}.risk.{action}",
                          f"unknown action type (allowed: {', '.join(SOLO_ACTION_TYPES)})")
         risk[action] = r.number(gain, f"{where}.risk.{action}", minimum=0)
+    adapter = _adapter(r, spec["adapter"], f"{where}.adapter") if "adapter" in spec else None
     if kind == "human":
-        return Agent(name, kind, limit, at, risk=risk)
+        return Agent(name, kind, limit, at, risk=risk, adapter=adapter)
 
     reach = r.number(r.get(spec, "reach", where), f"{where}.reach", positive=True)
     base = r.mapping(spec.get("base", {}), f"{where}.base")
@@ -303,7 +305,27 @@ def _agent(r: FieldReader, name: str, spec: dict, where: str, locations: dict,
             raise r.fail(f"{where}.urdf", f"no such file: {path}")
         model = f"{path}#{frame}" if frame else str(path)
     return Agent(name, kind, limit, at, reach, position, rpy, model, knows, requires, risk,
-                 computed, given)
+                 computed, given, adapter=adapter)
+
+
+def _adapter(r: FieldReader, value: Any, where: str) -> AdapterChoice:
+    """`adapter: KIND` or `adapter: {kind: KIND, config: FILE, host: ADDRESS}`, the file
+    relative to the cell file. Whether KIND exists and fits the agent is the adapter table's
+    to say (agents/kinds.py), checked before any team is built."""
+    if isinstance(value, str):
+        return AdapterChoice(r.text(value, where))
+    if not isinstance(value, dict):
+        raise r.fail(where, f"expected an adapter kind (e.g. sim) or {{kind: KIND, config: "
+                     f"FILE, host: ADDRESS}}, got {describe(value)}")
+    r.only(value, {"kind", "config", "host"}, where)
+    kind = r.text(r.get(value, "kind", where), f"{where}.kind")
+    config = None
+    if "config" in value:
+        config = (Path(r.file).parent / r.text(value["config"], f"{where}.config")).resolve()
+        if not config.is_file():
+            raise r.fail(f"{where}.config", f"no such file: {config}")
+    host = r.text(value["host"], f"{where}.host") if "host" in value else None
+    return AdapterChoice(kind, str(config) if config else None, host)
 
 
 def _stage_kinds(products: dict[str, Product], parts: dict) -> dict[str, Product]:

@@ -86,6 +86,17 @@ class Product:
 
 
 @dataclass(frozen=True)
+class AdapterChoice:
+    """Which adapter stands for an agent when a team is built (`adapter:` in the cell file,
+    or `--franka` on the command line). agents/kinds.py holds the kinds and checks a choice
+    against them: this layer sits below the agents and only reads the field."""
+
+    kind: str
+    config: str | None = None  # the adapter's own file (absolute), e.g. a Franka arm file
+    host: str | None = None  # overrides the address that file gives
+
+
+@dataclass(frozen=True)
 class Agent:
     name: str
     kind: AgentKind
@@ -105,6 +116,7 @@ class Agent:
     mapped_reachability: dict[str, tuple[float, ...]] = field(default_factory=dict)
     # place -> the obstacles (or other robots) that lower its mapped D, where any do
     lowered_by: dict[str, tuple[str, ...]] = field(default_factory=dict)
+    adapter: AdapterChoice | None = None  # None: the default adapter of its kind
 
     @property
     def is_robot(self) -> bool:

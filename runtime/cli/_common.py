@@ -1,7 +1,8 @@
 """What several commands share.
 
-Opening a cell: the file checked, then capability maps applied where the cell asks for
-computed reachability (the only step that needs robot kinematics).
+Opening a cell: the file checked (its agents' adapters against agents/kinds.py), then
+capability maps applied where the cell asks for computed reachability (the only step that
+needs robot kinematics).
 
 Opening the bus: every command that opens a session takes `--bus FILE` (or an endpoint)
 and the same security options, `--secure DIR` (the folder `shopfloor pki init` wrote),
@@ -14,6 +15,7 @@ import argparse
 import dataclasses
 from pathlib import Path
 
+from agents.kinds import choices as adapter_choices
 from runtime import logs
 from runtime.bus.config import BusConfig, Security
 from runtime.bus.interface import Bus
@@ -37,8 +39,11 @@ def log_options(p: argparse.ArgumentParser) -> None:
 
 
 def open_cell(path: str | Path) -> Cell:
-    """The cell at `path` (a directory or its cell.yaml), ready for the cost model."""
+    """The cell at `path` (a directory or its cell.yaml), ready for the cost model. Its
+    agents' `adapter:` fields are checked against the adapter table here: the loader sits
+    below the agents, and a bad one is a bad cell file whatever the command."""
     cell = load_cell(path)
+    adapter_choices(cell)
     if not any(a.computed_reachability for a in cell.agents.values()):
         return cell
     from runtime.robots.capability import with_mapped_reachability  # loads pinocchio

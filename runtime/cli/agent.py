@@ -5,17 +5,10 @@ from __future__ import annotations
 import argparse
 import importlib
 
+from agents.kinds import KINDS
 from runtime import logs
 from runtime.cli._common import log_options, security, security_options
 from runtime.errors import ShopfloorError
-
-KINDS = {
-    "sim": "simulated arm (agents.sim): sleeps each action's duration, injects faults",
-    "franka": "Franka arm through libfranka (agents.franka.adapter)",
-    "human": "human worker proxy (agents.human): orders through a responder",
-}
-# The module whose `main(config, argv)` runs each kind.
-MODULES = {"sim": "agents.sim", "franka": "agents.franka.adapter", "human": "agents.human"}
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -23,11 +16,13 @@ def register(sub: argparse._SubParsersAction) -> None:
         "agent", help="run one agent adapter on the bus until SIGTERM",
         description="Run one agent adapter as a process: it takes commands on "
         "shopfloor/<cell>/agent/<id>/cmd, answers on .../status and heartbeats. Kinds: "
-        + "; ".join(f"{k}: {v}" for k, v in KINDS.items())
-        + ". Arguments after the config go to the kind (try: shopfloor agent sim "
-        "--config FILE --help).",
+        + "; ".join(f"{k.name}, for a {k.stands_for}: {k.description} ({k.module})"
+                    for k in KINDS.values())
+        + ". In a cell's own team (shopfloor run --sim-agents, shopfloor sim-agents) an "
+        "agent's `adapter:` in the cell file picks its kind. Arguments after the config go "
+        "to the kind (try: shopfloor agent sim --config FILE --help).",
     )
-    p.add_argument("kind", choices=sorted(KINDS), help="which adapter to run")
+    p.add_argument("kind", choices=list(KINDS), help="which adapter to run (the kinds above)")
     p.add_argument("--config", metavar="FILE",
                    help="agent YAML (required): cell, agent, bus, heartbeat_period and kind "
                    "options")
@@ -57,7 +52,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     logs.bind(cell=known.cell, agent=known.agent)  # named on each of its JSON log lines
     # Import only the requested kind: franka pulls in hardware bindings the others avoid.
     try:
-        module = importlib.import_module(MODULES[args.kind])
+        module = importlib.import_module(KINDS[args.kind].module)
     except ImportError as err:
         raise ShopfloorError(f"agent kind {args.kind!r} is not available: {err}") from err
     return int(module.main(config, rest))

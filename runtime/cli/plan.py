@@ -8,6 +8,7 @@ import logging
 import math
 from pathlib import Path
 
+from agents.kinds import choices as adapter_choices
 from runtime.cell.model import Cell
 from runtime.cli._common import open_cell, positive_int
 from runtime.errors import ShopfloorError
@@ -80,9 +81,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_validate(args: argparse.Namespace) -> int:
     cell = open_cell(args.cell)
+    adapters = {name: kind.name for name, (kind, _) in adapter_choices(cell).items()}
     summary = {
         "cell": cell.name, "file": cell.source, "valid": True,
         "agents": {a.name: a.kind for a in cell.agents.values()},
+        "adapters": adapters,
         "locations": list(cell.locations), "paths": list(cell.paths),
         "parts": {k: p.weight for k, p in cell.parts.items()},
         "supply": {k: list(p.supply) for k, p in cell.parts.items()},
@@ -99,6 +102,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
     print(f"  agents     {len(cell.agents)} ({_count(robots, 'robot')}, "
           f"{_count(len(cell.agents) - robots, 'human')}): "
           f"{', '.join(cell.agents)}")
+    print(f"  adapters   {', '.join(f'{name} {kind}' for name, kind in adapters.items())}")
     print(f"  places     {len(cell.locations)} locations, {len(cell.paths)} paths")
     parts = [f"{k} {p.weight:g} kg at {' or '.join(p.supply)}" for k, p in cell.parts.items()]
     print(f"  parts      {', '.join(parts)}")

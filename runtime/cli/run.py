@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING
 from runtime import logs
 from runtime.bus.messages import ACTION_ID
 from runtime.bus.session import ZenohBus
-from runtime.cell.model import Cell
+from runtime.cell.model import AdapterChoice, Cell
 from runtime.cli._common import bus_config as _bus_config
 from runtime.cli._common import bus_options as _bus_options
 from runtime.cli._common import http_address, http_options, open_cell, positive_int
@@ -56,15 +56,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cycles", type=positive_int, default=1,
                    help="production cycles: the cell's goal N times over (default 1)")
     p.add_argument("--sim-agents", action="store_true",
-                   help="start simulated arms and a scripted worker in this process")
+                   help="start the cell's agents in this process, each as the adapter kind "
+                   "its `adapter:` in the cell file names (default: simulated arms and a "
+                   "scripted worker; kinds: `shopfloor agent --help`)")
     p.add_argument("--time-scale", type=float, default=0.02,
                    help="multiply the cell's action durations (default 0.02: a fast rehearsal)")
     p.add_argument("--inject", action="append", default=[], metavar="AGENT:KIND:K",
                    help="fault for a simulated agent's K-th command: fail, hang, crash, silent "
                    "(e.g. robot1:fail:2); repeatable")
     p.add_argument("--franka", action="append", default=[], metavar="ROBOT=CONFIG[@HOST]",
-                   help="with --sim-agents: drive ROBOT through libfranka with this adapter "
-                   "config (e.g. robot1=deploy/franka_robot1.yaml@127.0.0.2); repeatable. "
+                   help="with --sim-agents: drive ROBOT through libfranka with this arm "
+                   "file (e.g. robot1=deploy/franka_robot1.yaml@127.0.0.2), as `adapter: "
+                   "{kind: franka, config: FILE, host: HOST}` in the cell file would; "
+                   "repeatable. "
                    "Use --time-scale 1: real arms take real time")
     p.add_argument("--human", choices=("scripted", "console", "speech", "screen"),
                    default="scripted",
@@ -144,6 +148,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("sim-agents", help="run simulated arms and scripted workers for a cell",
                        description="The --sim-agents team of `shopfloor run` as its own "
                        "process, so it survives a daemon restart. Runs until SIGTERM. Each "
+                       "agent is the adapter kind its `adapter:` in the cell file names "
+                       "(default: a simulated arm per robot, a scripted worker). Each "
                        "agent keeps its own execution journal, so after its restart it "
                        "answers for what it did and never runs an action twice.")
     p.add_argument("cell")
@@ -326,14 +332,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         raise ShopfloorError("--inject, --franka and --human need --sim-agents (the in-process team)")
     if args.audio_in and args.human != "speech":
         raise ShopfloorError("--audio-in goes with --human speech")
-    franka = {}
-    for spec in args.franka:
-        robot, sep, rest = spec.partition("=")
-        config, _, host = rest.partition("@")
-        if not sep or robot not in cell.agents or not cell.agents[robot].is_robot:
-            raise ShopfloorError(f"--franka {spec!r}: expected ROBOT=CONFIG[@HOST] for a robot "
-                                 "of the cell")
-        franka[robot] = (config, host or None)
+    adapters = _franka(args.franka, cell)
     if args.quiet:
         logging.getLogger("run").setLevel(logging.WARNING)
     options = RunOptions(cycles=args.cycles, computed=args.computed, planner=args.planner,
@@ -345,7 +344,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     terminal, log_file = _worker_terminal(args, options.journal or default_journal(cell))
     try:
         with _stderr_to(log_file):
-            report = _run_daemon(args, cell, options, terminal, franka, faults)
+            report = _run_daemon(args, cell, options, terminal, adapters, faults)
     finally:
         if terminal is not None:
             terminal.close()
@@ -358,8 +357,22 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0 if report["goal_reached"] else 4
 
 
+def _franka(specs: list[str], cell: Cell) -> dict[str, AdapterChoice]:
+    """`--franka ROBOT=CONFIG[@HOST]`: the cell file's `adapter: {kind: franka, config:
+    CONFIG, host: HOST}` for ROBOT, given on the command line."""
+    adapters = {}
+    for spec in specs:
+        robot, sep, rest = spec.partition("=")
+        config, _, host = rest.partition("@")
+        if not sep or not config or robot not in cell.agents or not cell.agents[robot].is_robot:
+            raise ShopfloorError(f"--franka {spec!r}: expected ROBOT=CONFIG[@HOST] for a robot "
+                                 "of the cell")
+        adapters[robot] = AdapterChoice("franka", config, host or None)
+    return adapters
+
+
 def _run_daemon(args: argparse.Namespace, cell: Cell, options: RunOptions,
-                terminal: WorkerTerminal | None, franka: dict, faults: dict) -> dict:
+                terminal: WorkerTerminal | None, adapters: dict, faults: dict) -> dict:
     """The daemon's life: lock, bus, dashboard, team, run; its report as JSON."""
     from agents.team import start_team, stop_team
     from runtime.exec.daemon import Daemon
@@ -400,7 +413,7 @@ def _run_daemon(args: argparse.Namespace, cell: Cell, options: RunOptions,
                     # by the daemon, and the agents run it as given. Their own execution
                     # journals sit beside the daemon's, so a resumed run asks agents that
                     # remember what they did.
-                    team = start_team(cell, team_bus, faults=faults, franka=franka,
+                    team = start_team(cell, team_bus, faults=faults, adapters=adapters,
                                       responder=_responder(args, cell, terminal),
                                       journal_dir=daemon.journal_path.parent / "agents")
                 say(f"bus: {config.describe()}; waiting for {len(cell.agents)} agents")

@@ -1,9 +1,11 @@
 """The paper cell run by the daemon with both robots on franky-sim (libfranka protocol) and a
-scripted worker: the same `shopfloor run` that drives simulated arms drives Franka arms."""
+scripted worker: the same `shopfloor run` that drives simulated arms drives Franka arms, one
+chosen on the command line (`--franka`), the other by its `adapter:` in the cell file."""
 
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 from pathlib import Path
@@ -32,12 +34,17 @@ def test_paper_cell_with_two_franka_arms(tmp_path: Path, free_port):
              SimPart("ring_1", tuple(c2.locations["storage_2"].grasp[:3, 3]), 0.03)]
     mounts = [Mount(host1, tuple(c1.base[:3, 3]), 0.0), Mount(host2, tuple(c2.base[:3, 3]), 180.0)]
     journal = tmp_path / "franka.journal"
+    cell = tmp_path / "cell.yaml"
+    paper = (REPO / "domains/paper_cell/cell.yaml").read_text()
+    cell.write_text(paper.replace("  robot2:\n    kind: robot\n", "  robot2:\n    kind: robot\n"
+                                  f"    adapter: {{kind: franka, config: {DEPLOY / 'franka_robot2.yaml'}, "
+                                  f"host: {host2}}}\n"))
+    assert cell.read_text() != paper
     with FrankaSim(mounts=mounts, parts=parts,
                    surfaces=[(workspace[0], workspace[1], workspace[2] - 0.02)]):
         run = subprocess.run(
-            [*SHOPFLOOR, "run", "domains/paper_cell", "--sim-agents", "--time-scale", "2",
+            [*SHOPFLOOR, "run", str(cell), "--sim-agents", "--time-scale", "2",
              "--franka", f"robot1={DEPLOY / 'franka_robot1.yaml'}@{host1}",
-             "--franka", f"robot2={DEPLOY / 'franka_robot2.yaml'}@{host2}",
              "--listen", endpoint(free_port()), "--journal", str(journal), "--json"],
             cwd=REPO, capture_output=True, text=True, timeout=600,
             env={**os.environ, "PYTHONUNBUFFERED": "1"})
@@ -52,3 +59,6 @@ def test_paper_cell_with_two_franka_arms(tmp_path: Path, free_port):
     learned = [d for r in replay(journal) if r["kind"] == DONE for d in r["data"]["learned"]]
     assert learned and learned[0]["item"] == "base_pose_at_workspace"
     assert len(learned[0]["value"]) == 7  # the pose where robot2 ended, x y z + quaternion
+    # Read back from robot2's arm over its workspace, not drawn by a simulated arm (which
+    # learns agents.sim.learned_pose, 17 cm off): the cell file's adapter was the Franka one.
+    assert math.dist(learned[0]["value"][:2], c2.locations["workspace"].grasp[:2, 3]) < 0.05
