@@ -41,7 +41,9 @@ class Seat:
 
 
 @dataclass(frozen=True)
-class Kind:
+class AdapterKind:
+    """One row of the table."""
+
     name: str
     module: str  # its `main(config, argv)` runs one adapter as a process
     description: str  # one line, for --help and the docs
@@ -88,18 +90,18 @@ def _franka(seat: Seat) -> Adapter:
     return FrankaAdapter(seat.bus, arm, seat.heartbeat_period, journal=seat.journal)
 
 
-KINDS: dict[str, Kind] = {k.name: k for k in (
-    Kind("sim", "agents.sim", "simulated arm: sleeps each action's duration, injects faults",
+KINDS: dict[str, AdapterKind] = {k.name: k for k in (
+    AdapterKind("sim", "agents.sim", "simulated arm: sleeps each action's duration, injects faults",
          AgentKind.ROBOT, _sim),
-    Kind("franka", "agents.franka.adapter", "Franka arm through libfranka (franky)",
+    AdapterKind("franka", "agents.franka.adapter", "Franka arm through libfranka (franky)",
          AgentKind.ROBOT, _franka, config="its arm file, e.g. deploy/franka_robot1.yaml"),
-    Kind("human", "agents.human", "human worker proxy: orders through a responder",
+    AdapterKind("human", "agents.human", "human worker proxy: orders through a responder",
          AgentKind.HUMAN, _human),
 )}
 DEFAULT = {AgentKind.ROBOT: "sim", AgentKind.HUMAN: "human"}  # an agent without `adapter:`
 
 
-def _check(file: str, where: str, agent_kind: AgentKind, choice: AdapterChoice) -> Kind:
+def _check(file: str, where: str, agent_kind: AgentKind, choice: AdapterChoice) -> AdapterKind:
     """The row `choice` names, if it can stand for an agent of `agent_kind` with what it
     was given; else a CellError naming `file` and the field `where`."""
     kind = KINDS.get(choice.kind)
@@ -121,7 +123,7 @@ def _check(file: str, where: str, agent_kind: AgentKind, choice: AdapterChoice) 
 
 
 def choices(cell: Cell, overrides: Mapping[str, AdapterChoice] | None = None
-            ) -> dict[str, tuple[Kind, AdapterChoice]]:
+            ) -> dict[str, tuple[AdapterKind, AdapterChoice]]:
     """Each agent's adapter: from `overrides` (the command line's, e.g. --franka), else its
     `adapter:` in the cell file, else its kind's default; every one checked."""
     out = {}

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from agents.kinds import DEFAULT, KINDS, Kind, Seat, choices
+from agents.kinds import DEFAULT, KINDS, AdapterKind, Seat, choices
 from agents.protocol import Adapter
 from agents.sim import Fault, SimArm
 from agents.team import start_team, stop_team
@@ -127,7 +127,7 @@ def _instant(seat: Seat) -> Adapter:
 
 
 def test_a_new_kind_is_one_row(tmp_path, bus, capsys, monkeypatch) -> None:
-    monkeypatch.setitem(KINDS, "instant", Kind("instant", "agents.sim", "an arm done at once",
+    monkeypatch.setitem(KINDS, "instant", AdapterKind("instant", "agents.sim", "an arm done at once",
                                                AgentKind.ROBOT, _instant))
     path = _cell(tmp_path, "instant")
     assert main(["validate", str(path)]) == 0
