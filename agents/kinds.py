@@ -91,12 +91,13 @@ def _franka(seat: Seat) -> Adapter:
 
 
 KINDS: dict[str, AdapterKind] = {k.name: k for k in (
-    AdapterKind("sim", "agents.sim", "simulated arm: sleeps each action's duration, injects faults",
-         AgentKind.ROBOT, _sim),
+    AdapterKind("sim", "agents.sim",
+                "simulated arm: sleeps each action's duration, injects faults",
+                AgentKind.ROBOT, _sim),
     AdapterKind("franka", "agents.franka.adapter", "Franka arm through libfranka (franky)",
-         AgentKind.ROBOT, _franka, config="its arm file, e.g. deploy/franka_robot1.yaml"),
+                AgentKind.ROBOT, _franka, config="its arm file, e.g. deploy/franka_robot1.yaml"),
     AdapterKind("human", "agents.human", "human worker proxy: orders through a responder",
-         AgentKind.HUMAN, _human),
+                AgentKind.HUMAN, _human),
 )}
 DEFAULT = {AgentKind.ROBOT: "sim", AgentKind.HUMAN: "human"}  # an agent without `adapter:`
 
