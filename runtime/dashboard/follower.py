@@ -25,7 +25,7 @@ STATE_TIMEOUT_S = 1.0  # how long a state query waits for the daemon
 TOKEN_TIMEOUT_S = 0.5  # how long a liveliness query waits
 # events after which the state answer has news (positions, counts, orders)
 NEWS = frozenset({"done", "replan", "control", "paused", "resumed", "agent_out", "agent_in",
-                  "late", "lost", "back", "finished"})
+                  "late", "lost", "back", "finished", "ban", "unban"})
 
 
 class Follower:

@@ -86,7 +86,7 @@ class CellView:
         self._agents: dict[str, dict[str, Any]] = {
             name: {"name": name, "kind": str(a.kind), "state": "unknown", "action": None,
                    "what": None, "progress": None, "beat_at": None, "heartbeat_age": None,
-                   "out_of_service": False, "location": a.at, "holding": None}
+                   "out_of_service": False, "location": a.at, "holding": None, "bans": []}
             for name, a in self.cell.agents.items()}
         self._plans: dict[int, dict[str, Any]] = {}
         self._actions: dict[str, dict[str, Any]] = {}
@@ -441,6 +441,21 @@ class CellView:
     def _event_back(self, ev: Event, data: dict, delta: dict) -> None:
         self._health(data.get("agent"), None, delta)
 
+    def _event_ban(self, ev: Event, data: dict, delta: dict) -> None:
+        a = self._agents.get(data.get("agent")) if isinstance(data.get("agent"), str) else None
+        if a is not None:
+            a["bans"] = [b for b in a["bans"] if (b.get("action"), b.get("place")) != (
+                data.get("action"), data.get("place"))] + [dict(data)]
+            delta.setdefault("agents", {})[data["agent"]] = dict(a)
+
+    def _event_unban(self, ev: Event, data: dict, delta: dict) -> None:
+        for place in data.get("places") or []:
+            a = self._agents.get(place[0]) if isinstance(place, list) and place else None
+            if a is not None:
+                a["bans"] = [b for b in a["bans"]
+                             if [b.get("agent"), b.get("action"), b.get("place")] != place]
+                delta.setdefault("agents", {})[place[0]] = dict(a)
+
     _event_reachable = _event_back
     _event_restarted = _event_back
 
@@ -591,8 +606,11 @@ class CellView:
         lost = set(state.get("lost") or ())
         unreachable = set(state.get("unreachable") or ())
         failing = set(state.get("failing") or ())
+        bans = [b for b in state.get("bans") or [] if isinstance(b, dict)]
         for name, a in self._agents.items():
             before = dict(a)
+            if "bans" in state:
+                a["bans"] = [b for b in bans if b.get("agent") == name]
             entry = given.get(name) if isinstance(given.get(name), dict) else {}
             a["health"] = ("lost" if name in lost else "unreachable" if name in unreachable
                            else "failing" if name in failing else None)

@@ -146,9 +146,8 @@ def test_a_second_daemon_for_the_cell_is_refused_naming_the_first(tmp_path) -> N
 
 # Damage that a valid seq and checksum hide, and that the daemon's journal alone cannot
 # show: only a cross-check with the agents could (their journals say otherwise).
+# (A status record emptied to data {} is refused now: replay applies status records too.)
 UNSEEN_WHEN_RESEALED = {
-    "empty status data": "a forgery with a valid checksum: recovery does not read status records, "
-    "so a status record emptied to data {} with a valid seq and checksum goes unnoticed",
     "flipped last result": "a forgery with a valid checksum: a recorded success turned into a "
     "failure, with nothing after it relying on it, is believed; resume does not ask the "
     "agents about recorded failures, so the step is done again",

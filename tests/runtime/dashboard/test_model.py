@@ -271,3 +271,15 @@ def test_a_run_that_did_not_reach_its_goal_says_so():
     assert view.snapshot()["daemon"]["detail"] == "finished: cancelled; goal NOT reached"
     view.apply(event("finished", 1000.0, reason="cancelled", goal_reached=True))
     assert view.snapshot()["daemon"]["detail"] == "finished: cancelled; goal reached"
+
+
+def test_a_ban_shows_on_its_agent_until_it_is_lifted():
+    view = CellView(CELL, Clock())
+    ban = {"agent": "robot1", "action": "move", "place": "path_1", "reason": "injected failure",
+           "stamp": 1000.0, "until_done": 12, "until": 1060.0}
+    view.apply(Event(cell=CELL.name, kind="ban", plan_version=1, data=ban, stamp=1000.0))
+    assert view.snapshot()["agents"]["robot1"]["bans"] == [ban]
+    assert view.snapshot()["agents"]["robot2"]["bans"] == []
+    view.apply(event("unban", 1001.0, places=[["robot1", "move", "path_1"]],
+                     why="lifted by an operator", by="op"))
+    assert view.snapshot()["agents"]["robot1"]["bans"] == []
