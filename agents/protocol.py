@@ -71,11 +71,15 @@ class Adapter:
         self.stopping = threading.Event()  # set by stop()/die(); long actions wait on it
         self._lock = threading.Lock()
         self._records: dict[str | None, Status] = {}
+        self._executions: dict[str, dict[str, Any]] = {}  # action id -> the step it names
         self._journal = ExecutionJournal(journal, self.agent_id) if journal is not None else None
         self._announce: list[Status] = []
         if self._journal is not None:
             for entry in self._journal.entries.values():
                 self._records[entry.action_id] = self._recorded(entry)
+                self._executions[entry.action_id] = {
+                    "action": entry.action, "args": list(entry.args),
+                    "agents": list(entry.agents), "finished": entry.finished}
             self._announce = [self._records[e.action_id] for e in self._journal.closed_out]
         self._received = 0
         self._queue: queue.Queue[Command | None] = queue.Queue()
@@ -216,6 +220,17 @@ class Adapter:
     def _answer(self, query: Query) -> None:
         if query.agent != self.agent_id:
             return
+        if query.run is not None:  # everything of that run: each status with its step
+            prefix = f"{query.run}-"
+            with self._lock:
+                mine = [(s, dict(self._executions[a])) for a, s in self._records.items()
+                        if a is not None and a.startswith(prefix) and a in self._executions]
+            for status, execution in mine:
+                self._send(dataclasses.replace(status, stamp=time.time(), execution=execution))
+            # the end of the answer, so the daemon need not wait for more
+            self._send(Status(cell=self.bus.cell, agent=self.agent_id, state="unknown",
+                              execution={"answered": len(mine), "run": query.run}))
+            return
         with self._lock:
             recorded = self._records.get(query.action_id)
         if recorded is None:
@@ -236,6 +251,8 @@ class Adapter:
                 count = self._received
                 # Reserve the id now so a duplicate arriving meanwhile is not run again.
                 self._records[cmd.action_id] = self._status(cmd, "accepted")
+                self._executions[cmd.action_id] = {"action": cmd.action, "args": list(cmd.args),
+                                                   "agents": list(cmd.agents), "finished": None}
         if recorded is not None:
             log.info("%s: duplicate command %s, re-sending its status", self.agent_id,
                      cmd.action_id)
@@ -319,6 +336,9 @@ class Adapter:
         # A journal that fails now cannot be helped: the truth still goes out on the bus.
         self._journaled(lambda j: j.end(cmd.action_id, final.state, final.reason, final.learned,
                                         final.evidence, final.interrupted))
+        with self._lock:
+            if cmd.action_id in self._executions:
+                self._executions[cmd.action_id]["finished"] = time.time()
         self._record(final)
 
     def _status(self, cmd: Command, state: str, **fields: Any) -> Status:

@@ -597,7 +597,26 @@ def journal_mutation(c: Cluster, rng: random.Random, how: str, reseal: bool = Fa
     return Result(name, 0, 1, verdict, [], end, [what, f"said: {last[0]}"])
 
 
+def rolled_back_tail(c: Cluster, rng: random.Random) -> Result:
+    """kill -9 the daemon mid-run and lose its journal's tail after a seeded `done` (a
+    disk that acknowledged writes it then lost, fsync'd dispatches included), then resume:
+    the agents' own records must fill the gap, so that nothing is executed twice or
+    behind the daemon's back, and nothing is lost."""
+    c.start()
+    d = c.daemon()
+    c.wait_records(lambda r: _done(r) >= rng.randint(5, 8), 60, "some actions done", d)
+    d.kill()
+    lines = c.journal.read_bytes().splitlines(keepends=True)
+    dones = [i for i, line in enumerate(lines) if json.loads(line)["kind"] == DONE]
+    keep = rng.choice(dones[1:-1] or dones)
+    c.journal.write_bytes(b"".join(lines[:keep + 1]))
+    what = f"kept {keep + 1} of {len(lines)} records (up to a done, {len(dones)} in all)"
+    end = c.finish(c.daemon("--resume"), timeout=90)
+    return Result("journal: rolled-back tail", 0, 1, c.verdict(end), [], end, [what])
+
+
 SCENARIOS: dict[str, Callable[[Cluster, random.Random], Result]] = {
+    "journal: rolled-back tail": rolled_back_tail,
     "daemon kill -9": daemon_kills,
     "agents kill -9": lambda c, rng: agents_restarts(c, rng, signal.SIGKILL),
     "agents SIGTERM": lambda c, rng: agents_restarts(c, rng, signal.SIGTERM),

@@ -52,7 +52,7 @@ FINAL_STATES = (ActionState.SUCCEEDED, ActionState.FAILED)
 MAX_MESSAGE_BYTES = 1 << 20
 MAX_DEPTH = 16
 # Ids (cell, agent, action, information item) are short names; anything longer is garbage.
-_ID_FIELDS = ("cell", "agent", "action_id", "item")
+_ID_FIELDS = ("cell", "agent", "action_id", "item", "run")
 
 
 def _names(enum: type[StrEnum]) -> tuple[str, ...]:
@@ -67,6 +67,14 @@ ACTION_ID = re.compile(r"\b(?P<run>r[0-9a-f]+)-v(?P<version>\d+)s(?P<index>\d+)\
 def action_id(run_id: str, version: int, index: int) -> str:
     """The id of step `index` of plan `version` of run `run_id` (see `ACTION_ID`)."""
     return f"{run_id}-v{version}s{index}"
+
+
+def parse_action_id(aid: str) -> tuple[str, int, int]:
+    """(run id, plan version, step index) of an action id; ValueError if it is none."""
+    m = ACTION_ID.fullmatch(aid)
+    if m is None:
+        raise ValueError(f"not an action id: {aid!r}")
+    return m["run"], int(m["version"]), int(m["index"])
 
 
 class BusMessageError(ShopfloorError):
@@ -181,10 +189,18 @@ class Command(Message):
 
 @dataclass(kw_only=True)
 class Query(Message):
-    """Asks an adapter to re-send its last status for `action_id` (after a daemon restart)."""
+    """Asks an adapter to re-send its last status for `action_id` (after a daemon restart),
+    or, with `run` (and no action id), one status for every action of that run it has
+    recorded, each with the step it executed (`Status.execution`): how a restarted daemon
+    takes up what its own journal lost."""
 
     type: ClassVar[str] = "query"
     agent: str
+    run: str | None = None
+
+    def validate(self) -> None:
+        if self.run is not None and self.action_id is not None:
+            raise BusMessageError("query: give an action_id or a run, not both")
 
 
 @dataclass(kw_only=True)
@@ -203,6 +219,7 @@ class Status(Message):
     learned: list[dict[str, Any]] = field(default_factory=list)
     evidence: dict[str, Any] | None = None
     interrupted: bool = False
+    execution: dict[str, Any] | None = None  # answering a run query: action, args, agents
 
     def validate(self) -> None:
         if self.state not in tuple(ActionState):

@@ -254,6 +254,7 @@ class Daemon:
             d.record(J.RESUME, {"run_id": self.run_id, **who})
             self._say(f"resumed run {self.run_id} from {self.journal_path}: "
                       f"{len(d.executed)} actions recorded, {len(d.in_flight)} in flight")
+            d.reconcile(timeout=self.cell.execution.heartbeat_timeout)
             d.query_in_flight(timeout=self.cell.execution.heartbeat_timeout)
             d.replan("resume", f"restart with {len(d.in_flight)} actions still running")
             return

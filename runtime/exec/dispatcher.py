@@ -53,6 +53,7 @@ from runtime.bus.messages import (
     Role,
     Status,
     action_id,
+    parse_action_id,
 )
 from runtime.cell.actions import NO_INFO, bindings, ground
 from runtime.errors import PlanningError
@@ -150,6 +151,8 @@ class Dispatcher:
         self._items = kb.items()
         self._outbox: list[tuple[PlanStep, list[tuple[str, Command]]]] = []  # not sent yet
         self._wanted: list[tuple[str, str, bool]] = []  # replan triggers not acted on yet
+        self._recovering: dict[str, dict[str, Status]] | None = None  # while reconciling
+        self._answered: set[str] = set()  # agents whose account of the run is complete
         self._answers: deque[dict[str, Any]] = deque(maxlen=ANSWERS_KEPT)  # to controls
         self._job: QuickJob | None = None  # a plan being made; nothing new leaves meanwhile
         self._job_for: dict[str, Any] = {}  # what that plan answers: trigger, detail, ...
@@ -546,12 +549,7 @@ class Dispatcher:
     def _prepare(self, step: PlanStep) -> list[tuple[str, Command]]:
         """Record a step as in flight and build its commands (one per participant)."""
         aid = action_id(self._run_id, self._run.version, step.index)
-        cell = self._kb.cell
-        # The one place durations are scaled: an adapter runs a command's duration as given.
-        duration = cell.duration(step.action) * self._time_scale
-        timeout = duration * cell.execution.timeout_factor + self._hb_timeout
-        if any(self._finishes.is_worker(agent) for agent in step.agents):
-            timeout = cell.execution.human_timeout + self._hb_timeout  # a person's seconds
+        duration, timeout = self._duration(step), self._timeout(step)
         details = command_details(self._kb, step)
         roles = {step.agents[0]: Role.PARTNER, step.agents[1]: Role.LEAD} if \
             step.action == "cooperate" else {step.agents[0]: Role.LEAD}
@@ -563,6 +561,16 @@ class Dispatcher:
             cell=self._bus.cell, action_id=aid, plan_version=self._run.version, agent=agent,
             action=step.action, args=list(step.args), agents=list(step.agents), role=role,
             duration=duration, timeout=timeout, details=details)) for agent, role in roles.items()]
+
+    def _duration(self, step: PlanStep) -> float:
+        # The one place durations are scaled: an adapter runs a command's duration as given.
+        return self._kb.cell.duration(step.action) * self._time_scale
+
+    def _timeout(self, step: PlanStep) -> float:
+        e = self._kb.cell.execution
+        if any(self._finishes.is_worker(agent) for agent in step.agents):
+            return e.human_timeout + self._hb_timeout  # a person's seconds
+        return self._duration(step) * e.timeout_factor + self._hb_timeout
 
     def _query(self, flight: Flight, agents: list[str] | tuple[str, ...]) -> None:
         for agent in agents:
@@ -622,6 +630,8 @@ class Dispatcher:
         aid = st.action_id or ""
         if st.agent not in self._kb.cell.agents:
             return self._impostor(st, f"status from {st.agent!r}, not an agent of the cell")
+        if st.execution is not None:
+            return self._on_execution(st)
         owners = self._run.dispatched.get(aid)
         if owners is not None and st.agent not in owners:
             return self._impostor(st, f"status for {aid} from {st.agent}, but it was "
@@ -1124,6 +1134,109 @@ class Dispatcher:
         are to be asked about (`query_in_flight`)."""
         self._noise.restore(self._run.refused, self._run.security)
         self._finishes.restore(self._run.evidence)
+
+    def reconcile(self, timeout: float) -> None:
+        """After a restart, before anything is dispatched: ask every agent what it has
+        recorded of this run, and take up what the journal does not hold (a tail the disk
+        lost, fsync'd dispatches included): a success is applied, a failure recorded, a
+        step still running goes back into flight, and plan versions go on past any an agent
+        has seen, so no action id is given twice. Each is journaled as its dispatch and its
+        end, in the order the agents finished them."""
+        self._recovering, self._answered = {}, set()
+        asked = set(self._kb.cell.agents) - self._kb.lost
+        for agent in sorted(asked):
+            self._bus.publish(self._bus.keys.cmd(agent), Query(
+                cell=self._bus.cell, agent=agent, run=self._run_id))
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and not self._stop.is_set() and \
+                not asked <= self._answered:
+            self._on_tick()
+            self._drain(timeout=0.05)
+        if asked - self._answered:
+            self._say(f"no full account of this run from {', '.join(sorted(asked - self._answered))}"
+                      f" within {timeout:g} s: going on with what the journal and the others "
+                      "say", "warning")
+        found, self._recovering = self._recovering, None
+        if found:
+            self._take_up(found)
+
+    def _on_execution(self, st: Status) -> None:
+        """An agent's record of an action of this run, answering `reconcile`'s question;
+        only one the journal does not know is of use."""
+        aid = st.action_id or ""
+        if self._recovering is not None and not aid and st.execution.get("run") == self._run_id:
+            self._answered.add(st.agent)  # its account is complete
+            return
+        try:
+            ours = parse_action_id(aid)[0] == self._run_id
+        except ValueError:
+            ours = False
+        known = aid in self._run.dispatched and aid not in self._run.flights
+        if self._recovering is None or known or not ours:
+            return self._noise.ignored(J.STATUS, {"action_id": aid, "agent": st.agent,
+                                                  "state": st.state, "ignored": True,
+                                                  "recovered": False})
+        if st.agent not in (st.execution or {}).get("agents", []):
+            return self._impostor(st, f"{st.agent} answers for {aid} it took no part in")
+        self._recovering.setdefault(aid, {})[st.agent] = st
+
+    def _take_up(self, found: dict[str, dict[str, Status]]) -> None:
+        def finished(statuses: dict[str, Status]) -> float:
+            stamps = [s.execution.get("finished") for s in statuses.values() if s.execution]
+            return max((t for t in stamps if isinstance(t, int | float)), default=float("inf"))
+
+        ids = sorted(found, key=lambda a: finished(found[a]))
+        versions = [parse_action_id(a)[1] for a in ids]
+        if max(versions) > self._run.version:  # ids of those versions are spoken for
+            self._record(J.PLAN, {"plan_version": max(versions), "trigger": "reconciled",
+                                  "detail": f"{len(ids)} action(s) the journal had lost, as "
+                                  "the agents recorded them", "cost": 0.0, "steps": []})
+        for aid in ids:
+            self._take_up_one(aid, found[aid])
+
+    def _take_up_one(self, aid: str, statuses: dict[str, Status]) -> None:
+        lead = next(iter(statuses.values()))
+        e = lead.execution or {}
+        _, version, index = parse_action_id(aid)
+        step = PlanStep(index, str(e.get("action")), tuple(e.get("args", [])),
+                        tuple(e.get("agents", [])), 0.0)  # the agents record no cost
+        states = {a: statuses[a].state if a in statuses else None for a in step.agents}
+        flight = self._run.flights.get(aid)  # in flight when the journal ends: it knows it
+        if flight is not None:
+            step = flight.step
+        succeeded = all(s == ActionState.SUCCEEDED for s in states.values())
+        problem = None
+        if succeeded and self._kb.unmet(step):
+            problem = "it does not fit the journal's state"
+        for st in statuses.values():
+            if problem is None and succeeded and self._finishes.is_worker(st.agent):
+                problem = self._finishes.recovered(st)
+        if problem is not None:
+            self._say(f"{aid} ({describe(step)}): its agents say it succeeded, but {problem}: "
+                      "not taken up", "warning")
+            return self._noise.refuse(f"recovered {aid}: {problem}", security=False,
+                                      msg_type="status", action_id=aid)
+        if flight is None:
+            self._record(J.DISPATCH, {"action_id": aid, "plan_version": version, "index": index,
+                                      "action": step.action, "args": list(step.args),
+                                      "agents": list(step.agents), "cost": 0.0,
+                                      "timeout": self._timeout(step), "recovered": True})
+            flight = self._run.flights[aid]
+        for st in statuses.values():  # what each said, as a live status would be journaled
+            self._record(J.STATUS, {
+                "action_id": aid, "agent": st.agent, "state": st.state,
+                "reason": st.reason and short(st.reason), "plan_version": flight.plan_version,
+                "ignored": False, "learned": st.learned, "progress": None, "recovered": True,
+                **({"evidence": st.evidence} if self._finishes.is_worker(st.agent) and
+                   st.evidence else {}),
+                **({"interrupted": True} if st.interrupted else {})}, sync=False)
+        if succeeded:
+            self._finish(flight, ActionState.SUCCEEDED, "recovered from its agents' records")
+        elif any(s == ActionState.FAILED for s in states.values()):
+            self._finish(flight, ActionState.FAILED, "recovered from its agents' records: "
+                         + "; ".join(s.reason or "failed" for s in statuses.values()))
+        else:
+            self._say(f"{aid} ({describe(step)}): still running, as its agents say: in flight")
 
     def query_in_flight(self, timeout: float) -> None:
         """After a restart: ask each agent about the actions the journal shows in flight

@@ -59,6 +59,16 @@ class FinishCheck:
             except EvidenceError:
                 continue  # journal check reports it
 
+    def recovered(self, st: Status) -> str | None:
+        """Why a worker's success the daemon's journal lost (its tail) does not count, or
+        None (its nonce is then spent): the delivery's record was lost with it, so the
+        finish is checked against the delivery it names itself."""
+        try:
+            self._delivered[(st.action_id or "", st.agent)] = own_delivery(st.evidence)
+        except EvidenceError as err:
+            return f"a finish without valid evidence: {err}"
+        return self.refusal(st)
+
     def refusal(self, st: Status) -> str | None:
         """Why a worker's succeeded status does not count, or None (its nonce is then
         spent). Statuses of robots, and any other state, are not this check's."""
@@ -73,6 +83,14 @@ class FinishCheck:
         if problem is None:
             self._used.add(finish.nonce)
         return problem
+
+
+def own_delivery(evidence: Any) -> Delivery:
+    """The delivery a finish names (for a finish whose delivery record was lost)."""
+    if not isinstance(evidence, dict):
+        raise EvidenceError("no evidence")
+    return Delivery.parse({"kind": DELIVERED, **{k: evidence.get(k) for k in (
+        "nonce", "channel", "delivered")}})
 
 
 def journal_problems(cell: Cell, records: list[dict[str, Any]], file: str) -> list[str]:
@@ -96,6 +114,8 @@ def journal_problems(cell: Cell, records: list[dict[str, Any]], file: str) -> li
                     problems.append(f"{where}: {err}")
             elif data.get("state") == ActionState.SUCCEEDED and not data.get("late"):
                 try:
+                    if data.get("recovered"):  # its delivery was in the journal's lost tail
+                        delivered[key] = own_delivery(evidence)
                     finish = Finish.parse(evidence)
                 except EvidenceError as err:
                     problems.append(f"{where}: {data['agent']}'s finish of {key[0]}: {err}")

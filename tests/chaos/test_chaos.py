@@ -31,6 +31,7 @@ from lab.chaos import (
     fresh_run,
     journal_mutation,
     knowledge_run,
+    rolled_back_tail,
     router_down,
     two_daemons,
 )
@@ -162,6 +163,14 @@ def test_a_damaged_journal_is_refused_on_resume(tmp_path, request, how, reseal) 
     with cluster(tmp_path) as c:
         result = play(c, journal_mutation, 8, how, reseal)
     assert not result.verdict.problems, "\n".join(result.verdict.problems + result.notes)
+
+
+@pytest.mark.parametrize("seed", [3, 11])
+def test_a_journal_tail_lost_is_taken_up_from_the_agents_records(tmp_path, seed) -> None:
+    with cluster(tmp_path) as c:
+        result = play(c, rolled_back_tail, seed)
+    check(result, tmp_path)
+    assert not result.verdict.twice and not result.verdict.lost
 
 
 def test_the_verdict_sees_what_the_daemon_did_not(tmp_path) -> None:
