@@ -612,11 +612,11 @@ def rolled_back_tail(c: Cluster, rng: random.Random) -> Result:
     c.journal.write_bytes(b"".join(lines[:keep + 1]))
     what = f"kept {keep + 1} of {len(lines)} records (up to a done, {len(dones)} in all)"
     end = c.finish(c.daemon("--resume"), timeout=90)
-    return Result("journal: rolled-back tail", 0, 1, c.verdict(end), [], end, [what])
+    return Result("rolled-back journal tail", 0, 1, c.verdict(end), [], end, [what])
 
 
 SCENARIOS: dict[str, Callable[[Cluster, random.Random], Result]] = {
-    "journal: rolled-back tail": rolled_back_tail,
+    "rolled-back journal tail": rolled_back_tail,
     "daemon kill -9": daemon_kills,
     "agents kill -9": lambda c, rng: agents_restarts(c, rng, signal.SIGKILL),
     "agents SIGTERM": lambda c, rng: agents_restarts(c, rng, signal.SIGTERM),

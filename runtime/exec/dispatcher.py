@@ -80,6 +80,8 @@ HOLDING_EVERY = 10.0  # s between the lines that say who the daemon is waiting f
 QUICK_LIMIT = 1.0  # s: the budget of the plan adopted at once (anytime replanning)
 ANSWERS_KEPT = 20  # answers to controls the state keeps, for senders that missed the event
 TICK_EVERY = 0.25  # s: the longest wait of the loop between two calls of `on_tick`
+KNOWLEDGE_EVERY = 0.25  # s: knowledge updates that come within it are taken up together
+KNOWLEDGE_REPLAN_EVERY = 2.0  # s: at most one replan for knowledge alone this often
 Say = Callable[..., None]  # say(message, level="info"), level "info", "warning" or "error"
 
 
@@ -151,6 +153,13 @@ class Dispatcher:
         self._items = kb.items()
         self._outbox: list[tuple[PlanStep, list[tuple[str, Command]]]] = []  # not sent yet
         self._wanted: list[tuple[str, str, bool]] = []  # replan triggers not acted on yet
+        self._knowledge: dict[tuple[str, str], tuple[Knowledge, int]] = {}  # this batch's
+        self._knowledge_replan = -KNOWLEDGE_REPLAN_EVERY  # monotonic: the last one for it
+        self._knowledge_due = 0.0  # monotonic: when the pending knowledge is taken up
+        self._knowledge_taken = -KNOWLEDGE_EVERY  # monotonic: when it last was
+        # per agent, the items a cost of it depends on: a change of any other costs nothing
+        self._costed = {n: frozenset(a.requires.values()) for n, a in kb.cell.agents.items()
+                        if a.is_robot}
         self._recovering: dict[str, dict[str, Status]] | None = None  # while reconciling
         self._answered: set[str] = set()  # agents whose account of the run is complete
         self._answers: deque[dict[str, Any]] = deque(maxlen=ANSWERS_KEPT)  # to controls
@@ -291,6 +300,11 @@ class Dispatcher:
     def _replan_if_wanted(self) -> None:
         if not self._wanted or self._job is not None:  # a plan being made: its turn first
             return
+        if all(t == "knowledge" for t, _, _ in self._wanted) and \
+                time.monotonic() < self._knowledge_replan + KNOWLEDGE_REPLAN_EVERY:
+            return  # the current plan stays valid: dispatch it meanwhile, replan once later
+        if any(t == "knowledge" for t, _, _ in self._wanted):
+            self._knowledge_replan = time.monotonic()
         wanted = self._wanted
         self._wanted = []
         trigger, detail, _ = wanted[0]
@@ -816,18 +830,32 @@ class Dispatcher:
             return self._noise.refuse(f"knowledge of {short(k.item, 60)!r}, an item no agent of "
                                       "the cell knows or requires", security=False,
                                       msg_type=k.type, agent=k.agent)
-        old = self._kb.values.get((k.agent, k.item))
-        changed = k.known != (("knows", k.agent, k.item) in self._kb.state)
-        data = {"agent": k.agent, "item": k.item, "known": k.known, "value": k.value,
-                "source": short(k.source, 120)}
-        if changed or (k.value is not None and k.value != old):
-            self._record(J.KNOWLEDGE, data, sync=False)
-        else:  # nothing new: a repeat, journaled within the budget for such
-            self._noise.ignored(J.KNOWLEDGE, data)
-        self._emit("knowledge", agent=k.agent, item=k.item, known=k.known, changed=changed)
-        if changed:
-            verb = "learned" if k.known else "lost"
-            self._want("knowledge", f"{k.agent} {verb} {k.item} ({data['source']})", True)
+        key = (k.agent, k.item)
+        if not self._knowledge:  # at once, unless taken up less than KNOWLEDGE_EVERY ago:
+            self._knowledge_due = self._knowledge_taken + KNOWLEDGE_EVERY  # then together
+        _, count = self._knowledge.pop(key, (k, 0))
+        self._knowledge[key] = (k, count + 1)  # the last word counts
+
+    def _take_knowledge(self) -> None:
+        """What agents said they know within the last KNOWLEDGE_EVERY: one record per item
+        that changed (its last word, and how many updates it sums), so a flood of updates
+        is a few records a second; a change of what any cost depends on asks for a replan."""
+        pending, self._knowledge = self._knowledge, {}
+        self._knowledge_taken = time.monotonic()
+        for (agent, item), (k, count) in pending.items():
+            old = self._kb.values.get((agent, item))
+            changed = k.known != (("knows", agent, item) in self._kb.state)
+            data = {"agent": agent, "item": item, "known": k.known, "value": k.value,
+                    "source": short(k.source, 120), **({"updates": count} if count > 1 else {})}
+            if changed or (k.value is not None and k.value != old):
+                self._record(J.KNOWLEDGE, data, sync=False)
+            else:  # nothing new: a repeat, journaled within the budget for such
+                self._noise.ignored(J.KNOWLEDGE, data)
+            self._emit("knowledge", agent=agent, item=item, known=k.known, changed=changed,
+                       updates=count)
+            if changed and item in self._costed.get(agent, ()):
+                verb = "learned" if k.known else "lost"
+                self._want("knowledge", f"{agent} {verb} {item} ({data['source']})", True)
 
     def _on_order(self, o: Order) -> None:
         """An order on the `order` key: an `order_add` control by its older name."""
@@ -1019,24 +1047,30 @@ class Dispatcher:
 
     def _drain(self, timeout: float) -> None:
         """Handle what is queued: the first event waits up to `timeout`, then up to
-        MAX_BATCH more for at most BATCH_SECONDS, stopping at once if the journal fails."""
+        MAX_BATCH more for at most BATCH_SECONDS, stopping at once if the journal fails;
+        then take up the batch's knowledge."""
         try:
             msg = self._events.get(timeout=timeout)
         except queue.Empty:
-            return
-        self._handle(msg)
-        end = time.monotonic() + BATCH_SECONDS
-        for _ in range(MAX_BATCH):
-            if self._journal.fault is not None or time.monotonic() > end:
-                return
-            try:
-                msg = self._events.get_nowait()
-            except queue.Empty:
-                return
+            msg = None
+        if msg is not None:
             self._handle(msg)
+            end = time.monotonic() + BATCH_SECONDS
+            for _ in range(MAX_BATCH):
+                if self._journal.fault is not None or time.monotonic() > end:
+                    break
+                try:
+                    msg = self._events.get_nowait()
+                except queue.Empty:
+                    break
+                self._handle(msg)
+        if self._knowledge and self._journal.fault is None and \
+                time.monotonic() >= self._knowledge_due:
+            self._take_knowledge()
 
     def _idle(self) -> bool:
-        return not self._run.flights and not self._run.pending and self._job is None
+        return not self._run.flights and not self._run.pending and self._job is None \
+            and not self._knowledge  # news not taken up yet may change the plan
 
     def _cycle(self) -> None:
         """One turn of the loop after dispatching: hear what came, watch the clock, take up
@@ -1050,6 +1084,13 @@ class Dispatcher:
     def run(self, deadline: float) -> str:
         """Dispatch and react until done; returns the reason it stopped. Time paused does
         not count against `deadline`."""
+        try:
+            return self._loop(deadline)
+        finally:  # what agents said last is journaled, however the run ends
+            if self._knowledge and self._journal.fault is None:
+                self._take_knowledge()
+
+    def _loop(self, deadline: float) -> str:
         while not self._stop.is_set():
             if self._journal.fault is not None:
                 ended = self._hold_journal(deadline)

@@ -153,10 +153,11 @@ def test_knowledge_that_brings_no_better_plan_keeps_the_plan(tmp_path):
         assert finish(d) == "goal reached"
         d.close()
     assert d.version == 1 and d.replans == []
-    assert [k["changed"] for k in log.of("knowledge")] == [True, False]
-    (replanned,) = records(tmp_path, REPLAN)
-    assert replanned["trigger"] == "knowledge" and replanned["outcome"] == "kept"
-    assert [e["outcome"] for e in log.of("replan")] == ["kept"]
+    # both in one batch: taken up as one change, its last word, summing two updates
+    assert [(k["changed"], k["updates"]) for k in log.of("knowledge")] == [(True, 2)]
+    # robot1 needs no such pose for anything it does: no cost depends on it, no replanning
+    assert records(tmp_path, REPLAN) == [] and log.of("replan") == []
+    assert ("knows", "robot1", "base_pose_at_workspace") in d.kb.state
     assert any(e.step.action == "cooperate" for e in d.executed)
 
 

@@ -143,10 +143,10 @@ def test_knowledge_toggled_4000_times_at_once_makes_a_few_replans_and_resumes(tm
     # The daemon handles queued events for at most BATCH_SECONDS, then replans once for all
     # of them; what comes meanwhile waits for that plan. So a few replans, each taking in
     # many changes: how many replans depends on the machine's speed, not on the messages.
-    events = [r["events"] for r in replans]
-    assert len(replans) <= 10 and events[0] > 1000, events
-    assert sum(events) >= 3999, events  # every change (the first toggle changes nothing)
-    assert len(records(journal, KNOWLEDGE)) == 4000
+    assert len(replans) <= 10, replans
+    # journaled compactly: one record per batch, its last word and how many updates it sums
+    knowledge = records(journal, KNOWLEDGE)
+    assert len(knowledge) <= 20 and sum(k.get("updates", 1) for k in knowledge) == 4000
     assert not any(e.step.action == "cooperate" for e in d.executed)
     cell = d.kb.cell
     kb = KnowledgeBase(cell, initial_state(cell), goal_units(cell))
