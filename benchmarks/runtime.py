@@ -159,10 +159,10 @@ def anytime_isolated(full: float) -> dict:
     """Quick phase and background against single-phase replanning, from one failure state."""
     from runtime.cell.loader import load_cell
     from runtime.exec.anytime import Background, Problem, QuickJob
-    from runtime.exec.dispatcher import cost_place
     from runtime.exec.knowledge import KnowledgeBase
     from runtime.exec.replan import replan
     from runtime.planning import solve as solving
+    from runtime.planning.plan import cost_place
     from runtime.planning.schedule import precedence
 
     cell = load_cell(REPO / "domains" / "five_agents")

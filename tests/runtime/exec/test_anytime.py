@@ -17,12 +17,13 @@ from runtime.cell.loader import load_cell
 from runtime.cli.journal import verdict
 from runtime.exec.anytime import Background, Problem, QuickJob
 from runtime.exec.daemon import Daemon, RunOptions
-from runtime.exec.dispatcher import Dispatcher, cost_place, new_run_id
+from runtime.exec.dispatcher import Dispatcher, new_run_id
 from runtime.exec.journal import PLAN, PROOF, Journal, replay
 from runtime.exec.knowledge import KnowledgeBase
 from runtime.exec.replan import Improvement, improvement, valid_from
 from runtime.exec.run_state import RunState
 from runtime.planning import solve as solving
+from runtime.planning.plan import cost_place
 from runtime.planning.solve import gap_closed, solve
 from runtime.signals import Shutdown
 from tests.runtime.exec.scripted import EventLog, ScriptedTeam, paper_cell

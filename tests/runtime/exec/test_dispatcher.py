@@ -9,8 +9,8 @@ from collections import Counter
 import pytest
 
 from runtime.bus.messages import ActionState, Event, Knowledge, Order, Status
-from runtime.exec.dispatcher import cost_place
 from runtime.exec.journal import DISPATCH, DONE, GOAL, PLAN, REJECTED, REPLAN, STATUS, replay
+from runtime.planning.plan import cost_place
 from tests.runtime.exec.scripted import (
     EventLog,
     ScriptedTeam,

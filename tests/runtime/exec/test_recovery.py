@@ -144,7 +144,8 @@ def test_knowledge_and_orders_are_replayed_from_the_journal(tmp_path):
     assert kb.state == d.kb.state and ("knows", "robot2", "base_pose_at_workspace") in kb.state
     # the knowledge and the order arrived together: one replan answered both
     assert history.replans == d.replans and history.version == d.version == 2
-    assert "(and 1 more: order)" in d.replans[0]["detail"]
+    detail = d.replans[0]["detail"]
+    assert "(and 1 more: " in detail and "order" in detail and "knowledge" in detail
     assert history.flights == {} and len(history.executed) == len(d.executed)
 
 

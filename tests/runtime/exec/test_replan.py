@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import json
 
-from runtime.exec.dispatcher import cost_place
 from runtime.exec.knowledge import KnowledgeBase
 from runtime.exec.replan import Decision, ReplanOutcome, replan
+from runtime.planning.plan import cost_place
 from runtime.planning.task import goal_units, initial_state
 from tests.runtime.exec.scripted import paper_cell
 
