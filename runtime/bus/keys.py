@@ -10,7 +10,9 @@ from runtime.cell.ids import KEY_SPECIALS, id_problem
 from runtime.errors import ShopfloorError
 
 ROOT = "shopfloor"
-__all__ = ["KEY_SPECIALS", "ROOT", "Keys", "check_id"]
+# A factory's own keys live under a root of their own, so no cell name can reach them.
+FACTORY_ROOT = "shopfloor-factory"
+__all__ = ["FACTORY_ROOT", "KEY_SPECIALS", "ROOT", "FactoryKeys", "Keys", "check_id"]
 
 
 def check_id(kind: str, value: str) -> str:
@@ -66,6 +68,10 @@ class Keys:
         of service."""
         return f"{self.prefix}/control"
 
+    def quote(self) -> str:
+        """The queryable that answers a factory's call for quotes for an order."""
+        return f"{self.prefix}/quote"
+
     def all_status(self) -> str:
         """Every agent's statuses: what the dispatcher follows."""
         return self.status("*")
@@ -101,12 +107,65 @@ class Keys:
             return chunks[2]
         if len(chunks) == 2 and chunks[0] == "knowledge":
             return "knowledge"
-        if len(chunks) == 1 and chunks[0] in ("plan", "events", "order", "control", "state"):
+        if len(chunks) == 1 and chunks[0] in ("plan", "events", "order", "control", "state",
+                                                "quote"):
             return chunks[0]
         return None
 
     def everything(self) -> str:
         """Every key of the cell, for monitors and recorders."""
+        return f"{self.prefix}/**"
+
+
+class FactoryKeys:
+    """Key expressions of one factory: its coordinator's, all under
+    `shopfloor-factory/<factory>/`, and the cells' own keys it reaches across cells."""
+
+    def __init__(self, factory: str) -> None:
+        self.factory = check_id("factory", factory)
+        self.prefix = f"{FACTORY_ROOT}/{factory}"
+
+    def order(self) -> str:
+        """The coordinator's queryable that takes an order for the factory."""
+        return f"{self.prefix}/order"
+
+    def state(self) -> str:
+        """The coordinator's queryable that answers its state (orders, quotes, cells)."""
+        return f"{self.prefix}/state"
+
+    def events(self) -> str:
+        """The coordinator's stream: quotes, assignments, refusals, moves."""
+        return f"{self.prefix}/events"
+
+    def coordinator(self, holder: str) -> str:
+        """The liveliness token of the factory's one coordinator."""
+        return f"{self.prefix}/coordinator/{check_id('coordinator', holder)}"
+
+    def coordinators(self) -> str:
+        return f"{self.prefix}/coordinator/*"
+
+    @staticmethod
+    def cell_daemons() -> str:
+        """Every cell daemon's liveliness token on the bus (`shopfloor/<cell>/daemon/<who>`)."""
+        return f"{ROOT}/*/daemon/*"
+
+    @staticmethod
+    def cell_quotes() -> str:
+        """Every cell's quote queryable: one call for quotes reaches them all."""
+        return f"{ROOT}/*/quote"
+
+    @staticmethod
+    def cell_events() -> str:
+        """Every cell daemon's monitor stream."""
+        return f"{ROOT}/*/events"
+
+    @staticmethod
+    def cell_of(key: str) -> str | None:
+        """The cell a cell key (`shopfloor/<cell>/...`) belongs to, or None."""
+        chunks = key.split("/")
+        return chunks[1] if len(chunks) > 2 and chunks[0] == ROOT else None
+
+    def everything(self) -> str:
         return f"{self.prefix}/**"
 
 

@@ -27,7 +27,7 @@ from runtime.errors import ShopfloorError
 # not named here is listed after these, alphabetically.
 ORDER = ("validate", "costs", "plan", "pddl", "run", "sim-agents", "status", "watch",
          "dashboard", "report", "pause", "resume", "cancel", "order", "service", "journal",
-         "router", "pki", "agent", "console", "screen", "hmi", "say", "hear", "enroll",
+         "router", "factory", "pki", "agent", "console", "screen", "hmi", "say", "hear", "enroll",
          "capability")
 CELL_HELP = ("the cell: its folder (holding cell.yaml, e.g. domains/paper_cell) or the YAML "
              "file itself")

@@ -46,6 +46,25 @@ def open_cell(path: str | Path) -> Cell:
     return with_mapped_reachability(cell)
 
 
+def factory_option(p: argparse.ArgumentParser) -> None:
+    """--factory FACTORY: the `cell` argument names a cell of that factory."""
+    p.add_argument("--factory", metavar="FACTORY",
+                   help="CELL is the name of a cell of this factory (its factory.yaml or "
+                   "folder): the cell as the factory names it, run as a member of the factory "
+                   "(it answers calls for quotes)")
+
+
+def cell_of(args: argparse.Namespace) -> Cell:
+    """The cell `args.cell` names: a path, or with --factory a cell of that factory (a cell
+    file may be a factory's cell more than once, under other names)."""
+    if not getattr(args, "factory", None):
+        return open_cell(args.cell)
+    from runtime.factory.model import load_factory
+
+    entry = load_factory(args.factory).cell_of(args.cell)
+    return dataclasses.replace(open_cell(entry.dir), name=entry.name)
+
+
 def tls_default(endpoint: str, secure: bool) -> str:
     """A default endpoint, as tls/ when the session is secure."""
     return "tls/" + endpoint.partition("/")[2] if secure else endpoint

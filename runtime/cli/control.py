@@ -12,13 +12,10 @@ from __future__ import annotations
 import argparse
 import getpass
 import json
-import queue
 import socket
-import time
-from typing import Any
 
-from runtime.bus.interface import Bus
-from runtime.bus.messages import Control, ControlCommand, Event
+from runtime.bus.exchange import exchange
+from runtime.bus.messages import Control, ControlCommand
 from runtime.cell.model import Cell
 from runtime.cli._common import bus_options, open_bus, open_cell
 from runtime.errors import NoDaemonError, ShopfloorError
@@ -63,8 +60,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "an id (o1, o2, ...) and replans for it.")
     osub = p.add_subparsers(dest="verb", required=True)
     add = osub.add_parser("add", help="add COUNT parts of KIND at location AT",
-                          description="Add an order; prints the id the daemon gave it.")
-    add.add_argument("cell")
+                          description="Add an order; prints the id the daemon gave it. "
+                          "Given a factory (its factory.yaml or folder) instead of a cell, "
+                          "the order goes to the factory's coordinator, which gives it to the "
+                          "cell that quotes it best (no AT: each cell delivers where the "
+                          "factory file says); prints where it went and why, or why no cell "
+                          "can make it (exit 1).")
+    add.add_argument("cell", help="the cell, or a factory (docs/factory.md)")
     add.add_argument("kind", nargs="?", help="part kind (or --kind)")
     add.add_argument("at", nargs="?", help="location (or --at)")
     add.add_argument("--kind", dest="kind_opt", metavar="KIND", help="part kind")
@@ -112,6 +114,15 @@ def cmd_simple(args: argparse.Namespace) -> int:
 
 
 def cmd_order_add(args: argparse.Namespace) -> int:
+    from runtime.factory.model import is_factory
+
+    if is_factory(args.cell):  # to the factory: the coordinator picks the cell
+        from runtime.cli.factory import order_factory
+
+        if args.count < 1:
+            raise ShopfloorError(f"--count must be at least 1, got {args.count}")
+        return order_factory(args, _pick(args.kind, args.kind_opt, "kind"), args.count,
+                             _by(args))
     cell = open_cell(args.cell)
     kind, at = _pick(args.kind, args.kind_opt, "kind"), _pick(args.at, args.at_opt, "at")
     if kind not in cell.kinds():
@@ -187,31 +198,3 @@ def _send(args: argparse.Namespace, cell: Cell, control: Control) -> int:
     else:
         print(f"refused: {answer['reason']}")
     return 0 if answer["applied"] else 1
-
-
-def exchange(bus: Bus, control: Control, timeout: float) -> dict[str, Any] | None:
-    """Publish `control` and wait up to `timeout` s for the daemon's answer to it (the event,
-    or, should that not arrive, the daemon's state, which keeps the last answers)."""
-    events = bus.queue_subscribe([bus.keys.events()])
-    deadline = time.monotonic() + timeout
-    if not bus.wait_for_subscriber(bus.keys.control(), timeout=timeout):
-        return None
-    bus.publish(bus.keys.control(), control)
-    asked_at = time.monotonic()
-    while time.monotonic() < deadline:
-        try:
-            msg = events.get(timeout=min(0.5, max(0.0, deadline - time.monotonic())))
-        except queue.Empty:
-            msg = None
-        if isinstance(msg, Event) and msg.kind == "control" and _answers(msg.data, control):
-            return msg.data
-        if msg is None and time.monotonic() - asked_at > 1.0:  # the event may never come
-            state = bus.query_state(timeout=min(1.0, max(0.1, deadline - time.monotonic())))
-            for answer in (state or {}).get("controls") or []:
-                if _answers(answer, control):
-                    return answer
-    return None
-
-
-def _answers(data: dict[str, Any], control: Control) -> bool:
-    return data.get("stamp") == control.stamp and data.get("command") == control.command

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 from contextlib import ExitStack
 
+from runtime.cell.model import Cell
 from runtime.cli._common import bus_options, http_address, http_options, open_bus, open_cell
 from runtime.errors import ShopfloorError
 from runtime.signals import Shutdown
@@ -22,7 +24,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "cancel the run, add and remove orders and take agents out of service; /metrics "
         "for Prometheus on the same port. Several cells on one bus make a factory view at /. "
         "Runs until SIGTERM or Ctrl-C; prints the page's address on stdout.")
-    p.add_argument("cells", nargs="+", metavar="CELL", help="the cell(s) to follow")
+    p.add_argument("cells", nargs="*", metavar="CELL",
+                   help="the cell(s) to follow (with --factory: names of its cells, default all)")
+    p.add_argument("--factory", metavar="FACTORY",
+                   help="follow the cells of this factory (its factory.yaml or folder)")
     p.add_argument("--http", default=("127.0.0.1", 8080), type=http_address, metavar="HOST:PORT",
                    help="where to serve the page and /metrics (default 127.0.0.1:8080; port 0 "
                    "picks a free one)")
@@ -35,6 +40,18 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(handler=cmd_dashboard)
 
 
+def _cells(args: argparse.Namespace) -> list[Cell]:
+    if not args.factory:
+        if not args.cells:
+            raise ShopfloorError("dashboard: name at least one cell (or --factory FACTORY)")
+        return [open_cell(path) for path in args.cells]
+    from runtime.factory.model import load_factory
+
+    factory = load_factory(args.factory)
+    names = args.cells or list(factory.cells)
+    return [dataclasses.replace(open_cell(factory.cell_of(n).dir), name=n) for n in names]
+
+
 def cmd_dashboard(args: argparse.Namespace) -> int:
     from runtime.dashboard.auth import http_security
     from runtime.dashboard.server import DashboardServer
@@ -42,7 +59,7 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
     host, port = args.http
     guard, tls = http_security(host, "--http", args.secure, args.identity or "operator",
                                insecure_http=args.insecure_http)
-    cells = [open_cell(path) for path in args.cells]
+    cells = _cells(args)
     names = [c.name for c in cells]
     if len(set(names)) != len(names):
         raise ShopfloorError(f"a cell is given twice: {', '.join(names)}")

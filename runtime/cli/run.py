@@ -20,7 +20,14 @@ from runtime.bus.session import ZenohBus
 from runtime.cell.model import Cell
 from runtime.cli._common import bus_config as _bus_config
 from runtime.cli._common import bus_options as _bus_options
-from runtime.cli._common import http_address, http_options, open_cell, positive_int
+from runtime.cli._common import (
+    cell_of,
+    factory_option,
+    http_address,
+    http_options,
+    open_cell,
+    positive_int,
+)
 from runtime.cli._common import team_bus as _team_bus
 from runtime.cli._monitor import (
     STALE_S,
@@ -109,6 +116,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--read-only", action="store_true",
                    help="with --http: show the controls greyed out and refuse them")
     http_options(p)
+    factory_option(p)
     p.set_defaults(handler=cmd_run)
 
     p = sub.add_parser("status", help="ask a running daemon for its state",
@@ -157,6 +165,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="where each agent keeps its journal, <cell>.<agent>.journal "
                    "(default .shopfloor/agents)")
     _bus_options(p, identity="each agent's own identity")
+    factory_option(p)
     p.set_defaults(handler=cmd_sim_agents)
 
 
@@ -315,7 +324,12 @@ def _worker_terminal(args: argparse.Namespace, journal: Path) -> tuple[WorkerTer
 def cmd_run(args: argparse.Namespace) -> int:
     from runtime.exec.daemon import RunOptions, default_journal
 
-    cell = open_cell(args.cell)
+    cell = cell_of(args)
+    if args.factory:  # a factory's cell starts with its own cycles, then takes orders
+        from runtime.factory.model import load_factory
+
+        args.cycles = load_factory(args.factory).cell_of(args.cell).cycles
+        args.keep_running = True
     if not args.time_scale >= 0:
         raise ShopfloorError(f"--time-scale must be >= 0, got {args.time_scale}")
     faults = _faults(args.inject)
@@ -381,7 +395,7 @@ def _run_daemon(args: argparse.Namespace, cell: Cell, options: RunOptions,
     daemon = Daemon(cell, options, say=say,  # the lock first: a second daemon stops here
                     on_tick=Liveness(notifier, lambda: _progress(daemon)))
     say.bind(cell.name, daemon.run_id)
-    team, team_bus, server, report = [], None, None, None
+    team, team_bus, server, report, member = [], None, None, None, None
     try:
         with Shutdown() as stop, ZenohBus.open(config, cell.name) as bus:
             try:
@@ -391,6 +405,8 @@ def _run_daemon(args: argparse.Namespace, cell: Cell, options: RunOptions,
                     server = serve(bus, cell, *args.http, controls=not args.read_only,
                                    guard=http[0], tls=http[1])
                 daemon.attach(bus)
+                if args.factory:
+                    member = _join_factory(args, cell, bus, daemon, options)
                 if server is not None:
                     say(f"dashboard on {server.url}/ (metrics on {server.url}/metrics)")
                     server.guard.announce(logging.getLogger("run"), server.url, "dashboard ")
@@ -413,11 +429,30 @@ def _run_daemon(args: argparse.Namespace, cell: Cell, options: RunOptions,
                     team_bus.close()
                 if server is not None:
                     server.close()
+                if member is not None:
+                    member.close()
                 daemon.close()
     finally:
         daemon.close()
         notifier.close()
     return report
+
+
+def _join_factory(args: argparse.Namespace, cell: Cell, bus: ZenohBus, daemon: Daemon,
+                  options: RunOptions):
+    """Answer the factory's calls for quotes; a resumed run first gives back the orders the
+    factory moved away while it was down."""
+    from runtime.factory.member import FactoryMember
+    from runtime.factory.model import load_factory
+
+    member = FactoryMember(load_factory(args.factory), cell, bus, daemon.dispatcher,
+                           planner=options.planner, time_scale=options.time_scale)
+    if daemon.resuming:
+        moved = member.give_back(bus)
+        if moved:
+            logging.getLogger("run").warning("giving back %s: the factory moved them while "
+                                             "this cell was down", ", ".join(moved))
+    return member
 
 
 def report_lines(report: dict, plan_command: str) -> list[str]:
@@ -495,7 +530,7 @@ def cmd_watch(args: argparse.Namespace) -> int:
 def cmd_sim_agents(args: argparse.Namespace) -> int:
     from agents.team import start_team, stop_team
 
-    cell = open_cell(args.cell)
+    cell = cell_of(args)
     if args.time_scale is not None:
         logging.getLogger("sim-agents").warning(
             "--time-scale is ignored: the daemon's --time-scale already scales every "

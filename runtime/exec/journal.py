@@ -44,8 +44,15 @@ LATE = "late"  # a timed-out action's late success: its effects applied (or why 
 REJECTED = "rejected"  # a message refused, or a count of those not journaled
 CONTROL = "control"  # an operator's control honoured: pause, resume, cancel, order removed, ...
 PROOF = "proof"  # what a background search found about a plan version: proof, bound, better
+# The factory coordinator's journal (runtime/factory/coordinator.py) shares the format.
+FACTORY_ORDER = "factory_order"  # an order came to the factory
+QUOTES = "quotes"  # the quotes the cells answered for it
+OFFER = "offer"  # the order is being sent to a cell (written ahead of the control)
+ASSIGN = "assign"  # the cell took it: its own order id
+REFUSE = "refuse"  # no cell could make it, and why
+MOVE = "move"  # a lost cell's order not yet started, moved to another cell
 KINDS = (START, RESUME, END, DISPATCH, STATUS, KNOWLEDGE, PLAN, REPLAN, GOAL, DONE, LATE,
-         REJECTED, CONTROL, PROOF)
+         REJECTED, CONTROL, PROOF, FACTORY_ORDER, QUOTES, OFFER, ASSIGN, REFUSE, MOVE)
 
 _FIELDS = {"seq", "stamp", "kind", "data", "crc"}
 # Unsynced records are made durable at the latest after this many (group commit's bound).

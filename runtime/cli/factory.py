@@ -1,0 +1,256 @@
+"""`shopfloor factory validate | run | coordinator | status`: a factory of cells on a router mesh.
+
+Orders to a factory are `shopfloor order add FACTORY --kind K --count N` (runtime/cli/control.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from runtime.bus.config import BusConfig
+from runtime.bus.keys import FactoryKeys
+from runtime.bus.session import open_session
+from runtime.cli._common import http_address
+from runtime.errors import NoDaemonError, ShopfloorError
+from runtime.factory.model import Factory, load_factory
+from runtime.signals import Shutdown
+from runtime.systemd import Notifier
+
+FACTORY_HELP = "the factory: its folder (holding factory.yaml, e.g. domains/factory) or the file"
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("factory", help="a factory of cells: validate it, run it, ask its state",
+                       description="A factory file names its cells, the Zenoh routers of its "
+                       "mesh and which cells attach to which, the products it takes orders "
+                       "for and how orders are routed: to the cell whose own planner quotes "
+                       "the order best (docs/factory.md).")
+    fsub = p.add_subparsers(dest="verb", required=True)
+
+    v = fsub.add_parser("validate", help="check a factory file and every cell it names",
+                        description="Check the factory file field by field and load each "
+                        "cell it names; print a summary (exit 2 naming file and field when "
+                        "something is wrong).")
+    v.add_argument("factory", help=FACTORY_HELP)
+    v.add_argument("--json", action="store_true", help="the summary as JSON")
+    v.set_defaults(handler=cmd_validate)
+
+    r = fsub.add_parser(
+        "run", help="bring the whole factory up on this host (routers, cells, coordinator)",
+        description="Start the factory's routers (each a router-mode session on its own "
+        "endpoint, meshed by their connect lists), a daemon per cell with its own journal "
+        "(and with --sim-agents the cell's simulated team as its own process), the "
+        "coordinator, and with --http the factory view. A process that dies is started again "
+        "after --restart-delay (a daemon resumes from its journal). Runs until SIGTERM or "
+        "Ctrl-C, then stops every process it started.")
+    r.add_argument("factory", help=FACTORY_HELP)
+    r.add_argument("--sim-agents", action="store_true",
+                   help="simulated arms and scripted workers for every cell")
+    r.add_argument("--time-scale", type=float, default=0.02,
+                   help="multiply the cells' action durations (default 0.02; 0: instant)")
+    r.add_argument("--dir", metavar="DIR",
+                   help="where journals, bus files and logs go (default .shopfloor/factory/"
+                   "<factory>); an earlier run's folder is kept under a timestamped name")
+    r.add_argument("--resume", action="store_true",
+                   help="continue the runs recorded in --dir: every daemon and the coordinator "
+                   "resume from their journals")
+    r.add_argument("--http", metavar="HOST:PORT", type=http_address,
+                   help="serve the factory view (every cell's card) on HOST:PORT")
+    r.add_argument("--restart-delay", type=float, default=2.0, metavar="S",
+                   help="seconds before a process that died is started again (default 2)")
+    r.add_argument("--seconds", type=float, help="stop after this long (default: until a signal)")
+    r.add_argument("--json", action="store_true",
+                   help="print one JSON line with every process's pid and log once started")
+    r.set_defaults(handler=cmd_run)
+
+    c = fsub.add_parser(
+        "coordinator", help="the factory's coordinator: quotes, assignments, moves",
+        description="Take orders for the factory, call the cells that make the kind for "
+        "quotes, give each order to the best one and journal why; move a lost cell's orders "
+        "not yet started to other cells. One per factory (a lock beside the journal, a "
+        "token on the bus).")
+    c.add_argument("factory", help=FACTORY_HELP)
+    c.add_argument("--bus", metavar="FILE", help="bus config (default: a client of the "
+                   "routers the factory file gives the coordinator)")
+    c.add_argument("--journal", metavar="FILE",
+                   help="journal file (default .shopfloor/factory/<factory>/coordinator.journal)")
+    c.add_argument("--resume", action="store_true", help="continue the journal's orders")
+    c.set_defaults(handler=cmd_coordinator)
+
+    s = fsub.add_parser("status", help="the coordinator's state: cells, orders, quotes",
+                        description="Ask the factory's coordinator for its state: each cell "
+                        "(alive or not, its routers, its orders) and each order (where it "
+                        "went and why, the quotes, moves, progress). Exit 7 when no "
+                        "coordinator answers.")
+    s.add_argument("factory", help=FACTORY_HELP)
+    s.add_argument("--bus", metavar="FILE", help="bus config (default: a client of the "
+                   "coordinator's routers)")
+    s.add_argument("--timeout", type=float, default=3.0, help="wait this long for an answer, s")
+    s.add_argument("--json", action="store_true", help="the state as JSON")
+    s.set_defaults(handler=cmd_status)
+
+
+def cmd_validate(args: argparse.Namespace) -> int:
+    factory = load_factory(args.factory)
+    summary = {"factory": factory.name, "source": factory.source,
+               "routers": {n: {"listen": list(r.listen), "connect": list(r.connect)}
+                           for n, r in factory.routers.items()},
+               "cells": {n: {"dir": str(c.dir), "routers": list(c.routers), "cycles": c.cycles}
+                         for n, c in factory.cells.items()},
+               "coordinator": {"routers": list(factory.coordinator_routers)},
+               "products": factory.products,
+               "routing": {"choose": factory.routing.choose,
+                           "quote_timeout": factory.routing.quote_timeout}}
+    if args.json:
+        print(json.dumps(summary, indent=2))
+        return 0
+    print(f"factory {factory.name}: {len(factory.cells)} cells, {len(factory.routers)} "
+          f"routers, {len(factory.products)} products ({factory.source})")
+    for n, r in factory.routers.items():
+        print(f"  router {n}: {', '.join(r.listen)}"
+              + (f", meshed to {', '.join(r.connect)}" if r.connect else ""))
+    for n, c in factory.cells.items():
+        print(f"  cell {n}: {c.dir} via {', '.join(c.routers)}")
+    for kind, makers in factory.products.items():
+        print(f"  product {kind}: " + ", ".join(f"{c} (to {at})" for c, at in makers.items()))
+    print(f"  orders go to the {'cheapest' if factory.routing.choose == 'cost' else 'soonest'} "
+          f"quote within {factory.routing.quote_timeout:g} s")
+    return 0
+
+
+def default_dir(factory: Factory) -> Path:
+    return Path(".shopfloor/factory") / factory.name
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    from runtime.factory.mesh import Mesh
+
+    factory = load_factory(args.factory)
+    if not args.time_scale >= 0:
+        raise ShopfloorError(f"--time-scale must be >= 0, got {args.time_scale}")
+    log = logging.getLogger("factory")
+    mesh = Mesh(factory, args.factory, Path(args.dir) if args.dir else default_dir(factory),
+                sim_agents=args.sim_agents, time_scale=args.time_scale, resume=args.resume,
+                http=args.http, restart_delay=args.restart_delay, say=log.info)
+    notifier = Notifier.from_env()
+    until = time.monotonic() + args.seconds if args.seconds else None
+    with Shutdown() as stop:
+        try:
+            mesh.start()
+            if args.json:
+                print(json.dumps(mesh.describe()), flush=True)
+            else:
+                print(f"shopfloor factory {factory.name}: {len(factory.routers)} routers, "
+                      f"{len(factory.cells)} cells, logs in {mesh.run_dir / 'logs'}",
+                      flush=True)
+            notifier.ready(f"factory {factory.name} up")
+
+            def tended() -> bool:
+                mesh.tend()
+                return until is not None and time.monotonic() > until
+
+            stop.wait(until=tended)
+        finally:
+            notifier.stopping()
+            mesh.close()
+            notifier.close()
+    return 0
+
+
+def _config(args: argparse.Namespace, factory: Factory) -> BusConfig:
+    if args.bus:
+        return BusConfig.load(args.bus)
+    return factory.client_config(factory.coordinator_routers, f"{factory.source}: coordinator")
+
+
+def cmd_coordinator(args: argparse.Namespace) -> int:
+    from runtime.factory.coordinator import Coordinator
+
+    factory = load_factory(args.factory)
+    journal = Path(args.journal) if args.journal else default_dir(factory) / "coordinator.journal"
+    log = logging.getLogger("coordinator")
+    notifier = Notifier.from_env()
+    with Shutdown() as stop:
+        coordinator = Coordinator(factory, _config(args, factory), journal, resume=args.resume,
+                                  say=lambda msg, level="info": getattr(log, level)(msg))
+        try:
+            print(f"shopfloor factory coordinator {factory.name}: journal {journal}",
+                  flush=True)
+            notifier.ready(f"coordinator of {factory.name}")
+            stop.wait(until=notifier.pinging())
+        finally:
+            notifier.stopping()
+            coordinator.close()
+            notifier.close()
+    return 0
+
+
+def ask(config: BusConfig, key: str, timeout: float, payload: bytes | None = None
+        ) -> dict[str, Any] | None:
+    """The first JSON answer to a query on `key`, or None within `timeout`; an error answer
+    is raised as a ShopfloorError."""
+    session = open_session(config)
+    try:
+        for reply in session.get(key, payload=payload, timeout=timeout):
+            if reply.ok is None:
+                raise ShopfloorError(reply.err.payload.to_string())
+            data = json.loads(reply.ok.payload.to_bytes())
+            if isinstance(data, dict):
+                return data
+    finally:
+        session.close()
+    return None
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    factory = load_factory(args.factory)
+    state = ask(_config(args, factory), FactoryKeys(factory.name).state(), args.timeout)
+    if state is None:
+        raise NoDaemonError(f"no coordinator of factory {factory.name} answered within "
+                            f"{args.timeout:g} s")
+    if args.json:
+        print(json.dumps(state, indent=2))
+        return 0
+    for name, cell in state["cells"].items():
+        print(f"{name:<16} {'alive' if cell['alive'] else 'DOWN':<6} {cell['orders']} order(s)"
+              f"  via {', '.join(cell['routers'])}")
+    for o in state["orders"]:
+        where = f"-> {o['cell']} ({o['cell_order']})" if o["cell"] else ""
+        done = o.get("progress") or {}
+        print(f"{o['id']}: {o['count']} {o['kind']}: {o['state']} {where}"
+              + (f", {done.get('achieved')}/{done.get('units')} done" if done else "")
+              + (f"; moved from {', '.join(m['cell'] for m in o['moved'])}" if o["moved"]
+                 else "") + f"\n    {o['reason']}")
+    return 0
+
+
+def order_factory(args: argparse.Namespace, kind: str, count: int, by: str) -> int:
+    """`shopfloor order add FACTORY`: the coordinator's answer (exit 0 assigned, 1 refused,
+    7 no coordinator)."""
+    factory = load_factory(args.cell)
+    if args.at_opt or args.at:
+        raise ShopfloorError("an order to a factory names no location: each cell delivers "
+                             "where the factory file says")
+    config = BusConfig.load(args.bus) if args.bus else factory.client_config(
+        factory.coordinator_routers, f"{factory.source}: coordinator")
+    began = time.monotonic()
+    answer = ask(config, FactoryKeys(factory.name).order(), args.timeout,
+                 json.dumps({"kind": kind, "count": count, "by": by}).encode())
+    if answer is None:
+        raise NoDaemonError(f"no coordinator of factory {factory.name} answered within "
+                            f"{args.timeout:g} s")
+    answer["round_trip_s"] = round(time.monotonic() - began, 4)
+    if args.json:
+        print(json.dumps(answer, indent=2))
+    elif answer["state"] == "assigned":
+        print(f"order {answer['id']}: {count} {kind} -> {answer['cell']} as "
+              f"{answer['cell_order']}: {answer['reason']}")
+    else:
+        print(f"refused: {answer['reason']}", file=sys.stdout)
+    return 0 if answer["state"] == "assigned" else 1
