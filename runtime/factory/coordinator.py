@@ -152,8 +152,8 @@ class Coordinator:
     def _on_state_query(self, query: zenoh.Query) -> None:
         query.reply(query.key_expr, json.dumps(self.state(), allow_nan=False).encode())
 
-    def _emit(self, kind: str, **data: Any) -> None:
-        event = {"kind": kind, "factory": self.factory.name, "stamp": time.time(), **data}
+    def _emit(self, event_kind: str, **data: Any) -> None:
+        event = {**data, "event": event_kind, "factory": self.factory.name, "stamp": time.time()}
         self._events.append(event)
         self._publisher.put(json.dumps(event, allow_nan=False))
 
@@ -193,6 +193,9 @@ class Coordinator:
             order = self._new_order(kind, count, by)
             self._place(order, exclude=set())
             query.reply(query.key_expr, json.dumps(asdict(order)).encode())
+        except Exception as err:
+            query.reply_err(f"the coordinator failed: {type(err).__name__}: {err}".encode())
+            raise
         finally:
             query.drop()
 

@@ -1,0 +1,139 @@
+"""A factory brought up by `shopfloor factory run` on three meshed routers on loopback: orders
+go to the best quote, an order no cell can make is refused with the planner's reason, a lost
+cell's unstarted order moves and its started one waits for it, and a router going down
+leaves the cells that still have a path working. What was made is counted from the agents'
+own journals (tests/support/factory.py)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+
+import pytest
+import yaml
+
+from runtime.bus.messages import Control, ControlCommand
+from tests.support.factory import DOMAINS, FactoryRun, write_factory
+from tests.support.processes import SHOPFLOOR
+
+pytestmark = pytest.mark.slow
+
+
+def _heavy_seal(tmp_path):
+    """heavy_line with a 35 kg seal: nobody can carry it."""
+    data = yaml.safe_load((DOMAINS / "heavy_line" / "cell.yaml").read_text())
+    data["parts"]["seal"]["weight"] = 35.0
+    folder = tmp_path / "heavy_seal"
+    folder.mkdir()
+    (folder / "cell.yaml").write_text(yaml.safe_dump(data))
+    return str(folder)
+
+
+def _done(state, order_id):
+    order = next(o for o in state["orders"] if o["id"] == order_id)
+    return (order.get("progress") or {}).get("state") == "done"
+
+
+def test_orders_go_to_the_best_quote_and_impossible_ones_are_refused(tmp_path):
+    path = write_factory(tmp_path / "f", {"line_a": "paper_cell", "line_b": "paper_cell",
+                                          "pumps": _heavy_seal(tmp_path)})
+    with FactoryRun(path, tmp_path / "run") as run:
+        run.wait_ready()
+        first = run.order("finished_part", 2)
+        assert first["state"] == "assigned"
+        quotes = {q["cell"]: q for q in first["quotes"]}
+        assert set(quotes) == {"line_a", "line_b"} and all(q["able"] for q in quotes.values())
+        best = min(quotes.values(), key=lambda q: (q["marginal_cost"], q["completion_s"],
+                                                   q["cell"]))
+        assert first["cell"] == best["cell"] and "least cost" in first["reason"]
+        assert first["assigned_s"] < 5.0
+
+        refused = run.order("pump")
+        assert refused["state"] == "refused"
+        assert "no agent can lift part seal: it weighs 35 kg" in refused["reason"]
+        run.wait(lambda s: _done(s, first["id"]), 60, "the first order made")
+
+        # The CLI: the same through `shopfloor order add FACTORY` and `factory status`.
+        bus = ["--bus", run.info["coordinator_bus"]]
+        out = subprocess.run([*SHOPFLOOR, "order", "add", str(path), "--kind", "finished_part",
+                              *bus, "--json"], capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+        second = json.loads(out.stdout)
+        assert second["state"] == "assigned" and second["cell"] in ("line_a", "line_b")
+        out = subprocess.run([*SHOPFLOOR, "order", "add", str(path), "--kind", "pump", *bus],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 1 and "35 kg" in out.stdout
+        run.wait(lambda s: _done(s, second["id"]), 60, "the second order made")
+        out = subprocess.run([*SHOPFLOOR, "factory", "status", str(path), *bus, "--json"],
+                             capture_output=True, text=True, timeout=60)
+        status = json.loads(out.stdout)
+        assert [o["state"] for o in status["orders"]] == ["assigned", "refused", "assigned",
+                                                          "refused"]
+        made = run.made()
+        assert not made.problems, made.problems
+        assert made.total("finished_part") == 3 and made.total("pump") == 0
+        for o in (first, second):
+            assert made.products[o["cell"]]["finished_part"] >= o["count"]
+
+
+def test_a_lost_cells_orders_move_or_wait_and_nothing_is_made_twice(tmp_path):
+    path = write_factory(tmp_path / "f", {"line_a": "paper_cell", "line_b": "paper_cell",
+                                          "gears": "three_stage"})
+    # Slow enough that an order is caught in progress; a daemon is restarted after 3 s.
+    with FactoryRun(path, tmp_path / "run", time_scale=0.05, restart_delay=3.0) as run:
+        run.wait_ready()
+        # line_a paused: it wins the tie on name, takes the order and starts nothing.
+        assert run.control("line_a", Control(cell="line_a", command=ControlCommand.PAUSE,
+                                             by="test"))["applied"]
+        waiting = run.order("finished_part")
+        assert waiting["cell"] == "line_a", waiting
+        run.kill("daemon:line_a")
+        state = run.wait(lambda s: next(o for o in s["orders"] if o["id"] == waiting["id"])
+                         ["cell"] == "line_b", 30, "the unstarted order moved to line_b")
+        moved = next(o for o in state["orders"] if o["id"] == waiting["id"])
+        assert moved["moved"][0]["cell"] == "line_a"
+        run.refresh("daemon:line_a")
+        run.wait(lambda s: s["cells"]["line_a"]["alive"], 60, "line_a resumed")
+        # The resumed line_a gave the moved order back before dispatching anything.
+        lost_order = moved["moved"][0]["cell_order"]
+        line_a = run.cell_state("line_a")
+        assert next(o for o in line_a["orders"] if o["id"] == lost_order)["state"] == "removed"
+        assert run.control("line_a", Control(cell="line_a", command=ControlCommand.RESUME,
+                                             by="test"))["applied"]
+
+        # A started order stays with its cell through a crash and is finished there.
+        started = run.order("finished_part")
+        cell = started["cell"]
+        run.wait(lambda s: next(o for o in s["orders"] if o["id"] == started["id"])["started"],
+                 30, "the second order started")
+        run.kill(f"daemon:{cell}")
+        run.refresh(f"daemon:{cell}")
+        state = run.wait(lambda s: _done(s, started["id"]) and _done(s, waiting["id"]), 90,
+                         "both orders made")
+        assert next(o for o in state["orders"] if o["id"] == started["id"])["cell"] == cell
+        gear = run.order("gearbox")
+        assert gear["cell"] == "gears"
+        run.wait(lambda s: _done(s, gear["id"]), 60, "the gearbox made")
+        made = run.made()
+        assert not made.problems, made.problems
+        assert made.total("finished_part") == 2, made.products
+        assert made.products["line_b"]["finished_part"] >= 1  # the moved order
+        assert made.products["gears"]["gearbox"] == 1
+
+
+def test_a_router_down_leaves_the_cells_with_a_path_working(tmp_path):
+    path = write_factory(tmp_path / "f", {"line_a": "paper_cell", "line_b": "paper_cell",
+                                          "gears": "three_stage"})
+    # No restarts within the test: the router stays down.
+    with FactoryRun(path, tmp_path / "run", restart_delay=600) as run:
+        run.wait_ready()
+        run.kill("router:hall_2")  # line_b's first router (it fails over to hall_3)
+        before = run.made()
+        for kind in ("finished_part", "finished_part", "gearbox"):
+            order = run.order(kind)
+            assert order["state"] == "assigned", order
+            run.wait(lambda s, o=order: _done(s, o["id"]), 60, f"{kind} made with hall_2 down")
+        after = run.made()
+        assert not after.problems
+        assert after.total("finished_part") - before.total("finished_part") == 2
+        assert after.total("gearbox") == 1
