@@ -75,6 +75,16 @@ def test_orders_go_to_the_best_quote_and_impossible_ones_are_refused(tmp_path):
         for o in (first, second):
             assert made.products[o["cell"]]["finished_part"] >= o["count"]
 
+        # The coordinator killed and restarted (--resume) knows every order and goes on.
+        run.kill("coordinator")
+        run.refresh("coordinator")
+        again = run.wait(lambda s: s["coordinator"]["pid"] == run.pid("coordinator"), 30,
+                         "the restarted coordinator")
+        assert [(o["id"], o["cell"], o["cell_order"]) for o in again["orders"]] == [
+            (o["id"], o["cell"], o["cell_order"]) for o in status["orders"]]
+        third = run.order("finished_part")
+        assert third["id"] == "f5" and third["state"] == "assigned"
+
 
 def test_a_lost_cells_orders_move_or_wait_and_nothing_is_made_twice(tmp_path):
     path = write_factory(tmp_path / "f", {"line_a": "paper_cell", "line_b": "paper_cell",
@@ -127,13 +137,25 @@ def test_a_router_down_leaves_the_cells_with_a_path_working(tmp_path):
     # No restarts within the test: the router stays down.
     with FactoryRun(path, tmp_path / "run", restart_delay=600) as run:
         run.wait_ready()
-        run.kill("router:hall_2")  # line_b's first router (it fails over to hall_3)
-        before = run.made()
+        # line_a with every agent out of service makes nothing: line_b must take them.
+        for agent in ("robot1", "robot2", "worker"):
+            assert run.control("line_a", Control(cell="line_a", target=agent, by="test",
+                                                 command=ControlCommand.AGENT_OUT))["applied"]
+        run.kill("router:hall_2")  # line_b's first router: it fails over to hall_3
+        run.wait(lambda s: not s["cells"]["line_b"]["alive"], 20, "line_b cut off")
+        run.wait(lambda s: s["cells"]["line_b"]["alive"], 60, "line_b back through hall_3")
         for kind in ("finished_part", "finished_part", "gearbox"):
             order = run.order(kind)
-            assert order["state"] == "assigned", order
+            assert order["state"] == "assigned", order["reason"]
+            assert order["cell"] == ("gears" if kind == "gearbox" else "line_b"), order
             run.wait(lambda s, o=order: _done(s, o["id"]), 60, f"{kind} made with hall_2 down")
-        after = run.made()
-        assert not after.problems
-        assert after.total("finished_part") - before.total("finished_part") == 2
-        assert after.total("gearbox") == 1
+        line_a = next(q for q in order_quotes(run, "finished_part") if q["cell"] == "line_a")
+        assert not line_a["able"] and line_a["reason"]
+        made = run.made()
+        assert not made.problems
+        assert made.products["line_b"]["finished_part"] == 2 and made.total("gearbox") == 1
+
+
+def order_quotes(run, kind):
+    """The quotes of one more order of `kind` (it is placed too)."""
+    return run.order(kind)["quotes"]
