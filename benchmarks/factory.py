@@ -37,8 +37,9 @@ from pathlib import Path
 from typing import Any
 
 from runtime.bus.messages import Control, ControlCommand
+from runtime.cell.loader import load_cell
 from runtime.exec.journal import DISPATCH, DONE, replay
-from tests.support.factory import FactoryRun, write_factory
+from tests.support.factory import DOMAINS, FactoryRun, write_factory
 
 TICK = 100  # clock ticks per second in /proc/<pid>/stat (Linux's USER_HZ)
 
@@ -66,10 +67,11 @@ def _rss_mib(pid: int) -> float:
     return 0.0
 
 
-def one_size(n: int, units: int, orders: int, tmp: Path) -> dict[str, Any]:
+def one_size(n: int, units: int, orders: int, tmp: Path, time_scale: float) -> dict[str, Any]:
     cells = {f"c{i:02d}": "paper_cell" for i in range(1, n + 1)}
     path = write_factory(tmp / f"f{n}", cells, name=f"bench{n}")
-    with FactoryRun(path, tmp / f"run{n}", time_scale=0.0, restart_delay=600) as run:
+    cell = load_cell(DOMAINS / "paper_cell")
+    with FactoryRun(path, tmp / f"run{n}", time_scale=time_scale, restart_delay=600) as run:
         run.wait_ready(timeout=60 + 15 * n)
         pids = {c: [run.pid(f"daemon:{c}"), run.pid(f"agents:{c}")] for c in cells}
         cpu0 = {c: sum(_cpu_seconds(p) for p in ps) for c, ps in pids.items()}
@@ -79,14 +81,16 @@ def one_size(n: int, units: int, orders: int, tmp: Path) -> dict[str, Any]:
                                             goal=[{"kind": "finished_part", "at": "storage_3",
                                                    "count": units}]))
             assert answer and answer["applied"], answer
-        assigned, trips = [], []
+        assigned, trips, refused = [], [], []
         for _ in range(orders):
             began = time.monotonic()
             order = run.order("finished_part")
             trips.append(time.monotonic() - began)
-            assert order["state"] == "assigned", order["reason"]
-            assigned.append(order["assigned_s"])
-        expected = n * units + orders
+            if order["state"] == "assigned":
+                assigned.append(order["assigned_s"])
+            else:  # measured, not hidden: under load a quote may come too late
+                refused.append(order["reason"])
+        expected = n * units + len(assigned)
 
         def finished() -> int:
             return sum(1 for c in cells for r in _records(run, c) if r["kind"] == DONE
@@ -106,7 +110,9 @@ def one_size(n: int, units: int, orders: int, tmp: Path) -> dict[str, Any]:
                     sent[r["data"]["action_id"]] = r["stamp"]
                     first = min(first, r["stamp"])
                 elif r["kind"] == DONE and r["data"]["action_id"] in sent:
-                    trips_ms.append((r["stamp"] - sent[r["data"]["action_id"]]) * 1000)
+                    # the action's own (scaled) duration is not the bus's: left out
+                    took = cell.duration(r["data"]["action"]) * time_scale
+                    trips_ms.append((r["stamp"] - sent[r["data"]["action_id"]] - took) * 1000)
                     last, actions = max(last, r["stamp"]), actions + 1
         made = run.made()
         span = max(1e-6, last - first)
@@ -119,7 +125,9 @@ def one_size(n: int, units: int, orders: int, tmp: Path) -> dict[str, Any]:
             "rss_mib_per_cell": round(statistics.mean(rss.values()), 1),
             "assign_p50_s": round(statistics.median(assigned), 3) if assigned else None,
             "assign_max_s": round(max(assigned), 3) if assigned else None,
-            "order_rt_max_s": round(max(trips), 3) if trips else None}
+            "order_rt_max_s": round(max(trips), 3) if trips else None,
+            "orders_assigned": f"{len(assigned)}/{orders}", "refusals": refused[:1],
+            "time_scale": time_scale}
 
 
 def _records(run: FactoryRun, cell: str) -> list[dict[str, Any]]:
@@ -133,13 +141,16 @@ def main() -> int:
     ap.add_argument("--units", type=int, default=10, help="finished parts per cell (default 10)")
     ap.add_argument("--orders", type=int, default=3,
                     help="orders to the factory while loaded (default 3)")
+    ap.add_argument("--time-scale", type=float, default=0.0,
+                    help="the cells' pace (default 0: zero-duration actions, every cell as "
+                    "fast as the cores let it; a round trip leaves the scaled duration out)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     rows = []
     with tempfile.TemporaryDirectory(prefix="bench-factory-") as tmp:
         for n in args.cells:
             print(f"factory of {n} cell(s) ...", file=sys.stderr, flush=True)
-            rows.append(one_size(n, args.units, args.orders, Path(tmp)))
+            rows.append(one_size(n, args.units, args.orders, Path(tmp), args.time_scale))
             print(f"  {rows[-1]}", file=sys.stderr, flush=True)
     base = next((r for r in rows if r["cells"] == 1), rows[0])
     for r in rows:
@@ -149,16 +160,22 @@ def main() -> int:
         return 0
     head = (f"{'cells':>5} {'actions':>7} {'made':>9} {'rt p50':>8} {'rt p99':>8} {'p99/1':>6} "
             f"{'act/s':>7} {'cpu%/cell':>9} {'rss/cell':>8} {'assign p50':>10} "
-            f"{'assign max':>10} {'order rt max':>12}")
+            f"{'assign max':>10} {'order rt max':>12} {'assigned':>8}")
     print(head)
+    def s(v: float | None) -> str:
+        return "-" if v is None else f"{v:.3f}s"
+
     for r in rows:
         print(f"{r['cells']:>5} {r['actions']:>7} {r['products']:>4}/{r['expected']:<4} "
               f"{r['rt_p50_ms']:>6.1f}ms {r['rt_p99_ms']:>6.1f}ms {r['p99_vs_1']:>5.2f}x "
               f"{r['actions_per_s']:>7.1f} {r['cpu_pct_per_cell']:>8.1f}% "
-              f"{r['rss_mib_per_cell']:>5.0f}MiB {r['assign_p50_s']:>9.3f}s "
-              f"{r['assign_max_s']:>9.3f}s {r['order_rt_max_s']:>11.3f}s")
+              f"{r['rss_mib_per_cell']:>5.0f}MiB {s(r['assign_p50_s']):>10} "
+              f"{s(r['assign_max_s']):>10} {s(r['order_rt_max_s']):>12} "
+              f"{r['orders_assigned']:>8}")
+    print(f"time scale {args.time_scale:g}; {args.units} finished parts per cell; "
+          f"{args.orders} orders to the factory while loaded")
     for r in rows:
-        for p in r["problems"]:
+        for p in r["problems"] + [f"refused: {x}" for x in r["refusals"]]:
             print(f"{r['cells']} cells: {p}")
     return 0
 

@@ -65,6 +65,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--restart-delay", type=float, default=2.0, metavar="S",
                    help="seconds before a process that died is started again (default 2)")
     r.add_argument("--seconds", type=float, help="stop after this long (default: until a signal)")
+    r.add_argument("--ready-timeout", type=float, default=120.0, metavar="S",
+                   help="how long every cell's daemon and the coordinator have to come up "
+                   "(default 120 s)")
     r.add_argument("--json", action="store_true",
                    help="print one JSON line with every process's pid and log once started")
     r.set_defaults(handler=cmd_run)
@@ -143,12 +146,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     with Shutdown() as stop:
         try:
             mesh.start()
+            mesh.wait_ready(args.ready_timeout)
+            url = mesh.view_url()
             if args.json:
-                print(json.dumps(mesh.describe()), flush=True)
+                print(json.dumps({**mesh.describe(), "view": url}), flush=True)
             else:
                 print(f"shopfloor factory {factory.name}: {len(factory.routers)} routers, "
-                      f"{len(factory.cells)} cells, logs in {mesh.run_dir / 'logs'}",
-                      flush=True)
+                      f"{len(factory.cells)} cells up; logs in {mesh.run_dir / 'logs'}"
+                      + (f"; the factory view on {url}/" if url else ""), flush=True)
             notifier.ready(f"factory {factory.name} up")
 
             def tended() -> bool:

@@ -24,6 +24,8 @@ from typing import Any
 
 import runtime
 from runtime.bus.config import BusConfig
+from runtime.bus.keys import FactoryKeys
+from runtime.bus.session import open_session
 from runtime.errors import ShopfloorError
 from runtime.factory.model import Factory
 
@@ -140,6 +142,48 @@ class Mesh:
             if time.monotonic() > deadline:
                 raise ShopfloorError(f"{child.name} did not start within {READY_TIMEOUT:g} s")
             time.sleep(0.05)
+
+    def wait_ready(self, timeout: float) -> None:
+        """Until every cell's daemon and the coordinator hold their tokens on the bus (seen
+        from the coordinator's routers), or a ShopfloorError naming who is missing."""
+        cfg = BusConfig.load(self.coordinator_bus)
+        session = open_session(cfg)
+        want = {*(f"cell {c}" for c in self.factory.cells), "the coordinator"}
+        deadline = time.monotonic() + timeout
+        try:
+            while True:
+                live = session.liveliness()
+                seen = {FactoryKeys.cell_of(str(r.ok.key_expr)) for r in
+                        live.get(FactoryKeys.cell_daemons(), timeout=1.0) if r.ok is not None}
+                up = {f"cell {c}" for c in seen if c in self.factory.cells}
+                if any(r.ok is not None for r in live.get(
+                        FactoryKeys(self.factory.name).coordinators(), timeout=1.0)):
+                    up.add("the coordinator")
+                if up >= want:
+                    return
+                dead = [c.name for c in self.children if c.popen and not c.alive]
+                if dead or time.monotonic() > deadline:
+                    why = f"{', '.join(dead)} exited" if dead else f"not up within {timeout:g} s"
+                    raise ShopfloorError(f"factory {self.factory.name}: {why}; waiting for "
+                                         f"{', '.join(sorted(want - up))} (logs in "
+                                         f"{self.run_dir / 'logs'})")
+                time.sleep(0.2)
+        finally:
+            session.close()
+
+    def view_url(self, timeout: float = READY_TIMEOUT) -> str | None:
+        """The factory view's address, once the dashboard has said it (None without one)."""
+        child = next((c for c in self.children if c.name == "dashboard"), None)
+        deadline = time.monotonic() + timeout
+        while child is not None and time.monotonic() < deadline:
+            for line in child.log.read_text(errors="replace").splitlines():
+                if line.startswith("{") and '"url"' in line:
+                    return json.loads(line)["url"]
+            if not child.alive:
+                raise ShopfloorError(f"the factory view exited: "
+                                     f"{child.log.read_text(errors='replace')[-800:]}")
+            time.sleep(0.1)
+        return None
 
     def tend(self) -> None:
         """Start again every child that died, `restart_delay` seconds after it did."""

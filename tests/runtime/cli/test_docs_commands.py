@@ -112,7 +112,15 @@ class Scratch:
     def __init__(self, root: Path, free_port: Callable[[], int]) -> None:
         self.root = root
         self.router, self.daemon = free_port(), free_port()
-        (root / "domains").symlink_to(REPO / "domains")
+        self.halls = [free_port() for _ in range(3)]  # the example factory's routers
+        (root / "domains").mkdir()
+        for item in (REPO / "domains").iterdir():
+            if item.name == "factory":  # its file names router ports: free ones here
+                (root / "domains" / "factory").mkdir()
+                text = self.ports((item / "factory.yaml").read_text())
+                (root / "domains" / "factory" / "factory.yaml").write_text(text)
+            else:
+                (root / "domains" / item.name).symlink_to(item)
         deploy = root / "deploy"
         deploy.mkdir()
         for item in (REPO / "deploy").iterdir():
@@ -127,6 +135,8 @@ class Scratch:
     def ports(self, text: str) -> str:
         text = text.replace("127.0.0.1:7447", f"127.0.0.1:{self.router}")
         text = text.replace("127.0.0.1:7448", f"127.0.0.1:{self.daemon}")
+        for i, port in enumerate(getattr(self, "halls", [])):
+            text = text.replace(f"127.0.0.1:{7451 + i}", f"127.0.0.1:{port}")
         return re.sub(r"127\.0\.0\.1:80[89]0\b", "127.0.0.1:0", text)
 
     def argv(self, cmd: Command, serving: bool) -> list[str]:
@@ -244,6 +254,10 @@ def _ready(cmd: Command, argv: list[str], said: str) -> str | None:
         return "" if "plan v1" in said else None
     if name == "dashboard":
         return url.group(1) if url else None
+    if name == "factory":  # `factory run`: once every cell and the coordinator are up
+        if "cells up" not in said:
+            return None
+        return url.group(1) if "--http" in argv and url else ""
     if name == "screen":  # its page, once the agent is on the bus
         return url.group(1) if url and "ready" in said else None
     if name in ("console", "hmi", "agent", "sim-agents"):
@@ -256,7 +270,7 @@ def serves(cmd: Command, rest: list[Command]) -> bool:
     if cmd.background or cmd.name != "shopfloor":
         return cmd.background
     sub = cmd.argv[1]
-    if sub in SERVERS:
+    if sub in SERVERS or cmd.argv[1:3] == ["factory", "run"]:
         return True
     if sub == "run":
         return "--keep-running" in cmd.argv or "--human" in cmd.argv and "screen" in cmd.argv \
