@@ -13,10 +13,10 @@ own rights).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterable, Mapping
 from typing import Any
 
-from runtime.bus.keys import Keys
+from runtime.bus.keys import FACTORY_ROOT, ROOT, FactoryKeys, Keys
 from runtime.bus.pki import Role
 from runtime.errors import ConfigError
 
@@ -93,6 +93,101 @@ def cell_access_control(cell: str, identities: Mapping[str, Role]) -> dict[str, 
         policies.append({"id": name, "rules": ids, "subjects": [name]})
     return {"enabled": True, "default_permission": "deny", "rules": rules,
             "subjects": subjects, "policies": policies}
+
+
+# What a factory adds to its cells' grants (runtime/factory): `{cell}` is the cell's prefix,
+# `{factory}` the factory's. A cell's daemon answers the factory's calls for quotes and reads
+# the coordinator's state when it resumes; an operator may order from the factory.
+_FACTORY_GRANTS: dict[Role, tuple[Grant, ...]] = {
+    Role.DAEMON: (
+        ("ingress", ("declare_queryable", "reply"), ("{cell}/quote",)),
+        ("ingress", ("query",), ("{factory}/state",)),
+        ("egress", ("query",), ("{cell}/quote",)),
+        ("egress", ("reply", "declare_queryable"), ("{factory}/state",)),
+    ),
+    Role.OPERATOR: (
+        ("ingress", ("query",), ("{factory}/order", "{factory}/state")),
+        ("ingress", ("declare_subscriber",), ("{factory}/events",)),
+        ("egress", ("reply", "declare_queryable"), ("{factory}/order", "{factory}/state")),
+        ("egress", ("put",), ("{factory}/events",)),
+    ),
+}
+# The coordinator: the factory's own keys, and on each of its cells only what contract net
+# needs (quotes, the order_add control and its answer, the state, the daemon's token).
+_COORDINATOR: tuple[Grant, ...] = (
+    ("ingress", ("declare_queryable", "reply"), ("{factory}/order", "{factory}/state")),
+    ("ingress", ("put",), ("{factory}/events",)),
+    ("ingress", LIVELINESS, ("{factory}/coordinator/*",)),
+    ("egress", ("query",), ("{factory}/order", "{factory}/state")),
+    ("egress", ("declare_subscriber",), ("{factory}/events",)),
+    ("egress", ("liveliness_token", "liveliness_query", "declare_liveliness_subscriber"),
+     ("{factory}/coordinator/*",)),
+)
+_COORDINATOR_PER_CELL: tuple[Grant, ...] = (
+    ("ingress", ("query",), ("{cell}/quote", "{cell}/state")),
+    ("ingress", ("put",), ("{cell}/control",)),
+    ("ingress", ("declare_subscriber",), ("{cell}/events",)),
+    ("ingress", ("liveliness_query", "declare_liveliness_subscriber"), ("{cell}/daemon/*",)),
+    ("egress", ("reply", "declare_queryable"), ("{cell}/quote", "{cell}/state")),
+    ("egress", ("put",), ("{cell}/events",)),
+    ("egress", ("declare_subscriber",), ("{cell}/control",)),
+    ("egress", ("liveliness_token",), ("{cell}/daemon/*",)),
+)
+
+
+def factory_identity(cell: str, name: str) -> str:
+    """A cell identity's certificate common name in a factory: `<cell>.<name>`, so that
+    robot1 of one cell is never robot1 of another."""
+    return f"{cell}.{name}"
+
+
+def factory_access_control(factory: str, cells: Mapping[str, Mapping[str, Role]],
+                           routers: Iterable[str], coordinator: str = "coordinator"
+                           ) -> dict[str, Any]:
+    """Zenoh's `access_control` block for a whole factory, default deny: every cell's
+    identities (common names `<cell>.<name>`) get their role's grants on their own cell's
+    keys only (plus the factory's quote and state keys for daemons and operators); the
+    coordinator gets the factory's keys and, cell by cell, quotes, controls, state, events
+    and the daemon's token; routers (by name) route everything and speak for nobody."""
+    fprefix = FactoryKeys(factory).prefix
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+
+    def grant(subject: str, grants: Iterable[tuple[str, Grant]]) -> None:
+        ids = []
+        for n, (prefix, (flow, messages, keys)) in enumerate(grants):
+            ids.append(f"{subject}-{flow}-{n}")
+            rules.append({"id": ids[-1], "permission": "allow", "flows": [flow],
+                          "messages": list(messages),
+                          "key_exprs": [_key(prefix, k, subject, fprefix) for k in keys]})
+        subjects.append({"id": subject, "cert_common_names": [subject]})
+        policies.append({"id": subject, "rules": ids, "subjects": [subject]})
+
+    for cell, identities in cells.items():
+        prefix = Keys(cell).prefix
+        for name, role in identities.items():
+            if role is Role.ROUTER:
+                continue  # a factory's routers are its halls', named below
+            cn = factory_identity(cell, name)
+            grant(cn, [(prefix, g) for g in _GRANTS[role]] + [
+                (prefix, g) for g in _FACTORY_GRANTS.get(role, ())])
+    grant(coordinator, [("", g) for g in _COORDINATOR] + [
+        (Keys(cell).prefix, g) for cell in cells for g in _COORDINATOR_PER_CELL])
+    for router in routers:
+        grant(router, [("", g) for g in _GRANTS[Role.ROUTER]])
+    return {"enabled": True, "default_permission": "deny", "rules": rules,
+            "subjects": subjects, "policies": policies}
+
+
+def _key(prefix: str, key: str, subject: str, factory: str) -> str:
+    """A grant's key: `{cell}`/`{factory}` filled in, a bare key under the cell's prefix,
+    `{agent}` the identity's own name within its cell."""
+    agent = subject.rpartition(".")[2]
+    key = key.format(agent=agent, cell=prefix, factory=factory)
+    if key.startswith((f"{ROOT}/", f"{FACTORY_ROOT}/")) or key == "**":
+        return key
+    return f"{prefix}/{key}"
 
 
 def check_access_control(block: Any, where: str,

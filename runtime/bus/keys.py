@@ -150,16 +150,6 @@ class FactoryKeys:
         return f"{ROOT}/*/daemon/*"
 
     @staticmethod
-    def cell_quotes() -> str:
-        """Every cell's quote queryable: one call for quotes reaches them all."""
-        return f"{ROOT}/*/quote"
-
-    @staticmethod
-    def cell_events() -> str:
-        """Every cell daemon's monitor stream."""
-        return f"{ROOT}/*/events"
-
-    @staticmethod
     def cell_of(key: str) -> str | None:
         """The cell a cell key (`shopfloor/<cell>/...`) belongs to, or None."""
         chunks = key.split("/")

@@ -86,6 +86,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--resume", action="store_true", help="continue the journal's orders")
     c.set_defaults(handler=cmd_coordinator)
 
+    a = fsub.add_parser(
+        "acl", help="print the access control for the whole factory",
+        description="Print the Zenoh access_control block generated from the factory file "
+        "for every cell, the coordinator and the routers, as JSON: each cell's identities "
+        "(certificate common names <cell>.<name>: daemon, operator, one per agent) speak "
+        "only in their own cell's key space, the coordinator only on the factory's keys and "
+        "its cells' quote, control, state and event keys, the routers route (docs/factory.md).")
+    a.add_argument("factory", help=FACTORY_HELP)
+    a.set_defaults(handler=cmd_acl)
+
     s = fsub.add_parser("status", help="the coordinator's state: cells, orders, quotes",
                         description="Ask the factory's coordinator for its state: each cell "
                         "(alive or not, its routers, its orders) and each order (where it "
@@ -124,6 +134,19 @@ def cmd_validate(args: argparse.Namespace) -> int:
         print(f"  product {kind}: " + ", ".join(f"{c} (to {at})" for c, at in makers.items()))
     print(f"  orders go to the {'cheapest' if factory.routing.choose == 'cost' else 'soonest'} "
           f"quote within {factory.routing.quote_timeout:g} s")
+    return 0
+
+
+def cmd_acl(args: argparse.Namespace) -> int:
+    from runtime.bus.access import factory_access_control
+    from runtime.bus.pki import Role
+    from runtime.cell.loader import load_cell
+
+    factory = load_factory(args.factory)
+    cells = {name: {"daemon": Role.DAEMON, "operator": Role.OPERATOR,
+                    **dict.fromkeys(load_cell(entry.dir).agents, Role.AGENT)}
+             for name, entry in factory.cells.items()}
+    print(json.dumps(factory_access_control(factory.name, cells, factory.routers), indent=2))
     return 0
 
 

@@ -1,8 +1,8 @@
 """The factory coordinator: orders to the factory go to the cell that quotes best.
 
 Contract net over Zenoh: an order (`shopfloor order add FACTORY ...`, a query on the factory's
-`order` key) is a call for quotes to every cell that makes the kind, one query on
-`shopfloor/*/quote` that each able cell's `QuoteDesk` answers from its own planner; the best
+`order` key) is a call for quotes to every cell that makes the kind, a query on
+each maker's `quote` key, which its `QuoteDesk` answers from its own planner; the best
 quote (least marginal cost, or soonest completion, as the factory's `routing.choose` says;
 the other breaks ties, then the cell's name) wins and the order is added to that cell as an
 operator's order would be (an `order_add` control, its answer awaited). Quotes, the choice
@@ -35,7 +35,7 @@ import zenoh
 
 from runtime.bus.config import BusConfig
 from runtime.bus.exchange import exchange
-from runtime.bus.keys import FactoryKeys
+from runtime.bus.keys import FactoryKeys, Keys
 from runtime.bus.messages import Control, ControlCommand
 from runtime.bus.session import ZenohBus, open_session
 from runtime.errors import ShopfloorError
@@ -107,10 +107,14 @@ class Coordinator:
             self._publisher,
             s.declare_queryable(self.keys.order(), lambda q: self._work.put(("order", q))),
             s.declare_queryable(self.keys.state(), self._on_state_query),
-            s.liveliness().declare_subscriber(FactoryKeys.cell_daemons(), self._on_token,
-                                              history=True),
-            s.declare_subscriber(FactoryKeys.cell_events(), self._on_cell_event),
         ]
+        # Cell by cell, not `shopfloor/*/...`: the factory's access control grants the
+        # coordinator its own cells' keys only.
+        for cell in factory.cells:
+            keys = Keys(cell)
+            self._declared += [
+                s.liveliness().declare_subscriber(keys.daemons(), self._on_token, history=True),
+                s.declare_subscriber(keys.events(), self._on_cell_event)]
         self._threads = [threading.Thread(target=self._serve, name="coordinator", daemon=True),
                          threading.Thread(target=self._poll, name="coordinator-poll",
                                           daemon=True)]
@@ -262,21 +266,20 @@ class Coordinator:
             return [], [f"the factory makes no {kind} (it makes {known})"] if kind not in \
                 self.factory.products else ["no other cell makes it"]
         quotes: dict[str, dict[str, Any]] = {}
-        replies = self._session.get(f"{FactoryKeys.cell_quotes()}?kind={kind};count={count}",
-                                    timeout=self.factory.routing.quote_timeout,
-                                    consolidation=zenoh.ConsolidationMode.NONE)
-        for reply in replies:
-            if reply.ok is None:
-                continue
-            cell = FactoryKeys.cell_of(str(reply.ok.key_expr))
-            if cell not in makers:
-                continue
-            try:
-                answer = json.loads(reply.ok.payload.to_bytes())
-            except (UnicodeDecodeError, json.JSONDecodeError):
-                continue
-            if isinstance(answer, dict) and answer.get("cell") == cell:
-                quotes[cell] = answer
+        # One call per cell, all out at once: the cells plan their quotes side by side.
+        calls = {cell: self._session.get(f"{Keys(cell).quote()}?kind={kind};count={count}",
+                                         timeout=self.factory.routing.quote_timeout)
+                 for cell in sorted(makers)}
+        for cell, replies in calls.items():
+            for reply in replies:
+                if reply.ok is None:
+                    continue
+                try:
+                    answer = json.loads(reply.ok.payload.to_bytes())
+                except (UnicodeDecodeError, json.JSONDecodeError):
+                    continue
+                if isinstance(answer, dict) and answer.get("cell") == cell:
+                    quotes[cell] = answer
         reasons = [f"{c}: {q.get('reason')}" for c, q in sorted(quotes.items())
                    if not q.get("able")]
         reasons += [f"{c}: no quote within {self.factory.routing.quote_timeout:g} s"

@@ -1,0 +1,140 @@
+"""The factory's access control: generated for every cell from the factory file, and applied
+by a real Zenoh router over mutual TLS: robot1 of one cell cannot speak for another cell's
+robot1, and the coordinator reaches only order, quote, control, state and event keys."""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+
+import pytest
+
+from runtime.bus.access import factory_access_control, factory_identity
+from runtime.bus.config import BusConfig
+from runtime.bus.pki import Role, init_pki
+from runtime.bus.session import open_session
+from runtime.cli import main
+from tests.support.processes import _free_port
+
+CELLS = {cell: {"daemon": Role.DAEMON, "operator": Role.OPERATOR, "robot1": Role.AGENT}
+         for cell in ("line_a", "line_b")}
+
+
+def _rules_of(block: dict, subject: str) -> list[dict]:
+    policy = next(p for p in block["policies"] if p["id"] == subject)
+    return [r for r in block["rules"] if r["id"] in policy["rules"]]
+
+
+def test_each_cells_identities_get_only_their_own_cells_keys():
+    block = factory_access_control("f", CELLS, routers=["hall_1"])
+    assert block["default_permission"] == "deny"
+    for cell in CELLS:
+        for name in CELLS[cell]:
+            keys = [k for r in _rules_of(block, factory_identity(cell, name))
+                    for k in r["key_exprs"]]
+            other = "line_b" if cell == "line_a" else "line_a"
+            assert keys and not any(k.startswith(f"shopfloor/{other}/") for k in keys)
+            assert all(k.startswith((f"shopfloor/{cell}/", "shopfloor-factory/f/")) for k in keys)
+    robot = _rules_of(block, "line_a.robot1")
+    assert {k for r in robot if r["flows"] == ["ingress"] and "put" in r["messages"]
+            for k in r["key_exprs"]} == {"shopfloor/line_a/agent/robot1/status",
+                                         "shopfloor/line_a/agent/robot1/heartbeat",
+                                         "shopfloor/line_a/knowledge/robot1"}
+    coordinator = {k for r in _rules_of(block, "coordinator") for k in r["key_exprs"]}
+    assert {k.rpartition("/")[2] for k in coordinator} <= {
+        "order", "state", "events", "quote", "control", "*"}
+    assert not any("/agent/" in k or k.endswith("/plan") for k in coordinator)
+
+
+def test_factory_acl_prints_the_block(capsys):
+    assert main(["factory", "acl", "domains/factory"]) == 0
+    import json
+
+    block = json.loads(capsys.readouterr().out)
+    names = {s["id"] for s in block["subjects"]}
+    assert {"paper_cell.robot1", "line_b.robot1", "heavy_line.worker_b", "coordinator",
+            "hall_a"} <= names
+
+
+@pytest.fixture
+def mesh(tmp_path):
+    """A router with the factory's access control and sessions as named identities."""
+    names = [factory_identity(c, n) for c in CELLS for n in CELLS[c]] + ["coordinator", "hall_1"]
+    pki = init_pki("test_factory", names, tmp_path / "pki")
+    acl = factory_access_control("f", CELLS, routers=["hall_1"])
+    port = _free_port()
+    where = f"tls/127.0.0.1:{port}"
+    opened = []
+
+    def config(name: str, mode: str) -> BusConfig:
+        ident = pki.identity(name)
+        tls = {"root_ca_certificate": str(ident.ca), "enable_mtls": True,
+               "verify_name_on_connect": True,
+               "listen_private_key": str(ident.key), "listen_certificate": str(ident.cert),
+               "connect_private_key": str(ident.key), "connect_certificate": str(ident.cert)}
+        base = BusConfig(mode="router", listen=[where], source=name) if mode == "router" \
+            else BusConfig(mode="client", connect=[where], source=name)
+        return dataclasses.replace(base, tls=tls, access_control=acl)
+
+    def session(name: str, mode: str = "client"):
+        s = open_session(config(name, mode))
+        opened.append(s)
+        return s
+
+    session("hall_1", "router")
+    yield session
+    for s in reversed(opened):
+        s.close()
+
+
+def _heard(session, key: str) -> list[str]:
+    got: list[str] = []
+    lock = threading.Lock()
+
+    def on(sample) -> None:
+        with lock:
+            got.append(str(sample.key_expr))
+
+    session.declare_subscriber(key, on)
+    return got
+
+
+def _until(predicate, timeout: float) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.02)
+    return bool(predicate())
+
+
+def test_robot1_of_one_cell_cannot_speak_for_another_cells_robot1(mesh):
+    daemon_a, daemon_b = mesh("line_a.daemon"), mesh("line_b.daemon")
+    heard_a = _heard(daemon_a, "shopfloor/line_a/agent/*/status")
+    heard_b = _heard(daemon_b, "shopfloor/line_b/agent/*/status")
+    robot = mesh("line_a.robot1")
+    time.sleep(0.5)  # the subscriptions travel
+    for _ in range(5):  # the forgery first, then its own: both sent the same way
+        robot.put("shopfloor/line_b/agent/robot1/status", b"{}")
+        robot.put("shopfloor/line_a/agent/robot1/status", b"{}")
+        time.sleep(0.05)
+    assert _until(lambda: heard_a, 5.0), "robot1 of line_a was not heard in its own cell"
+    time.sleep(0.5)
+    assert heard_b == [], "robot1 of line_a spoke for line_b's robot1"
+
+
+def test_the_coordinator_reaches_controls_but_never_an_agents_commands(mesh):
+    daemon_a = mesh("line_a.daemon")
+    robot = mesh("line_a.robot1")
+    controls = _heard(daemon_a, "shopfloor/line_a/control")
+    commands = _heard(robot, "shopfloor/line_a/agent/robot1/cmd")
+    coordinator = mesh("coordinator")
+    time.sleep(0.5)
+    for _ in range(5):
+        coordinator.put("shopfloor/line_a/agent/robot1/cmd", b"{}")
+        coordinator.put("shopfloor/line_a/control", b"{}")
+        time.sleep(0.05)
+    assert _until(lambda: controls, 5.0), "the coordinator's control did not arrive"
+    time.sleep(0.5)
+    assert commands == [], "the coordinator commanded an agent"
