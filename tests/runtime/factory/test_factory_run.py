@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import subprocess
+import time
 
 import pytest
 import yaml
@@ -106,8 +107,17 @@ def test_a_lost_cells_orders_move_or_wait_and_nothing_is_made_twice(tmp_path):
         run.wait(lambda s: s["cells"]["line_a"]["alive"], 60, "line_a resumed")
         # The resumed line_a gave the moved order back before dispatching anything.
         lost_order = moved["moved"][0]["cell_order"]
-        line_a = run.cell_state("line_a")
-        assert next(o for o in line_a["orders"] if o["id"] == lost_order)["state"] == "removed"
+
+        def given_back() -> bool:
+            line_a = run.cell_state("line_a") or {}
+            return any(o["id"] == lost_order and o["state"] == "removed"
+                       for o in line_a.get("orders") or [])
+
+        deadline = time.monotonic() + 20
+        while not given_back():
+            assert time.monotonic() < deadline, "line_a kept the moved order"
+            time.sleep(0.2)
+        assert run.cell_state("line_a")["done"] == 0  # nothing of it was dispatched there
         assert run.control("line_a", Control(cell="line_a", command=ControlCommand.RESUME,
                                              by="test"))["applied"]
 
@@ -142,8 +152,11 @@ def test_a_router_down_leaves_the_cells_with_a_path_working(tmp_path):
             assert run.control("line_a", Control(cell="line_a", target=agent, by="test",
                                                  command=ControlCommand.AGENT_OUT))["applied"]
         run.kill("router:hall_2")  # line_b's first router: it fails over to hall_3
-        run.wait(lambda s: not s["cells"]["line_b"]["alive"], 20, "line_b cut off")
-        run.wait(lambda s: s["cells"]["line_b"]["alive"], 60, "line_b back through hall_3")
+        # The coordinator sees line_b's token go with hall_2 and come back through hall_3
+        # (often within milliseconds: the client fails over at once).
+        run.wait(lambda s: any(e["event"] == "cell_lost" and e["cell"] == "line_b"
+                               for e in s["events"]) and s["cells"]["line_b"]["alive"], 60,
+                 "line_b cut off and back through hall_3")
         for kind in ("finished_part", "finished_part", "gearbox"):
             order = run.order(kind)
             assert order["state"] == "assigned", order["reason"]
