@@ -18,7 +18,9 @@ straight to the cell, so every cell is loaded at the same time), and while they 
 - CPU (% of one core, over that span) and RSS (MiB, at its end) per cell: daemon and
   agents processes summed, the mean over cells;
 - order -> assignment: the coordinator's own figure (the order's arrival to the cell's
-  answer, quotes included) p50/max, and the client's round trip max (target: < 1 s).
+  answer, quotes included) p50/max, and the client's round trip max, while loaded (orders
+  no cell quoted in time are counted, not hidden), and the max of as many orders sent once
+  the floor is quiet again ("idle max"; target: < 1 s).
 
 The machine matters: with 2 cores, 20 cells are 40 Python processes sharing them, so the
 figures at 10 and 20 cells say as much about the cores as about the mesh. The factory
@@ -102,6 +104,10 @@ def one_size(n: int, units: int, orders: int, tmp: Path, time_scale: float) -> d
         span_wall = time.monotonic() - t0
         cpu = {c: sum(_cpu_seconds(p) for p in ps) - cpu0[c] for c, ps in pids.items()}
         rss = {c: sum(_rss_mib(p) for p in ps) for c, ps in pids.items()}
+        idle = []  # the same orders once the floor is quiet again
+        for _ in range(orders):
+            order = run.order("finished_part")
+            idle.append(order["assigned_s"] if order["state"] == "assigned" else None)
         trips_ms, first, last, actions = [], float("inf"), 0.0, 0
         for c in cells:
             sent: dict[str, float] = {}
@@ -127,6 +133,7 @@ def one_size(n: int, units: int, orders: int, tmp: Path, time_scale: float) -> d
             "assign_max_s": round(max(assigned), 3) if assigned else None,
             "order_rt_max_s": round(max(trips), 3) if trips else None,
             "orders_assigned": f"{len(assigned)}/{orders}", "refusals": refused[:1],
+            "assign_idle_max_s": None if None in idle or not idle else round(max(idle), 3),
             "time_scale": time_scale}
 
 
@@ -160,7 +167,7 @@ def main() -> int:
         return 0
     head = (f"{'cells':>5} {'actions':>7} {'made':>9} {'rt p50':>8} {'rt p99':>8} {'p99/1':>6} "
             f"{'act/s':>7} {'cpu%/cell':>9} {'rss/cell':>8} {'assign p50':>10} "
-            f"{'assign max':>10} {'order rt max':>12} {'assigned':>8}")
+            f"{'assign max':>10} {'order rt max':>12} {'assigned':>8} {'idle max':>8}")
     print(head)
     def s(v: float | None) -> str:
         return "-" if v is None else f"{v:.3f}s"
@@ -171,7 +178,7 @@ def main() -> int:
               f"{r['actions_per_s']:>7.1f} {r['cpu_pct_per_cell']:>8.1f}% "
               f"{r['rss_mib_per_cell']:>5.0f}MiB {s(r['assign_p50_s']):>10} "
               f"{s(r['assign_max_s']):>10} {s(r['order_rt_max_s']):>12} "
-              f"{r['orders_assigned']:>8}")
+              f"{r['orders_assigned']:>8} {s(r['assign_idle_max_s']):>8}")
     print(f"time scale {args.time_scale:g}; {args.units} finished parts per cell; "
           f"{args.orders} orders to the factory while loaded")
     for r in rows:

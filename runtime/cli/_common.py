@@ -50,8 +50,10 @@ def factory_option(p: argparse.ArgumentParser) -> None:
     """--factory FACTORY: the `cell` argument names a cell of that factory."""
     p.add_argument("--factory", metavar="FACTORY",
                    help="CELL is the name of a cell of this factory (its factory.yaml or "
-                   "folder): the cell as the factory names it, run as a member of the factory "
-                   "(it answers calls for quotes)")
+                   "folder): the cell as the factory names it; `run` makes the daemon a "
+                   "member of the factory (it answers calls for quotes, keeps running for "
+                   "orders, starts with the file's cycles instead of --cycles, and a resumed "
+                   "run gives back the orders the factory moved away; docs/factory.md)")
 
 
 def cell_of(args: argparse.Namespace) -> Cell:
