@@ -104,10 +104,6 @@ def one_size(n: int, units: int, orders: int, tmp: Path, time_scale: float) -> d
         span_wall = time.monotonic() - t0
         cpu = {c: sum(_cpu_seconds(p) for p in ps) - cpu0[c] for c, ps in pids.items()}
         rss = {c: sum(_rss_mib(p) for p in ps) for c, ps in pids.items()}
-        idle = []  # the same orders once the floor is quiet again
-        for _ in range(orders):
-            order = run.order("finished_part")
-            idle.append(order["assigned_s"] if order["state"] == "assigned" else None)
         trips_ms, first, last, actions = [], float("inf"), 0.0, 0
         for c in cells:
             sent: dict[str, float] = {}
@@ -122,6 +118,10 @@ def one_size(n: int, units: int, orders: int, tmp: Path, time_scale: float) -> d
                     last, actions = max(last, r["stamp"]), actions + 1
         made = run.made()
         span = max(1e-6, last - first)
+        idle = []  # the same orders once the floor is quiet again
+        for _ in range(orders):
+            order = run.order("finished_part")
+            idle.append(order["assigned_s"] if order["state"] == "assigned" else None)
     return {"cells": n, "routers": 3, "actions": actions, "products": made.total("finished_part"),
             "expected": expected, "problems": made.problems,
             "rt_p50_ms": round(statistics.median(trips_ms), 2),
