@@ -69,6 +69,9 @@ PLANNERS = ("fd-opt", "fd-mono", "lama", "popf")
 OBJECTIVES = ("cost", "makespan", "balanced")
 _CACHE_SIZE = 512
 _SOLVED: OrderedDict[tuple, BackendResult] = OrderedDict()  # unit task -> A*'s plan or proof
+# A daemon plans on two threads at once (its replans, and a factory's quotes): the cache's
+# look-up and eviction must not interleave.
+_SOLVED_LOCK = threading.Lock()
 # A gap this small is float noise (sums of costs, the MILP solver's own 1e-6 gap), not a cost
 # difference; relative to the cost for long plans, whose sums carry more of it.
 PROOF_TOLERANCE = 1e-6
@@ -435,9 +438,11 @@ def _by_unit(cell: Cell, model: CostModel, state: State, units: list[Unit],
                   cap: float = math.inf) -> tuple[Task, dict, BackendResult]:
         sub, names = _canonical(build_task(cell, m, frontier.substate(parts), [(leg, host)]))
         key = (greedy, _key(sub))
-        result = _SOLVED.get(key)
+        with _SOLVED_LOCK:
+            result = _SOLVED.get(key)
+            if result is not None:
+                _SOLVED.move_to_end(key)
         if result is not None:
-            _SOLVED.move_to_end(key)
             return sub, names, result
         left = min(deadline - time.monotonic(), cap)
         result = FastDownward(first_plan=greedy).solve(sub, left, optimal=not greedy) \
@@ -446,9 +451,10 @@ def _by_unit(cell: Cell, model: CostModel, state: State, units: list[Unit],
             f"{'' if m is model else ', another allocation'}) {result.status} in "
             f"{result.seconds:.2f} s")
         if result.status in (BackendStatus.SOLVED, BackendStatus.UNSOLVABLE):  # both final
-            _SOLVED[key] = result
-            if len(_SOLVED) > _CACHE_SIZE:
-                _SOLVED.popitem(last=False)
+            with _SOLVED_LOCK:
+                _SOLVED[key] = result
+                if len(_SOLVED) > _CACHE_SIZE:
+                    _SOLVED.popitem(last=False)
         return sub, names, result
 
     legs = _legs(cell, units, objective)
