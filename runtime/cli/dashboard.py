@@ -6,8 +6,10 @@ import argparse
 import dataclasses
 import json
 import logging
+from collections.abc import Callable
 from contextlib import ExitStack
 
+from runtime.bus.session import ZenohBus
 from runtime.cell.model import Cell
 from runtime.cli._common import bus_options, http_address, http_options, open_bus, open_cell
 from runtime.errors import ShopfloorError
@@ -52,6 +54,18 @@ def _cells(args: argparse.Namespace) -> list[Cell]:
     return [dataclasses.replace(open_cell(factory.cell_of(n).dir), name=n) for n in names]
 
 
+def _factory_state(args: argparse.Namespace, bus: ZenohBus) -> Callable[[], dict | None] | None:
+    """With --factory: what asks the coordinator for its state, on the dashboard's session."""
+    if not args.factory:
+        return None
+    from runtime.bus.keys import FactoryKeys
+    from runtime.cli.factory import ask_on
+    from runtime.factory.model import load_factory
+
+    key = FactoryKeys(load_factory(args.factory).name).state()
+    return lambda: ask_on(bus.session, key, timeout=1.0)
+
+
 def cmd_dashboard(args: argparse.Namespace) -> int:
     from runtime.dashboard.auth import http_security
     from runtime.dashboard.server import DashboardServer
@@ -67,7 +81,8 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
         buses = [stack.enter_context(open_bus(args, cell)) for cell in cells]
         server = DashboardServer(list(zip(buses, cells)), host, port,
                                  controls=not args.read_only,
-                                 operator=args.identity or "operator", guard=guard, tls=tls)
+                                 operator=args.identity or "operator", guard=guard, tls=tls,
+                                 factory=_factory_state(args, buses[0]))
         stack.callback(server.close)
         if args.json:
             print(json.dumps({"url": server.url, "cells": names}), flush=True)

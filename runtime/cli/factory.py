@@ -13,6 +13,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+import zenoh
+
 from runtime.bus.config import BusConfig
 from runtime.bus.keys import FactoryKeys
 from runtime.bus.session import open_session
@@ -221,18 +223,24 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
 
 def ask(config: BusConfig, key: str, timeout: float, payload: bytes | None = None
         ) -> dict[str, Any] | None:
-    """The first JSON answer to a query on `key`, or None within `timeout`; an error answer
-    is raised as a ShopfloorError."""
+    """The first JSON answer to a query on `key`, or None within `timeout`, from a session
+    of its own; an error answer is raised as a ShopfloorError."""
     session = open_session(config)
     try:
-        for reply in session.get(key, payload=payload, timeout=timeout):
-            if reply.ok is None:
-                raise ShopfloorError(reply.err.payload.to_string())
-            data = json.loads(reply.ok.payload.to_bytes())
-            if isinstance(data, dict):
-                return data
+        return ask_on(session, key, timeout, payload)
     finally:
         session.close()
+
+
+def ask_on(session: zenoh.Session, key: str, timeout: float, payload: bytes | None = None
+           ) -> dict[str, Any] | None:
+    """`ask` on an open session."""
+    for reply in session.get(key, payload=payload, timeout=timeout):
+        if reply.ok is None:
+            raise ShopfloorError(reply.err.payload.to_string())
+        data = json.loads(reply.ok.payload.to_bytes())
+        if isinstance(data, dict):
+            return data
     return None
 
 

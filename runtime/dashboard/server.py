@@ -9,6 +9,7 @@ Routes (all on one port):
     /api/cell/{cell}/stream    server-sent events: `snapshot` once, then a `delta` per change
     /api/cell/{cell}/runs/{run}  an earlier run, kept read-only (the list is in the state)
     /api/cell/{cell}/control   POST a control (JSON {command, target?, goal?, reason?})
+    /api/factory               the factory coordinator's state (with `dashboard --factory`)
     /metrics                   Prometheus text
     /static/...                the page's files and the vendored libraries (no CDN)
 
@@ -22,6 +23,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,7 +59,8 @@ class FollowedCell:
 
 
 def build_app(cells: dict[str, FollowedCell], streams: Streams, *, controls: bool = True,
-              operator: str = "dashboard", guard: HttpGuard | None = None) -> Starlette:
+              operator: str = "dashboard", guard: HttpGuard | None = None,
+              factory: Callable[[], dict | None] | None = None) -> Starlette:
     """The ASGI app over the followed cells, its page streams in `streams`;
     `controls=False` makes the page read-only. `guard` decides who may read and who may
     send controls (runtime.dashboard.auth; default: open, loopback names only); a control
@@ -157,6 +160,15 @@ def build_app(cells: dict[str, FollowedCell], streams: Streams, *, controls: boo
                                  "controls"}, 409)
         return JSONResponse({"sent": msg.to_dict()}, 202)
 
+    async def factory_state(request: Request) -> Response:
+        """The factory coordinator's state (orders, quotes, where each went and why)."""
+        if factory is None:
+            return JSONResponse({"error": "this dashboard follows no factory"}, 404)
+        state = await asyncio.to_thread(factory)
+        if state is None:
+            return JSONResponse({"error": "no coordinator answered"}, 503)
+        return JSONResponse(state)
+
     async def metrics(request: Request) -> Response:
         body = await asyncio.to_thread(exposition, [c.view for c in cells.values()])
         return Response(body, media_type=CONTENT_TYPE)
@@ -169,6 +181,7 @@ def build_app(cells: dict[str, FollowedCell], streams: Streams, *, controls: boo
         Route("/api/cell/{cell}/stream", read(stream)),
         Route("/api/cell/{cell}/runs/{run}", read(past_run)),
         Route("/api/cell/{cell}/control", press(control), methods=["POST"]),
+        Route("/api/factory", read(factory_state)),
         Route("/metrics", metrics),  # for scrapers: counts, no controls
         *guard.routes(),
         Mount("/static", app=StaticFiles(directory=STATIC), name="static"),
@@ -202,7 +215,9 @@ class DashboardServer:
 
     def __init__(self, cells: list[tuple[Bus, Cell]], host: str, port: int, *,
                  controls: bool = True, operator: str = "dashboard",
-                 guard: HttpGuard | None = None, tls: tuple[Path, Path] | None = None) -> None:
+                 guard: HttpGuard | None = None, tls: tuple[Path, Path] | None = None,
+                 factory: Callable[[], dict | None] | None = None) -> None:
+        """`factory`: what answers the factory coordinator's state, for /api/factory."""
         self.cells: dict[str, FollowedCell] = {}
         try:
             for bus, cell in cells:
@@ -211,7 +226,8 @@ class DashboardServer:
             streams = Streams()
             self.guard = guard or HttpGuard("open", (host,))
             self._http = ThreadedServer(build_app(self.cells, streams, controls=controls,
-                                                  operator=operator, guard=self.guard),
+                                                  operator=operator, guard=self.guard,
+                                                  factory=factory),
                                         host, port, name="dashboard", streams=streams, tls=tls)
         except BaseException:
             self._close_followers()

@@ -36,3 +36,38 @@ fetch("/api/cells").then((r) => r.json()).then(({ cells }) => {
                (ok) => { linked = ok; if (view) renderCard(card, view, linked); });
   }
 });
+
+// A factory's orders (with `shopfloor dashboard --factory`): where each went and why, the
+// quotes it was given, moves; polled from the coordinator's state.
+const FACTORY_EVERY_MS = 1000;
+
+function renderFactory(box, state) {
+  const rows = state.orders.slice().reverse().map((o) => {
+    const quotes = o.quotes.map((q) => q.able
+      ? `${q.cell} ${q.marginal_cost.toFixed(3)} / ${q.completion_s.toFixed(1)} s`
+      : `${q.cell}: ${q.reason}`).join("; ");
+    const done = o.progress && o.progress.units != null
+      ? ` · ${o.progress.achieved}/${o.progress.units} done` : "";
+    const moved = o.moved.length ? ` · moved from ${o.moved.map((m) => m.cell).join(", ")}` : "";
+    return el("tr", { class: `order ${o.state}`, "data-order": o.id },
+      el("td", {}, o.id), el("td", {}, `${o.count} ${o.kind}`),
+      el("td", {}, o.cell ? `${o.state} → ${o.cell} (${o.cell_order})${done}${moved}` : o.state),
+      el("td", { class: "note" }, o.reason), el("td", { class: "note" }, quotes));
+  });
+  box.hidden = false;
+  box.replaceChildren(
+    el("h2", {}, `orders to factory ${state.factory}`),
+    el("table", {}, el("tr", {}, ...["order", "what", "where", "why", "quotes"].map(
+      (h) => el("th", {}, h))), ...rows));
+}
+
+function followFactory() {
+  const box = document.getElementById("factory");
+  fetch("/api/factory").then((r) => {
+    if (r.status === 404) return null;  // no factory followed: nothing to show, ever
+    setTimeout(followFactory, FACTORY_EVERY_MS);
+    return r.ok ? r.json() : null;
+  }).then((state) => { if (state) renderFactory(box, state); })
+    .catch(() => setTimeout(followFactory, FACTORY_EVERY_MS));
+}
+followFactory();

@@ -14,6 +14,7 @@ import pytest
 import yaml
 
 from runtime.bus.messages import Control, ControlCommand
+from tests.runtime.dashboard.browser import chromium_page
 from tests.support.factory import DOMAINS, FactoryRun, write_factory
 from tests.support.processes import SHOPFLOOR
 
@@ -38,7 +39,7 @@ def _done(state, order_id):
 def test_orders_go_to_the_best_quote_and_impossible_ones_are_refused(tmp_path):
     path = write_factory(tmp_path / "f", {"line_a": "paper_cell", "line_b": "paper_cell",
                                           "pumps": _heavy_seal(tmp_path)})
-    with FactoryRun(path, tmp_path / "run") as run:
+    with FactoryRun(path, tmp_path / "run", extra=["--http", "127.0.0.1:0"]) as run:
         run.wait_ready()
         first = run.order("finished_part", 2)
         assert first["state"] == "assigned"
@@ -75,6 +76,14 @@ def test_orders_go_to_the_best_quote_and_impossible_ones_are_refused(tmp_path):
         assert made.total("finished_part") == 3 and made.total("pump") == 0
         for o in (first, second):
             assert made.products[o["cell"]]["finished_part"] >= o["count"]
+
+        # The factory view shows every order: where it went and why, or why not.
+        with chromium_page() as page:
+            page.goto(run.info["view"] + "/")
+            page.wait_for_selector(f"tr[data-order={second['id']}]", timeout=30_000)
+            assert second["cell"] in page.inner_text(f"tr[data-order={second['id']}]")
+            assert "35 kg" in page.inner_text(f"tr[data-order={refused['id']}]")
+            assert page.locator(".cellcard").count() == 3
 
         # The coordinator killed and restarted (--resume) knows every order and goes on.
         run.kill("coordinator")
