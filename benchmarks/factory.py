@@ -22,9 +22,12 @@ straight to the cell, so every cell is loaded at the same time), and while they 
   no cell quoted in time are counted, not hidden), and the max of as many orders sent once
   the floor is quiet again ("idle max"; target: < 1 s).
 
+- the factory view's event latency: the view (`--http`, `shopfloor dashboard --factory`)
+  runs too, and a client follows the first cell's stream; per event, from the daemon's
+  stamp on it to its arrival in the client as a delta, p50/p99.
+
 The machine matters: with 2 cores, 20 cells are 40 Python processes sharing them, so the
-figures at 10 and 20 cells say as much about the cores as about the mesh. The factory
-view's event latency is not measured here (see docs/factory.md).
+figures at 10 and 20 cells say as much about the cores as about the mesh.
 """
 
 from __future__ import annotations
@@ -34,9 +37,12 @@ import json
 import statistics
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 from typing import Any
+
+import httpx
 
 from runtime.bus.messages import Control, ControlCommand
 from runtime.cell.loader import load_cell
@@ -69,12 +75,42 @@ def _rss_mib(pid: int) -> float:
     return 0.0
 
 
+class ViewLatency:
+    """Follows one cell's stream on the factory view: each event's delay to the client."""
+
+    def __init__(self, url: str, cell: str) -> None:
+        self.delays_ms: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._follow, args=(url, cell), daemon=True)
+        self._thread.start()
+
+    def _follow(self, url: str, cell: str) -> None:
+        with httpx.Client(timeout=httpx.Timeout(10, read=None)) as client, \
+                client.stream("GET", f"{url}/api/cell/{cell}/stream") as response:
+            kind = ""
+            for line in response.iter_lines():
+                if self._stop.is_set():
+                    return
+                if line.startswith("event:"):
+                    kind = line.partition(":")[2].strip()
+                elif line.startswith("data:") and kind == "delta":
+                    now = time.time()
+                    for row in json.loads(line.partition(":")[2]).get("events") or []:
+                        self.delays_ms.append((now - row["stamp"]) * 1000)
+
+    def close(self) -> None:
+        self._stop.set()  # the thread ends with its next line, or with the server
+
+
 def one_size(n: int, units: int, orders: int, tmp: Path, time_scale: float) -> dict[str, Any]:
     cells = {f"c{i:02d}": "paper_cell" for i in range(1, n + 1)}
     path = write_factory(tmp / f"f{n}", cells, name=f"bench{n}")
     cell = load_cell(DOMAINS / "paper_cell")
-    with FactoryRun(path, tmp / f"run{n}", time_scale=time_scale, restart_delay=600) as run:
+    with FactoryRun(path, tmp / f"run{n}", time_scale=time_scale, restart_delay=600,
+                    extra=["--http", "127.0.0.1:0"]) as run:
         run.wait_ready(timeout=60 + 15 * n)
+        view = ViewLatency(run.info["view"], next(iter(cells)))
+        time.sleep(1.0)  # the stream opens
         pids = {c: [run.pid(f"daemon:{c}"), run.pid(f"agents:{c}")] for c in cells}
         cpu0 = {c: sum(_cpu_seconds(p) for p in ps) for c, ps in pids.items()}
         t0 = time.monotonic()
@@ -118,6 +154,8 @@ def one_size(n: int, units: int, orders: int, tmp: Path, time_scale: float) -> d
                     last, actions = max(last, r["stamp"]), actions + 1
         made = run.made()
         span = max(1e-6, last - first)
+        view.close()
+        seen = view.delays_ms or [float("nan")]
         idle = []  # the same orders once the floor is quiet again
         for _ in range(orders):
             order = run.order("finished_part")
@@ -133,6 +171,8 @@ def one_size(n: int, units: int, orders: int, tmp: Path, time_scale: float) -> d
             "assign_max_s": round(max(assigned), 3) if assigned else None,
             "order_rt_max_s": round(max(trips), 3) if trips else None,
             "orders_assigned": f"{len(assigned)}/{orders}", "refusals": refused[:1],
+            "view_p50_ms": round(statistics.median(seen), 1),
+            "view_p99_ms": round(percentile(seen, 0.99), 1), "view_events": len(view.delays_ms),
             "assign_idle_max_s": None if None in idle or not idle else round(max(idle), 3),
             "time_scale": time_scale}
 
@@ -167,7 +207,8 @@ def main() -> int:
         return 0
     head = (f"{'cells':>5} {'actions':>7} {'made':>9} {'rt p50':>8} {'rt p99':>8} {'p99/1':>6} "
             f"{'act/s':>7} {'cpu%/cell':>9} {'rss/cell':>8} {'assign p50':>10} "
-            f"{'assign max':>10} {'order rt max':>12} {'assigned':>8} {'idle max':>8}")
+            f"{'assign max':>10} {'order rt max':>12} {'assigned':>8} {'idle max':>8} "
+            f"{'view p50':>8} {'view p99':>8}")
     print(head)
     def s(v: float | None) -> str:
         return "-" if v is None else f"{v:.3f}s"
@@ -178,7 +219,8 @@ def main() -> int:
               f"{r['actions_per_s']:>7.1f} {r['cpu_pct_per_cell']:>8.1f}% "
               f"{r['rss_mib_per_cell']:>5.0f}MiB {s(r['assign_p50_s']):>10} "
               f"{s(r['assign_max_s']):>10} {s(r['order_rt_max_s']):>12} "
-              f"{r['orders_assigned']:>8} {s(r['assign_idle_max_s']):>8}")
+              f"{r['orders_assigned']:>8} {s(r['assign_idle_max_s']):>8} "
+              f"{r['view_p50_ms']:>6.1f}ms {r['view_p99_ms']:>6.1f}ms")
     print(f"time scale {args.time_scale:g}; {args.units} finished parts per cell; "
           f"{args.orders} orders to the factory while loaded")
     for r in rows:
