@@ -50,7 +50,8 @@ def factory_option(p: argparse.ArgumentParser) -> None:
     """--factory FACTORY: the `cell` argument names a cell of that factory."""
     p.add_argument("--factory", metavar="FACTORY",
                    help="CELL is the name of a cell of this factory (its factory.yaml or "
-                   "folder): the cell as the factory names it; `run` makes the daemon a "
+                   "folder): the cell as the factory names it, and without --bus a client "
+                   "of the cell's routers; `run` makes the daemon a "
                    "member of the factory (it answers calls for quotes, keeps running for "
                    "orders, starts with the file's cycles instead of --cycles, and a resumed "
                    "run gives back the orders the factory moved away; docs/factory.md)")
@@ -122,6 +123,11 @@ def bus_config(args: argparse.Namespace, daemon: bool) -> BusConfig:
 def _plain_config(args: argparse.Namespace, daemon: bool, sec: Security) -> BusConfig:
     if args.bus:
         return BusConfig.load(args.bus, insecure=sec.insecure)
+    if getattr(args, "factory", None):  # a factory's cell: a client of the cell's routers
+        from runtime.factory.model import load_factory
+
+        factory = load_factory(args.factory)
+        return factory.client_config(factory.cell_of(args.cell).routers, "--factory")
     default = tls_default(DAEMON_ENDPOINT, sec.secure)
     if daemon:
         return BusConfig(mode="peer", listen=[args.listen or default], connect=[],

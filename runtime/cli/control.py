@@ -17,12 +17,13 @@ import socket
 from runtime.bus.exchange import exchange
 from runtime.bus.messages import Control, ControlCommand
 from runtime.cell.model import Cell
-from runtime.cli._common import bus_options, open_bus, open_cell
+from runtime.cli._common import bus_options, cell_of, factory_option, open_bus
 from runtime.errors import NoDaemonError, ShopfloorError
 
 
 def _common(p: argparse.ArgumentParser, reason: bool = True) -> None:
     bus_options(p)
+    factory_option(p)
     p.add_argument("--timeout", type=float, default=10.0,
                    help="seconds to wait for the daemon's answer (default 10)")
     p.add_argument("--json", action="store_true", help="print the daemon's answer as JSON")
@@ -88,6 +89,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                               description="Each order: id, goal, state (open, done, removed).")
     listing.add_argument("cell")
     bus_options(listing)
+    factory_option(listing)
     listing.add_argument("--timeout", type=float, default=3.0)
     listing.add_argument("--json", action="store_true")
     listing.set_defaults(handler=cmd_order_list)
@@ -108,7 +110,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_simple(args: argparse.Namespace) -> int:
-    cell = open_cell(args.cell)
+    cell = cell_of(args)
     return _send(args, cell, Control(cell=cell.name, command=args.command, reason=args.reason,
                                      by=_by(args)))
 
@@ -123,7 +125,7 @@ def cmd_order_add(args: argparse.Namespace) -> int:
             raise ShopfloorError(f"--count must be at least 1, got {args.count}")
         return order_factory(args, _pick(args.kind, args.kind_opt, "kind"), args.count,
                              _by(args))
-    cell = open_cell(args.cell)
+    cell = cell_of(args)
     kind, at = _pick(args.kind, args.kind_opt, "kind"), _pick(args.at, args.at_opt, "at")
     if kind not in cell.kinds():
         raise ShopfloorError(f"unknown kind '{kind}' (known: {', '.join(cell.kinds())})")
@@ -137,13 +139,13 @@ def cmd_order_add(args: argparse.Namespace) -> int:
 
 
 def cmd_order_remove(args: argparse.Namespace) -> int:
-    cell = open_cell(args.cell)
+    cell = cell_of(args)
     return _send(args, cell, Control(cell=cell.name, command=ControlCommand.ORDER_REMOVE,
                                      target=args.order_id, reason=args.reason, by=_by(args)))
 
 
 def cmd_service(args: argparse.Namespace) -> int:
-    cell = open_cell(args.cell)
+    cell = cell_of(args)
     if args.agent not in cell.agents:
         raise ShopfloorError(f"unknown agent '{args.agent}' (agents: {', '.join(cell.agents)})")
     return _send(args, cell, Control(cell=cell.name, command=args.command, target=args.agent,
@@ -151,7 +153,7 @@ def cmd_service(args: argparse.Namespace) -> int:
 
 
 def cmd_order_list(args: argparse.Namespace) -> int:
-    cell = open_cell(args.cell)
+    cell = cell_of(args)
     with open_bus(args, cell) as bus:
         state = bus.query_state(timeout=args.timeout)
     if state is None:

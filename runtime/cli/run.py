@@ -25,7 +25,6 @@ from runtime.cli._common import (
     factory_option,
     http_address,
     http_options,
-    open_cell,
     positive_int,
 )
 from runtime.cli._common import team_bus as _team_bus
@@ -128,6 +127,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     _bus_options(p)
     p.add_argument("--timeout", type=float, default=3.0, help="wait this long for an answer, s")
     p.add_argument("--json", action="store_true", help="the daemon's state snapshot as JSON")
+    factory_option(p)
     p.set_defaults(handler=cmd_status)
 
     p = sub.add_parser(
@@ -147,6 +147,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    f"answering (default {STALE_S:g} s)")
     p.add_argument("--lines", action="store_true", help="one line per event even on a terminal")
     p.add_argument("--json", action="store_true", help="one JSON object per event on stdout")
+    factory_option(p)
     p.set_defaults(handler=cmd_watch)
 
     p = sub.add_parser("sim-agents", help="run simulated arms and scripted workers for a cell",
@@ -495,7 +496,7 @@ def _proof(version: dict, plan_command: str) -> str:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    cell = open_cell(args.cell)
+    cell = cell_of(args)
     with ZenohBus.open(_bus_config(args, daemon=False), cell.name) as bus:
         state = bus.query_state(timeout=args.timeout)
     if state is None:
@@ -508,7 +509,7 @@ def cmd_status(args: argparse.Namespace) -> int:
 
 
 def cmd_watch(args: argparse.Namespace) -> int:
-    cell = open_cell(args.cell)
+    cell = cell_of(args)
     if not args.stale > 0:
         raise ShopfloorError(f"--stale must be > 0, got {args.stale:g}")
     panel = sys.stdout.isatty() and not (args.lines or args.json)

@@ -102,9 +102,12 @@ def test_a_lost_cells_orders_move_or_wait_and_nothing_is_made_twice(tmp_path):
     # Slow enough that an order is caught in progress; a daemon is restarted after 3 s.
     with FactoryRun(path, tmp_path / "run", time_scale=0.05, restart_delay=3.0) as run:
         run.wait_ready()
-        # line_a paused: it wins the tie on name, takes the order and starts nothing.
-        assert run.control("line_a", Control(cell="line_a", command=ControlCommand.PAUSE,
-                                             by="test"))["applied"]
+        # line_a paused (by its name in the factory, through its routers): it wins the tie
+        # on name, takes the order and starts nothing.
+        out = subprocess.run([*SHOPFLOOR, "pause", "line_a", "--factory", str(path)],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+        assert run.cell_state("line_a")["paused"]
         waiting = run.order("finished_part")
         assert waiting["cell"] == "line_a", waiting
         run.kill("daemon:line_a")
@@ -127,8 +130,9 @@ def test_a_lost_cells_orders_move_or_wait_and_nothing_is_made_twice(tmp_path):
             assert time.monotonic() < deadline, "line_a kept the moved order"
             time.sleep(0.2)
         assert run.cell_state("line_a")["done"] == 0  # nothing of it was dispatched there
-        assert run.control("line_a", Control(cell="line_a", command=ControlCommand.RESUME,
-                                             by="test"))["applied"]
+        out = subprocess.run([*SHOPFLOOR, "resume", "line_a", "--factory", str(path)],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
 
         # A started order stays with its cell through a crash and is finished there.
         started = run.order("finished_part")
