@@ -158,7 +158,8 @@ class Coordinator:
 
     def _emit(self, event_kind: str, **data: Any) -> None:
         event = {**data, "event": event_kind, "factory": self.factory.name, "stamp": time.time()}
-        self._events.append(event)
+        with self._mutex:  # state queries copy the events on Zenoh's threads
+            self._events.append(event)
         self._publisher.put(json.dumps(event, allow_nan=False))
 
     # -- the worker ----------------------------------------------------------------
@@ -410,6 +411,7 @@ class Coordinator:
         """What `shopfloor factory status` shows."""
         with self._mutex:
             orders = [asdict(o) for o in self._orders.values()]
+            events = list(self._events)
         counts: dict[str, int] = {}
         for o in orders:
             if o["cell"]:
@@ -419,7 +421,7 @@ class Coordinator:
                 "cells": {name: {"alive": bool(self._alive.get(name)),
                                  "routers": list(entry.routers), "orders": counts.get(name, 0)}
                           for name, entry in self.factory.cells.items()},
-                "orders": orders, "events": list(self._events)}
+                "orders": orders, "events": events}
 
     def close(self) -> None:
         """Stop serving, give up the token, close the journal and the lock."""
