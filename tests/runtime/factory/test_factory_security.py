@@ -138,3 +138,41 @@ def test_the_coordinator_reaches_controls_but_never_an_agents_commands(mesh):
     assert _until(lambda: controls, 5.0), "the coordinator's control did not arrive"
     time.sleep(0.5)
     assert commands == [], "the coordinator commanded an agent"
+
+
+@pytest.mark.parametrize("channel", ["agent/robot1/status", "agent/robot1/heartbeat",
+                                     "knowledge/robot1", "control", "order"])
+def test_no_identity_of_one_cell_is_heard_in_another(mesh, channel):
+    """Every key another cell's daemon listens on, forged by line_a's robot1 and by line_a's
+    daemon and operator: none of it reaches line_b."""
+    daemon_b = mesh("line_b.daemon")
+    heard = _heard(daemon_b, f"shopfloor/line_b/{channel}")
+    own = mesh("line_b.operator") if channel in ("control", "order") else mesh("line_b.robot1")
+    forgers = [mesh(f"line_a.{name}") for name in ("robot1", "daemon", "operator")]
+    time.sleep(0.5)
+    for _ in range(3):
+        for forger in forgers:
+            forger.put(f"shopfloor/line_b/{channel}", b"forged")
+        time.sleep(0.05)
+    own.put(f"shopfloor/line_b/{channel}", b"own")  # the cell's own identity is heard
+    assert _until(lambda: heard, 5.0), f"line_b's own {channel} was not heard"
+    time.sleep(0.5)
+    assert len(heard) == 1, f"{len(heard) - 1} forged {channel} message(s) reached line_b"
+
+
+def test_only_a_cells_daemon_answers_its_calls_for_quotes(mesh):
+    """A forged quote would win orders: line_a's robot1 (another cell) and line_b's own robot1
+    (not the daemon) declare line_b's quote queryable; only line_b's daemon is heard."""
+    daemon_b = mesh("line_b.daemon")
+    daemon_b.declare_queryable("shopfloor/line_b/quote",
+                               lambda q: q.reply(q.key_expr, b"daemon"))
+    for name in ("line_a.robot1", "line_b.robot1"):
+        forger = mesh(name)
+        forger.declare_queryable("shopfloor/line_b/quote",
+                                 lambda q, who=name: q.reply(q.key_expr, who.encode()))
+    coordinator = mesh("coordinator")
+    time.sleep(0.5)
+    answers = [r.ok.payload.to_bytes() for r in
+               coordinator.get("shopfloor/line_b/quote?kind=finished_part;count=1", timeout=3.0)
+               if r.ok is not None]
+    assert answers == [b"daemon"], answers
