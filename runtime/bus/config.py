@@ -21,7 +21,7 @@ import zenoh
 
 from runtime.bus.access import cell_access_control, check_access_control
 from runtime.bus.messages import MAX_MESSAGE_BYTES
-from runtime.bus.pki import CellPki, Identity
+from runtime.bus.pki import CellPki, Identity, stored_access_control
 from runtime.config import load_yaml
 from runtime.errors import ConfigError
 
@@ -175,8 +175,10 @@ class BusConfig:
                "verify_name_on_connect": True,
                "listen_private_key": str(ident.key), "listen_certificate": str(ident.cert),
                "connect_private_key": str(ident.key), "connect_certificate": str(ident.cert)}
-        return dataclasses.replace(self, tls=tls, identity=ident,
-                                   access_control=cell_access_control(pki.cell, pki.identities))
+        # A factory's folders carry the whole factory's access control (runtime/bus/pki.py).
+        acl = stored_access_control(pki.directory) or cell_access_control(pki.cell,
+                                                                           pki.identities)
+        return dataclasses.replace(self, tls=tls, identity=ident, access_control=acl)
 
     def to_zenoh(self) -> zenoh.Config:
         """The Zenoh config: explicit endpoints (never Zenoh's all-interfaces default),

@@ -145,11 +145,6 @@ class FactoryKeys:
         return f"{self.prefix}/coordinator/*"
 
     @staticmethod
-    def cell_daemons() -> str:
-        """Every cell daemon's liveliness token on the bus (`shopfloor/<cell>/daemon/<who>`)."""
-        return f"{ROOT}/*/daemon/*"
-
-    @staticmethod
     def cell_of(key: str) -> str | None:
         """The cell a cell key (`shopfloor/<cell>/...`) belongs to, or None."""
         chunks = key.split("/")

@@ -21,6 +21,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from enum import StrEnum
 from pathlib import Path
+from typing import Any
 
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
@@ -70,6 +71,12 @@ class Identity:
     key: Path
     ca: Path
     cell: str
+    prefix: str = ""  # a factory's cell identities: common name `<cell>.<name>`
+
+    @property
+    def common_name(self) -> str:
+        """The name access control and signature checks see in the certificate."""
+        return self.prefix + self.name
 
     def private_key(self) -> ec.EllipticCurvePrivateKey:
         """The identity's private key, checked to be an EC key."""
@@ -86,6 +93,7 @@ class CellPki:
     directory: Path
     cell: str
     identities: Mapping[str, Role]
+    prefix: str = ""  # written by `init_factory_pki`: every common name is prefix + name
 
     @property
     def ca_cert(self) -> Path:
@@ -116,7 +124,10 @@ class CellPki:
                 raise PkiError(str(manifest), f"identities.{name}",
                                f"role must be one of {', '.join(Role)}, got {role!r}")
             roles[name] = Role(role)
-        return cls(directory, data["cell"], roles)
+        prefix = data.get("prefix", "")
+        if not isinstance(prefix, str):
+            raise PkiError(str(manifest), "prefix", "must be a string")
+        return cls(directory, data["cell"], roles, prefix)
 
     def names(self, role: Role) -> list[str]:
         """The identities with `role`, in the order they were issued."""
@@ -129,7 +140,7 @@ class CellPki:
                            f"no identity {name!r} (known: {', '.join(self.identities)}); "
                            f"add it with `shopfloor pki issue {name} --dir {self.directory}`")
         ident = Identity(name, self.identities[name], self.directory / f"{name}.pem",
-                         self.directory / f"{name}.key", self.ca_cert, self.cell)
+                         self.directory / f"{name}.key", self.ca_cert, self.cell, self.prefix)
         for path in (ident.ca, ident.cert, ident.key):
             if not path.is_file():
                 raise PkiError(str(path), "", f"missing (identity {name!r})")
@@ -165,12 +176,13 @@ class CellPki:
         if not isinstance(ca_key, ec.EllipticCurvePrivateKey):
             raise PkiError(str(ca_key_path), "", "not an EC private key")
         key = ec.generate_private_key(ec.SECP256R1())
-        cert = _leaf(name, self.cell, key, self.ca(), ca_key, _sans(ips, dns), days)
+        cert = _leaf(self.prefix + name, self.cell, key, self.ca(), ca_key, _sans(ips, dns),
+                     days)
         _write(self.directory / f"{name}.key", _key_pem(key), 0o600)
         _write(self.directory / f"{name}.pem", cert.public_bytes(serialization.Encoding.PEM),
                0o644)
         identities = {**self.identities, name: role}
-        _write_manifest(self.directory, self.cell, identities)
+        _write_manifest(self.directory, self.cell, identities, self.prefix)
         object.__setattr__(self, "identities", identities)  # this object stays current
         return self.identity(name)
 
@@ -203,6 +215,68 @@ def init_pki(cell: str, agents: Iterable[str], out: str | Path, *, ips: Iterable
     for agent in agents:
         pki.issue(agent, Role.AGENT, days=days)
     return pki
+
+
+FACTORY_ACL = "access.json"  # a factory folder's access control, the same in every folder
+COORDINATOR = "coordinator"  # the factory coordinator's identity (its folder's name too)
+ROUTERS = "routers"  # the folder of a factory's routers' identities
+
+
+def init_factory_pki(factory: str, cells: Mapping[str, Iterable[str]], routers: Iterable[str],
+                     out: str | Path, acl: Any, *, ips: Iterable[str] = (),
+                     dns: Iterable[str] = (), days: int = DAYS) -> dict[str, CellPki]:
+    """One factory CA in `out` (new or empty, 0700; its key only there) and a folder per cell
+    (`out/<cell>`: daemon, operator and each agent, common names `<cell>.<name>`), one for
+    the coordinator (`out/coordinator`) and one for the routers (`out/routers`, one identity
+    per router, with `ips`/`dns`), each with the CA certificate, its manifest and `acl`
+    (the factory's access control, `access.json`), so that each host gets only its folder."""
+    check_id("factory", factory)
+    clash = sorted({COORDINATOR, ROUTERS} & set(cells))
+    if clash:
+        raise PkiError(factory, "cells", f"cell name(s) {', '.join(clash)} are the "
+                       "coordinator's and the routers' folders")
+    out = Path(out)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise PkiError(str(out), "", "exists and is not an empty folder; pick a new one")
+    out.mkdir(mode=0o700, parents=True, exist_ok=True)
+    out.chmod(0o700)
+    ca_key = ec.generate_private_key(ec.SECP256R1())
+    ca = _ca(factory, ca_key)
+    _write(out / CA_KEY, _key_pem(ca_key), 0o600)
+    _write(out / CA_CERT, ca.public_bytes(serialization.Encoding.PEM), 0o644)
+    folders: dict[str, tuple[str, dict[str, Role]]] = {
+        cell: (f"{cell}.", {**{r.value: r for r in (Role.DAEMON, Role.OPERATOR)},
+                           **dict.fromkeys(agents, Role.AGENT)})
+        for cell, agents in cells.items()}
+    folders[COORDINATOR] = ("", {COORDINATOR: Role.OPERATOR})
+    folders[ROUTERS] = ("", dict.fromkeys(routers, Role.ROUTER))
+    made = {}
+    for folder, (prefix, identities) in folders.items():
+        d = out / folder
+        d.mkdir(mode=0o700)
+        _write(d / CA_CERT, ca.public_bytes(serialization.Encoding.PEM), 0o644)
+        _write(d / FACTORY_ACL, (json.dumps(acl, indent=2) + "\n").encode(), 0o644)
+        for name, role in identities.items():
+            check_id("identity", name)
+            key = ec.generate_private_key(ec.SECP256R1())
+            hosts = _sans(ips, dns) if role in (Role.DAEMON, Role.ROUTER) else _sans((), ())
+            cert = _leaf(prefix + name, folder, key, ca, ca_key, hosts, days)
+            _write(d / f"{name}.key", _key_pem(key), 0o600)
+            _write(d / f"{name}.pem", cert.public_bytes(serialization.Encoding.PEM), 0o644)
+        _write_manifest(d, folder, identities, prefix)
+        made[folder] = CellPki(d, folder, identities, prefix)
+    return made
+
+
+def stored_access_control(directory: Path) -> Any:
+    """A factory folder's access control (`access.json`), or None in a cell's own folder."""
+    path = directory / FACTORY_ACL
+    if not path.is_file():
+        return None
+    try:
+        return json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as err:
+        raise PkiError(str(path), "", f"cannot read the factory's access control: {err}") from err
 
 
 def verify_certificate(cert_pem: bytes, ca: x509.Certificate, name: str) -> x509.Certificate:
@@ -333,9 +407,11 @@ def _write(path: Path, data: bytes, mode: int) -> None:
         raise
 
 
-def _write_manifest(directory: Path, cell: str, identities: Mapping[str, Role]) -> None:
+def _write_manifest(directory: Path, cell: str, identities: Mapping[str, Role],
+                    prefix: str = "") -> None:
     doc = {"schema": 1, "cell": cell, "ca": CA_CERT,
-           "identities": {name: str(role) for name, role in identities.items()}}
+           "identities": {name: str(role) for name, role in identities.items()},
+           **({"prefix": prefix} if prefix else {})}
     _write(directory / MANIFEST, (json.dumps(doc, indent=2) + "\n").encode(), 0o644)
 
 

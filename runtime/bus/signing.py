@@ -57,7 +57,8 @@ class StateSigner:
 def state_signing(identity: Identity) -> tuple[StateSigner | None, StateVerifier]:
     """What a session of `identity` uses: a signer if it is the daemon, and a verifier."""
     signer = StateSigner(identity) if identity.role is Role.DAEMON else None
-    return signer, StateVerifier(x509.load_pem_x509_certificate(identity.ca.read_bytes()))
+    return signer, StateVerifier(x509.load_pem_x509_certificate(identity.ca.read_bytes()),
+                                 identity.prefix + SIGNER)
 
 
 class StateVerifier:

@@ -18,7 +18,7 @@ import zenoh
 from runtime.bus.config import BusConfig
 from runtime.bus.keys import FactoryKeys
 from runtime.bus.session import open_session
-from runtime.cli._common import http_address
+from runtime.cli._common import http_address, security, security_options
 from runtime.errors import NoDaemonError, ShopfloorError
 from runtime.factory.model import Factory, load_factory
 from runtime.signals import Shutdown
@@ -72,6 +72,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(default 120 s)")
     r.add_argument("--json", action="store_true",
                    help="print one JSON line with every process's pid and log once started")
+    r.add_argument("--secure", metavar="DIR",
+                   help="the factory's certificate folder (`shopfloor pki init FACTORY`): "
+                   "every link mutual TLS (tls/ endpoints), every session under the "
+                   "factory's access control, each process as its own identity")
     r.set_defaults(handler=cmd_run)
 
     c = fsub.add_parser(
@@ -86,6 +90,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--journal", metavar="FILE",
                    help="journal file (default .shopfloor/factory/<factory>/coordinator.journal)")
     c.add_argument("--resume", action="store_true", help="continue the journal's orders")
+    security_options(c, "coordinator")
     c.set_defaults(handler=cmd_coordinator)
 
     a = fsub.add_parser(
@@ -139,16 +144,26 @@ def cmd_validate(args: argparse.Namespace) -> int:
     return 0
 
 
-def cmd_acl(args: argparse.Namespace) -> int:
+def factory_acl(factory: Factory) -> dict[str, Any]:
+    """The access control of the whole factory: each cell's daemon, operator and agents, the
+    coordinator and the routers (runtime/bus/access.py)."""
     from runtime.bus.access import factory_access_control
+
+    return factory_access_control(factory.name, cell_identities(factory), factory.routers)
+
+
+def cell_identities(factory: Factory) -> dict[str, dict[str, Any]]:
+    """Per cell: its identities and their roles (daemon, operator, one per agent)."""
     from runtime.bus.pki import Role
     from runtime.cell.loader import load_cell
 
-    factory = load_factory(args.factory)
-    cells = {name: {"daemon": Role.DAEMON, "operator": Role.OPERATOR,
-                    **dict.fromkeys(load_cell(entry.dir).agents, Role.AGENT)}
-             for name, entry in factory.cells.items()}
-    print(json.dumps(factory_access_control(factory.name, cells, factory.routers), indent=2))
+    return {name: {"daemon": Role.DAEMON, "operator": Role.OPERATOR,
+                   **dict.fromkeys(load_cell(entry.dir).agents, Role.AGENT)}
+            for name, entry in factory.cells.items()}
+
+
+def cmd_acl(args: argparse.Namespace) -> int:
+    print(json.dumps(factory_acl(load_factory(args.factory)), indent=2))
     return 0
 
 
@@ -163,9 +178,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     if not args.time_scale >= 0:
         raise ShopfloorError(f"--time-scale must be >= 0, got {args.time_scale}")
     log = logging.getLogger("factory")
+    if args.secure and args.http:
+        raise ShopfloorError("--http with --secure is not supported yet: serve the view with "
+                             "`shopfloor dashboard` on a plain loopback factory")
     mesh = Mesh(factory, args.factory, Path(args.dir) if args.dir else default_dir(factory),
                 sim_agents=args.sim_agents, time_scale=args.time_scale, resume=args.resume,
-                http=args.http, restart_delay=args.restart_delay, say=log.info)
+                http=args.http, restart_delay=args.restart_delay, say=log.info,
+                secure=Path(args.secure).resolve() if args.secure else None)
     notifier = Notifier.from_env()
     until = time.monotonic() + args.seconds if args.seconds else None
     with Shutdown() as stop:
@@ -207,7 +226,8 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
     log = logging.getLogger("coordinator")
     notifier = Notifier.from_env()
     with Shutdown() as stop:
-        coordinator = Coordinator(factory, _config(args, factory), journal, resume=args.resume,
+        config = security(args).apply(_config(args, factory), "coordinator")
+        coordinator = Coordinator(factory, config, journal, resume=args.resume,
                                   say=lambda msg, level="info": getattr(log, level)(msg))
         try:
             print(f"shopfloor factory coordinator {factory.name}: journal {journal}",

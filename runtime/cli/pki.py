@@ -10,7 +10,17 @@ from pathlib import Path
 from cryptography import x509
 
 from runtime.bus.access import cell_access_control
-from runtime.bus.pki import DAYS, HTTP_ROLES, LOGINS, CellPki, Identity, Role, init_pki, issue_login
+from runtime.bus.pki import (
+    DAYS,
+    HTTP_ROLES,
+    LOGINS,
+    CellPki,
+    Identity,
+    Role,
+    init_factory_pki,
+    init_pki,
+    issue_login,
+)
 from runtime.cell.loader import load_cell
 
 _ADDRESSES = ("extra addresses others reach this identity at, for a listener off loopback "
@@ -34,7 +44,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "CA), cell.json (cell and identities) and NAME.pem + NAME.key (0600) for daemon, "
         "operator, router and each agent of CELL. Keep ca.key off the cell's hosts: copy "
         "each host only ca.pem, cell.json and its own identities.")
-    init.add_argument("cell", help="the cell directory or its cell.yaml")
+    init.add_argument("cell", help="the cell directory or its cell.yaml; or a factory (its "
+                      "factory.yaml or folder): one factory CA and a folder per cell (common "
+                      "names <cell>.<name>), one for the coordinator and one for the routers, "
+                      "each with the factory's access control (docs/factory.md)")
     init.add_argument("--out", required=True, metavar="DIR", help="folder to create")
     _issue_options(init)
     init.set_defaults(handler=cmd_init)
@@ -93,10 +106,28 @@ def _issue_options(p: argparse.ArgumentParser) -> None:
 
 
 def cmd_init(args: argparse.Namespace) -> int:
+    from runtime.factory.model import is_factory
+
+    if is_factory(args.cell):  # one factory CA, a folder per cell, coordinator and routers
+        return _init_factory(args)
     cell = load_cell(args.cell)
     pki = init_pki(cell.name, list(cell.agents), args.out, ips=args.ip, dns=args.dns,
                    days=args.days)
     _print(pki, [pki.identity(n) for n in pki.identities], args.json)
+    return 0
+
+
+def _init_factory(args: argparse.Namespace) -> int:
+    from runtime.cli.factory import cell_identities, factory_acl
+    from runtime.factory.model import load_factory
+
+    factory = load_factory(args.cell)
+    agents = {cell: [n for n, r in ids.items() if r is Role.AGENT]
+              for cell, ids in cell_identities(factory).items()}
+    folders = init_factory_pki(factory.name, agents, factory.routers, args.out,
+                               factory_acl(factory), ips=args.ip, dns=args.dns, days=args.days)
+    for pki in folders.values():
+        _print(pki, [pki.identity(n) for n in pki.identities], args.json)
     return 0
 
 

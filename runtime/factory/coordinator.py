@@ -32,12 +32,15 @@ from pathlib import Path
 from typing import Any
 
 import zenoh
+from cryptography import x509
 
 from runtime.bus.config import BusConfig
 from runtime.bus.exchange import exchange
 from runtime.bus.keys import FactoryKeys, Keys
 from runtime.bus.messages import Control, ControlCommand
+from runtime.bus.pki import Role
 from runtime.bus.session import ZenohBus, open_session
+from runtime.bus.signing import StateVerifier
 from runtime.errors import ShopfloorError
 from runtime.exec import journal as J
 from runtime.exec.lock import DaemonLock, holder, lock_path
@@ -81,6 +84,8 @@ class Coordinator:
         self.journal_path = journal
         journal.parent.mkdir(parents=True, exist_ok=True)
         self.identity = holder()
+        # A secure factory's cells sign their state answers as `<cell>.daemon`.
+        self._ca = config.identity.ca if config.identity is not None else None
         self._lock = DaemonLock.acquire(lock_path(journal), self.identity)
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
@@ -303,7 +308,7 @@ class Coordinator:
 
     def _give(self, order: FactoryOrder, cell: str, at: str) -> str | None:
         """Add the order to `cell` as an operator's order; the cell's own id, or None."""
-        with ZenohBus(self._session, cell) as bus:
+        with self._cell_bus(cell) as bus:
             answer = exchange(bus, Control(
                 cell=cell, command=ControlCommand.ORDER_ADD,
                 goal=[{"kind": order.kind, "at": at, "count": order.count}],
@@ -313,6 +318,12 @@ class Coordinator:
                       f"{(answer or {}).get('reason') or 'no answer'}", "warning")
             return None
         return answer.get("target")
+
+    def _cell_bus(self, cell: str) -> ZenohBus:
+        """A view of one cell on the coordinator's session (closed after use)."""
+        verifier = None if self._ca is None else StateVerifier(
+            x509.load_pem_x509_certificate(self._ca.read_bytes()), f"{cell}.{Role.DAEMON}")
+        return ZenohBus(self._session, cell, verifier=verifier)
 
     def _on_dispatch(self, cell: str) -> None:
         with self._mutex:
@@ -380,7 +391,7 @@ class Coordinator:
                 self._place(order, exclude=set())
 
     def _look_for(self, order: FactoryOrder) -> str | None:
-        with ZenohBus(self._session, order.offered) as bus:
+        with self._cell_bus(order.offered) as bus:
             state = bus.query_state(timeout=2.0) or {}
         return next((o["id"] for o in state.get("orders") or []
                      if o.get("by") == f"factory {order.id}"), None)
@@ -396,7 +407,7 @@ class Coordinator:
                 if self._stop.is_set() or not self._alive.get(cell):
                     continue
                 try:
-                    with ZenohBus(self._session, cell) as bus:
+                    with self._cell_bus(cell) as bus:
                         state = bus.query_state(timeout=1.0)
                 except zenoh.ZError:
                     return  # the session closed under us

@@ -23,8 +23,9 @@ from pathlib import Path
 from typing import Any
 
 import runtime
-from runtime.bus.config import BusConfig
-from runtime.bus.keys import FactoryKeys
+from runtime.bus.config import BusConfig, Security
+from runtime.bus.keys import FactoryKeys, Keys
+from runtime.bus.pki import COORDINATOR, ROUTERS
 from runtime.bus.session import open_session
 from runtime.errors import ShopfloorError
 from runtime.factory.model import Factory
@@ -61,9 +62,11 @@ class Mesh:
     def __init__(self, factory: Factory, factory_path: str, run_dir: Path, *,
                  sim_agents: bool, time_scale: float, resume: bool = False,
                  http: tuple[str, int] | None = None, restart_delay: float = 2.0,
-                 extra_run: list[str] | None = None,
+                 extra_run: list[str] | None = None, secure: Path | None = None,
                  say: Callable[[str], None] = lambda _m: None) -> None:
-        self.factory, self.run_dir, self.say = factory, run_dir, say
+        """`secure`: the factory's certificate folder (`init_factory_pki`): every endpoint
+        becomes tls/, each process speaks as its own identity from its own subfolder."""
+        self.factory, self.run_dir, self.say, self.secure = factory, run_dir, say, secure
         self.restart_delay = restart_delay
         if run_dir.exists() and any(run_dir.iterdir()) and not resume:
             kept = run_dir.with_name(f"{run_dir.name}.{time.strftime('%Y%m%d-%H%M%S')}")
@@ -75,33 +78,42 @@ class Mesh:
         self.children: list[Child] = []
         for name in factory.routers:
             conf = self._write(f"router-{name}", factory.router_config(name))
-            self._add(f"router:{name}", ["router", "--config", conf, "--json"])
+            self._add(f"router:{name}", ["router", "--config", conf, "--json",
+                                         *self._as(ROUTERS, name)])
         for name, entry in factory.cells.items():
             conf = self._write(f"cell-{name}", factory.client_config(entry.routers, name))
             if sim_agents:
                 self._add(f"agents:{name}", ["sim-agents", name, "--factory", where, "--bus",
-                                             conf, "--journal-dir", str(run_dir / "agents")])
+                                             conf, "--journal-dir", str(run_dir / "agents"),
+                                             *self._as(name)])
             resume_flag = ["--resume", "auto"]
             self._add(f"daemon:{name}", [
                 "run", name, "--factory", where, "--bus", conf,
                 "--journal", str(run_dir / "cells" / f"{name}.journal"),
-                "--time-scale", str(time_scale), *(extra_run or []),
+                "--time-scale", str(time_scale), *(extra_run or []), *self._as(name),
                 *(resume_flag if resume else [])], again=[] if resume else resume_flag)
         conf = self._write("coordinator", factory.client_config(factory.coordinator_routers,
                                                                 "coordinator"))
         self.coordinator_bus = conf
         self._add("coordinator", ["factory", "coordinator", where, "--bus", conf, "--journal",
                                   str(run_dir / "coordinator.journal"),
-                                  *(["--resume"] if resume else [])],
+                                  *self._as(COORDINATOR), *(["--resume"] if resume else [])],
                   again=[] if resume else ["--resume"])
         if http is not None:
             self._add("dashboard", ["dashboard", "--factory", where, "--bus", conf, "--http",
                                     f"{http[0]}:{http[1]}", "--json"])
 
+    def _as(self, folder: str, name: str | None = None) -> list[str]:
+        """The options that secure a child: its folder of the factory's certificates."""
+        if self.secure is None:
+            return []
+        return ["--secure", str(self.secure / folder), *(["--as", name] if name else [])]
+
     def _write(self, name: str, config: BusConfig) -> str:
         path = self.run_dir / "bus" / f"{name}.json"
-        data = {"mode": config.mode, "listen": config.listen, "connect": config.connect,
-                "connect_timeout": 30}
+        tls = (lambda eps: [_tls(e) for e in eps]) if self.secure else list
+        data = {"mode": config.mode, "listen": tls(config.listen),
+                "connect": tls(config.connect or []), "connect_timeout": 30}
         path.write_text(json.dumps(data, indent=2))
         return str(path)
 
@@ -146,16 +158,17 @@ class Mesh:
     def wait_ready(self, timeout: float) -> None:
         """Until every cell's daemon and the coordinator hold their tokens on the bus (seen
         from the coordinator's routers), or a ShopfloorError naming who is missing."""
-        cfg = BusConfig.load(self.coordinator_bus)
+        cfg = Security(self.secure / COORDINATOR if self.secure else None).apply(
+            BusConfig.load(self.coordinator_bus), COORDINATOR)
         session = open_session(cfg)
         want = {*(f"cell {c}" for c in self.factory.cells), "the coordinator"}
         deadline = time.monotonic() + timeout
         try:
             while True:
                 live = session.liveliness()
-                seen = {FactoryKeys.cell_of(str(r.ok.key_expr)) for r in
-                        live.get(FactoryKeys.cell_daemons(), timeout=1.0) if r.ok is not None}
-                up = {f"cell {c}" for c in seen if c in self.factory.cells}
+                # cell by cell: the factory's access control grants no `shopfloor/*`
+                up = {f"cell {c}" for c in self.factory.cells if any(
+                    r.ok is not None for r in live.get(Keys(c).daemons(), timeout=1.0))}
                 if any(r.ok is not None for r in live.get(
                         FactoryKeys(self.factory.name).coordinators(), timeout=1.0)):
                     up.add("the coordinator")
@@ -223,3 +236,8 @@ class Mesh:
             except subprocess.TimeoutExpired:
                 child.popen.kill()
                 child.popen.wait(STOP_TIMEOUT)
+
+
+def _tls(endpoint: str) -> str:
+    """An endpoint as TLS: a secure factory's links are all mutual TLS."""
+    return "tls/" + endpoint.partition("/")[2] if endpoint.startswith("tcp/") else endpoint

@@ -24,7 +24,7 @@ from typing import Any
 import yaml
 
 from agents.journal import journal_file, read_executions
-from runtime.bus.config import BusConfig
+from runtime.bus.config import BusConfig, Security
 from runtime.bus.exchange import exchange
 from runtime.bus.keys import FactoryKeys
 from runtime.bus.messages import Control
@@ -77,7 +77,10 @@ class FactoryRun:
     """`shopfloor factory run FILE --sim-agents --json` as a child, stopped on close."""
 
     def __init__(self, path: Path, run_dir: Path, *, time_scale: float = 0.0,
-                 restart_delay: float = 2.0, extra: list[str] | None = None) -> None:
+                 restart_delay: float = 2.0, extra: list[str] | None = None,
+                 secure: Path | None = None) -> None:
+        """`secure`: the factory's certificate folder; the test then speaks as the first
+        cell's operator (orders and state only)."""
         self.path, self.run_dir = path, run_dir
         self.factory = yaml.safe_load(path.read_text())
         self.name = self.factory["factory"]
@@ -87,7 +90,9 @@ class FactoryRun:
             self.popen = subprocess.Popen(
                 [*SHOPFLOOR, "factory", "run", str(path), "--sim-agents", "--json", "--dir",
                  str(run_dir), "--time-scale", str(time_scale), "--restart-delay",
-                 str(restart_delay), *(extra or [])], cwd=REPO, stdin=subprocess.DEVNULL,
+                 str(restart_delay), *(extra or []),
+                 *(["--secure", str(secure)] if secure else [])], cwd=REPO,
+                stdin=subprocess.DEVNULL,
                 stdout=fo, stderr=fe, env={**os.environ, "PYTHONUNBUFFERED": "1"})
         deadline = time.monotonic() + 90
         while not out.read_text().strip():
@@ -96,7 +101,12 @@ class FactoryRun:
                 raise RuntimeError(f"factory run did not start: {self.log.read_text()[-2000:]}")
             time.sleep(0.1)
         self.info = json.loads(out.read_text().splitlines()[0])
-        self.bus = ZenohBus.open(BusConfig.load(self.info["coordinator_bus"]), "observer")
+        config = BusConfig.load(self.info["coordinator_bus"])
+        if secure is None:
+            self.bus = ZenohBus.open(config, "observer")
+        else:
+            first = next(iter(self.factory["cells"]))
+            self.bus = ZenohBus.open(Security(secure / first).apply(config, "operator"), first)
 
     # -- asking ----------------------------------------------------------------------
 

@@ -5,6 +5,7 @@ robot1, and the coordinator reaches only order, quote, control, state and event 
 from __future__ import annotations
 
 import dataclasses
+import json
 import threading
 import time
 
@@ -15,6 +16,7 @@ from runtime.bus.config import BusConfig
 from runtime.bus.pki import Role, init_pki
 from runtime.bus.session import open_session
 from runtime.cli import main
+from tests.support.factory import FactoryRun, write_factory
 from tests.support.processes import _free_port
 
 CELLS = {cell: {"daemon": Role.DAEMON, "operator": Role.OPERATOR, "robot1": Role.AGENT}
@@ -49,8 +51,6 @@ def test_each_cells_identities_get_only_their_own_cells_keys():
 
 def test_factory_acl_prints_the_block(capsys):
     assert main(["factory", "acl", "domains/factory"]) == 0
-    import json
-
     block = json.loads(capsys.readouterr().out)
     names = {s["id"] for s in block["subjects"]}
     assert {"paper_cell.robot1", "line_b.robot1", "heavy_line.worker_b", "coordinator",
@@ -176,3 +176,25 @@ def test_only_a_cells_daemon_answers_its_calls_for_quotes(mesh):
                coordinator.get("shopfloor/line_b/quote?kind=finished_part;count=1", timeout=3.0)
                if r.ok is not None]
     assert answers == [b"daemon"], answers
+
+
+@pytest.mark.slow
+def test_a_secure_factory_runs_with_one_ca_and_the_factory_acl(tmp_path):
+    """`shopfloor pki init FACTORY` and `factory run --secure`: every link mutual TLS, every
+    session under the factory's access control, and orders still go to the best quote and
+    are made (counted from the agents' journals)."""
+    path = write_factory(tmp_path / "f", {"line_a": "paper_cell", "line_b": "paper_cell"})
+    pki = tmp_path / "pki"
+    assert main(["pki", "init", str(path), "--out", str(pki)]) == 0
+    manifest = json.loads((pki / "line_b" / "cell.json").read_text())
+    assert manifest["prefix"] == "line_b." and not (pki / "line_b" / "ca.key").exists()
+    with FactoryRun(path, tmp_path / "run", secure=pki) as run:
+        run.wait_ready()
+        order = run.order("finished_part", 2)
+        assert order["state"] == "assigned" and len(order["quotes"]) == 2, order
+        run.wait(lambda s: next(o for o in s["orders"] if o["id"] == order["id"])
+                 .get("progress", {}).get("state") == "done", 60, "the order made")
+        made = run.made()
+        assert not made.problems and made.total("finished_part") == 2
+    bus = json.loads((tmp_path / "run" / "bus" / "router-hall_1.json").read_text())
+    assert all(ep.startswith("tls/") for ep in bus["listen"] + bus["connect"])
