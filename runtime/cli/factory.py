@@ -113,6 +113,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "coordinator's routers)")
     s.add_argument("--timeout", type=float, default=3.0, help="wait this long for an answer, s")
     s.add_argument("--json", action="store_true", help="the state as JSON")
+    security_options(s, "operator")
     s.set_defaults(handler=cmd_status)
 
 
@@ -212,10 +213,12 @@ def cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _config(args: argparse.Namespace, factory: Factory) -> BusConfig:
-    if args.bus:
-        return BusConfig.load(args.bus)
-    return factory.client_config(factory.coordinator_routers, f"{factory.source}: coordinator")
+def _config(args: argparse.Namespace, factory: Factory, role: str = "operator") -> BusConfig:
+    """The --bus file, or a client of the coordinator's routers (tls/ with --secure), secured
+    as `role` (or --as) with --secure."""
+    config = BusConfig.load(args.bus) if args.bus else factory.client_config(
+        factory.coordinator_routers, f"{factory.source}: coordinator", bool(args.secure))
+    return security(args).apply(config, role)
 
 
 def cmd_coordinator(args: argparse.Namespace) -> int:
@@ -226,8 +229,8 @@ def cmd_coordinator(args: argparse.Namespace) -> int:
     log = logging.getLogger("coordinator")
     notifier = Notifier.from_env()
     with Shutdown() as stop:
-        config = security(args).apply(_config(args, factory), "coordinator")
-        coordinator = Coordinator(factory, config, journal, resume=args.resume,
+        coordinator = Coordinator(factory, _config(args, factory, "coordinator"), journal,
+                                  resume=args.resume,
                                   say=lambda msg, level="info": getattr(log, level)(msg))
         try:
             print(f"shopfloor factory coordinator {factory.name}: journal {journal}",
@@ -293,8 +296,7 @@ def order_factory(args: argparse.Namespace, kind: str, count: int, by: str) -> i
     if args.at_opt or args.at:
         raise ShopfloorError("an order to a factory names no location: each cell delivers "
                              "where the factory file says")
-    config = BusConfig.load(args.bus) if args.bus else factory.client_config(
-        factory.coordinator_routers, f"{factory.source}: coordinator")
+    config = _config(args, factory)
     began = time.monotonic()
     answer = ask(config, FactoryKeys(factory.name).order(), args.timeout,
                  json.dumps({"kind": kind, "count": count, "by": by}).encode())

@@ -77,11 +77,12 @@ class Mesh:
         where = str(Path(factory_path).resolve())
         self.children: list[Child] = []
         for name in factory.routers:
-            conf = self._write(f"router-{name}", factory.router_config(name))
+            conf = self._write(f"router-{name}", factory.router_config(name, bool(secure)))
             self._add(f"router:{name}", ["router", "--config", conf, "--json",
                                          *self._as(ROUTERS, name)])
         for name, entry in factory.cells.items():
-            conf = self._write(f"cell-{name}", factory.client_config(entry.routers, name))
+            conf = self._write(f"cell-{name}", factory.client_config(entry.routers, name,
+                                                                     bool(secure)))
             if sim_agents:
                 self._add(f"agents:{name}", ["sim-agents", name, "--factory", where, "--bus",
                                              conf, "--journal-dir", str(run_dir / "agents"),
@@ -92,8 +93,8 @@ class Mesh:
                 "--journal", str(run_dir / "cells" / f"{name}.journal"),
                 "--time-scale", str(time_scale), *(extra_run or []), *self._as(name),
                 *(resume_flag if resume else [])], again=[] if resume else resume_flag)
-        conf = self._write("coordinator", factory.client_config(factory.coordinator_routers,
-                                                                "coordinator"))
+        conf = self._write("coordinator", factory.client_config(
+            factory.coordinator_routers, "coordinator", bool(secure)))
         self.coordinator_bus = conf
         self._add("coordinator", ["factory", "coordinator", where, "--bus", conf, "--journal",
                                   str(run_dir / "coordinator.journal"),
@@ -111,9 +112,8 @@ class Mesh:
 
     def _write(self, name: str, config: BusConfig) -> str:
         path = self.run_dir / "bus" / f"{name}.json"
-        tls = (lambda eps: [_tls(e) for e in eps]) if self.secure else list
-        data = {"mode": config.mode, "listen": tls(config.listen),
-                "connect": tls(config.connect or []), "connect_timeout": 30}
+        data = {"mode": config.mode, "listen": config.listen, "connect": config.connect,
+                "connect_timeout": 30}
         path.write_text(json.dumps(data, indent=2))
         return str(path)
 
@@ -236,8 +236,3 @@ class Mesh:
             except subprocess.TimeoutExpired:
                 child.popen.kill()
                 child.popen.wait(STOP_TIMEOUT)
-
-
-def _tls(endpoint: str) -> str:
-    """An endpoint as TLS: a secure factory's links are all mutual TLS."""
-    return "tls/" + endpoint.partition("/")[2] if endpoint.startswith("tcp/") else endpoint

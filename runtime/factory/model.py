@@ -76,19 +76,21 @@ class Factory:
         """The cells that make `kind` and where each delivers it."""
         return dict(self.products.get(kind, {}))
 
-    def endpoints(self, routers: tuple[str, ...]) -> list[str]:
-        """The listen endpoints of `routers`, in order."""
-        return [ep for r in routers for ep in self.routers[r].listen]
+    def endpoints(self, routers: tuple[str, ...], secure: bool = False) -> list[str]:
+        """The listen endpoints of `routers`, in order (as tls/ when `secure`)."""
+        return [_tls(ep) if secure else ep for r in routers for ep in self.routers[r].listen]
 
-    def client_config(self, routers: tuple[str, ...], source: str) -> BusConfig:
-        """A client of `routers`: it takes the first it reaches and fails over to the next."""
-        return BusConfig(mode="client", connect=self.endpoints(routers), source=source)
+    def client_config(self, routers: tuple[str, ...], source: str, secure: bool = False
+                      ) -> BusConfig:
+        """A client of `routers`: it takes the first it reaches and fails over to the next.
+        `secure`: every endpoint tls/ (the certificates come with `--secure`)."""
+        return BusConfig(mode="client", connect=self.endpoints(routers, secure), source=source)
 
-    def router_config(self, name: str) -> BusConfig:
+    def router_config(self, name: str, secure: bool = False) -> BusConfig:
         router = self.routers[name]
-        return BusConfig(mode="router", listen=list(router.listen),
-                         connect=self.endpoints(router.connect), source=f"{self.source}: "
-                         f"routers.{name}")
+        return BusConfig(mode="router", listen=self.endpoints((name,), secure),
+                         connect=self.endpoints(router.connect, secure),
+                         source=f"{self.source}: routers.{name}")
 
     def cell_of(self, name: str) -> CellEntry:
         if name not in self.cells:
@@ -247,3 +249,8 @@ def _products(r: FieldReader, spec: dict, cells: dict[str, Cell]) -> dict[str, d
             raise r.fail(where, f"no cell of the factory makes {kind}")
         out[kind] = makers
     return out
+
+
+def _tls(endpoint: str) -> str:
+    """An endpoint as TLS: a secure factory's links are all mutual TLS."""
+    return "tls/" + endpoint.partition("/")[2] if endpoint.startswith("tcp/") else endpoint
