@@ -27,8 +27,8 @@ from runtime.errors import ShopfloorError
 # not named here is listed after these, alphabetically.
 ORDER = ("validate", "costs", "plan", "pddl", "run", "sim-agents", "status", "watch",
          "dashboard", "report", "pause", "resume", "cancel", "order", "service", "unban",
-         "journal", "router", "pki", "agent", "console", "screen", "hmi", "say", "hear", "enroll",
-         "capability")
+         "journal", "router", "factory", "pki", "agent", "console", "screen", "hmi", "say",
+         "hear", "enroll", "capability")
 CELL_HELP = ("the cell: its folder (holding cell.yaml, e.g. domains/paper_cell) or the YAML "
              "file itself")
 

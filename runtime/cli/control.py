@@ -13,20 +13,18 @@ from __future__ import annotations
 import argparse
 import getpass
 import json
-import queue
 import socket
-import time
-from typing import Any
 
-from runtime.bus.interface import Bus
-from runtime.bus.messages import Control, ControlCommand, Event
+from runtime.bus.exchange import exchange
+from runtime.bus.messages import Control, ControlCommand
 from runtime.cell.model import Cell
-from runtime.cli._common import bus_options, open_bus, open_cell
+from runtime.cli._common import bus_options, cell_of, factory_option, open_bus
 from runtime.errors import NoDaemonError, ShopfloorError
 
 
 def _common(p: argparse.ArgumentParser, reason: bool = True) -> None:
     bus_options(p)
+    factory_option(p)
     p.add_argument("--timeout", type=float, default=10.0,
                    help="seconds to wait for the daemon's answer (default 10)")
     p.add_argument("--json", action="store_true", help="print the daemon's answer as JSON")
@@ -64,8 +62,13 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "an id (o1, o2, ...) and replans for it.")
     osub = p.add_subparsers(dest="verb", required=True)
     add = osub.add_parser("add", help="add COUNT parts of KIND at location AT",
-                          description="Add an order; prints the id the daemon gave it.")
-    add.add_argument("cell")
+                          description="Add an order; prints the id the daemon gave it. "
+                          "Given a factory (its factory.yaml or folder) instead of a cell, "
+                          "the order goes to the factory's coordinator, which gives it to the "
+                          "cell that quotes it best (no AT: each cell delivers where the "
+                          "factory file says); prints where it went and why, or why no cell "
+                          "can make it (exit 1).")
+    add.add_argument("cell", help="the cell, or a factory (docs/factory.md)")
     add.add_argument("kind", nargs="?", help="part kind (or --kind)")
     add.add_argument("at", nargs="?", help="location (or --at)")
     add.add_argument("--kind", dest="kind_opt", metavar="KIND", help="part kind")
@@ -87,6 +90,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                               description="Each order: id, goal, state (open, done, removed).")
     listing.add_argument("cell")
     bus_options(listing)
+    factory_option(listing)
     listing.add_argument("--timeout", type=float, default=3.0)
     listing.add_argument("--json", action="store_true")
     listing.set_defaults(handler=cmd_order_list)
@@ -120,7 +124,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_unban(args: argparse.Namespace) -> int:
-    cell = open_cell(args.cell)
+    cell = cell_of(args)
     parts = args.target.split(":")
     if parts[0] not in cell.agents or len(parts) not in (1, 3):
         raise ShopfloorError(f"unban {args.target!r}: give an agent ({', '.join(cell.agents)}) "
@@ -130,13 +134,22 @@ def cmd_unban(args: argparse.Namespace) -> int:
 
 
 def cmd_simple(args: argparse.Namespace) -> int:
-    cell = open_cell(args.cell)
+    cell = cell_of(args)
     return _send(args, cell, Control(cell=cell.name, command=args.command, reason=args.reason,
                                      by=_by(args)))
 
 
 def cmd_order_add(args: argparse.Namespace) -> int:
-    cell = open_cell(args.cell)
+    from runtime.factory.model import is_factory
+
+    if is_factory(args.cell):  # to the factory: the coordinator picks the cell
+        from runtime.cli.factory import order_factory
+
+        if args.count < 1:
+            raise ShopfloorError(f"--count must be at least 1, got {args.count}")
+        return order_factory(args, _pick(args.kind, args.kind_opt, "kind"), args.count,
+                             _by(args))
+    cell = cell_of(args)
     kind, at = _pick(args.kind, args.kind_opt, "kind"), _pick(args.at, args.at_opt, "at")
     if kind not in cell.kinds():
         raise ShopfloorError(f"unknown kind '{kind}' (known: {', '.join(cell.kinds())})")
@@ -150,13 +163,13 @@ def cmd_order_add(args: argparse.Namespace) -> int:
 
 
 def cmd_order_remove(args: argparse.Namespace) -> int:
-    cell = open_cell(args.cell)
+    cell = cell_of(args)
     return _send(args, cell, Control(cell=cell.name, command=ControlCommand.ORDER_REMOVE,
                                      target=args.order_id, reason=args.reason, by=_by(args)))
 
 
 def cmd_service(args: argparse.Namespace) -> int:
-    cell = open_cell(args.cell)
+    cell = cell_of(args)
     if args.agent not in cell.agents:
         raise ShopfloorError(f"unknown agent '{args.agent}' (agents: {', '.join(cell.agents)})")
     return _send(args, cell, Control(cell=cell.name, command=args.command, target=args.agent,
@@ -164,7 +177,7 @@ def cmd_service(args: argparse.Namespace) -> int:
 
 
 def cmd_order_list(args: argparse.Namespace) -> int:
-    cell = open_cell(args.cell)
+    cell = cell_of(args)
     with open_bus(args, cell) as bus:
         state = bus.query_state(timeout=args.timeout)
     if state is None:
@@ -211,31 +224,3 @@ def _send(args: argparse.Namespace, cell: Cell, control: Control) -> int:
     else:
         print(f"refused: {answer['reason']}")
     return 0 if answer["applied"] else 1
-
-
-def exchange(bus: Bus, control: Control, timeout: float) -> dict[str, Any] | None:
-    """Publish `control` and wait up to `timeout` s for the daemon's answer to it (the event,
-    or, should that not arrive, the daemon's state, which keeps the last answers)."""
-    events = bus.queue_subscribe([bus.keys.events()])
-    deadline = time.monotonic() + timeout
-    if not bus.wait_for_subscriber(bus.keys.control(), timeout=timeout):
-        return None
-    bus.publish(bus.keys.control(), control)
-    asked_at = time.monotonic()
-    while time.monotonic() < deadline:
-        try:
-            msg = events.get(timeout=min(0.5, max(0.0, deadline - time.monotonic())))
-        except queue.Empty:
-            msg = None
-        if isinstance(msg, Event) and msg.kind == "control" and _answers(msg.data, control):
-            return msg.data
-        if msg is None and time.monotonic() - asked_at > 1.0:  # the event may never come
-            state = bus.query_state(timeout=min(1.0, max(0.1, deadline - time.monotonic())))
-            for answer in (state or {}).get("controls") or []:
-                if _answers(answer, control):
-                    return answer
-    return None
-
-
-def _answers(data: dict[str, Any], control: Control) -> bool:
-    return data.get("stamp") == control.stamp and data.get("command") == control.command

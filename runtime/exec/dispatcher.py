@@ -274,10 +274,12 @@ class Dispatcher(PlanningLoop, Commands, AgentEvents, OperatorEvents, Resuming, 
             flight = self._run.flights.get(batch[0][1].action_id)
             if flight is not None:
                 flight.deadline = now + flight.timeout  # from when it really leaves
-            for key, cmd in batch:
-                self._bus.publish(key, cmd)
+            # announced first: a monitor (the factory's coordinator) never sees work begun
+            # that it was not told of, even if the daemon dies between the two
             self._emit("dispatch", action_id=batch[0][1].action_id, step=step.index,
                        what=describe(step))
+            for key, cmd in batch:
+                self._bus.publish(key, cmd)
             self._say(f"-> {batch[0][1].action_id} {describe(step)}")
         self._outbox = []
 

@@ -46,8 +46,16 @@ CONTROL = "control"  # an operator's control honoured: pause, resume, cancel, or
 PROOF = "proof"  # what a background search found about a plan version: proof, bound, better
 BAN = "ban"  # a failed (agent, action, place) is avoided, and until when (the retry policy)
 UNBAN = "unban"  # bans lifted: expired by the policy, or by an operator
+# The factory coordinator's journal (runtime/factory/coordinator.py) shares the format.
+FACTORY_ORDER = "factory_order"  # an order came to the factory
+QUOTES = "quotes"  # the quotes the cells answered for it
+OFFER = "offer"  # the order is being sent to a cell (written ahead of the control)
+ASSIGN = "assign"  # the cell took it: its own order id
+REFUSE = "refuse"  # no cell could make it, and why
+MOVE = "move"  # a lost cell's order not yet started, moved to another cell
 KINDS = (START, RESUME, END, DISPATCH, STATUS, KNOWLEDGE, PLAN, REPLAN, GOAL, DONE, LATE,
-         REJECTED, CONTROL, PROOF, BAN, UNBAN)
+         REJECTED, CONTROL, PROOF, BAN, UNBAN, FACTORY_ORDER, QUOTES, OFFER, ASSIGN, REFUSE,
+         MOVE)
 
 _FIELDS = {"seq", "stamp", "kind", "data", "crc"}
 # Unsynced records are made durable at the latest after this many (group commit's bound).
