@@ -80,7 +80,10 @@ def one_run(rate: float, cycles: int, tmp: Path) -> dict[str, Any]:
         for t in threads:
             t.join(5)
         records = c.records()
-        size = c.journal.stat().st_size
+        size = c.journal.stat().st_size if c.journal.exists() else 0
+        if end.report is None:
+            print(f"[flood]   the daemon ended without a report (exit {end.code}): "
+                  f"{end.log[-800:]}", file=sys.stderr)
     done = sum(r["kind"] == DONE and r["data"]["result"] == "succeeded" for r in records)
     return {"rate": rate, "goal_reached": bool(end.report and end.report["goal_reached"]),
             "seconds": round(seconds, 2), "actions": done,
