@@ -336,13 +336,50 @@ class PlanUpdate(Message):
     makespan: float | None = None
 
 
+class EventKind(StrEnum):
+    """What an event of the daemon's monitor stream reports (its `data` by kind: docs/bus.md)."""
+
+    AGENT_IN = "agent_in"  # an agent back in service
+    AGENT_OUT = "agent_out"  # an agent taken out of service
+    BACK = "back"  # a lost agent heard again
+    BAN = "ban"  # a failed (agent, action, place) banned from plans
+    CONTROL = "control"  # the answer to a control, honoured or not
+    DISPATCH = "dispatch"  # a step's commands leave
+    DONE = "done"  # an action ended
+    FAILING = "failing"  # an agent held out: the same failure too often
+    FINISHED = "finished"  # the run ended
+    HOLDING = "holding"  # no plan without agents that are missing
+    JOURNAL_HELD = "journal_held"  # the journal cannot be written: nothing moves
+    JOURNAL_OK = "journal_ok"  # the journal can be written again
+    KNOWLEDGE = "knowledge"  # what an agent knows was taken up
+    LATE = "late"  # a timed-out action's late result
+    LOST = "lost"  # an agent silent past its grace
+    PAUSED = "paused"  # nothing new is dispatched
+    PLAN = "plan"  # a plan version adopted
+    PROOF = "proof"  # what a background search found of a plan version
+    REACHABLE = "reachable"  # an unreachable agent heard again
+    REJECTED = "rejected"  # a message refused
+    REPLAN = "replan"  # a replan's outcome
+    RESTARTED = "restarted"  # an agent's process restarted
+    RESUMED = "resumed"  # dispatching again after a pause
+    UNBAN = "unban"  # bans lifted
+    UNREACHABLE = "unreachable"  # an agent silent for its heartbeat timeout
+    ORDER_REJECTED = "order_rejected"  # an order refused
+
+
 @dataclass(kw_only=True)
 class Event(Message):
-    """One entry of the daemon's monitor stream."""
+    """One entry of the daemon's monitor stream: what happened (`kind`), and its data."""
 
     type: ClassVar[str] = "event"
-    kind: str
+    kind: EventKind
     data: dict[str, Any] = field(default_factory=dict)
+
+    def validate(self) -> None:
+        if self.kind not in tuple(EventKind):
+            raise BusMessageError(f"event: kind must be one of {_names(EventKind)}, "
+                                  f"got {self.kind!r}")
+        self.kind = EventKind(self.kind)
 
 
 @dataclass(frozen=True)

@@ -47,6 +47,7 @@ from runtime.bus.messages import (
     Command,
     Control,
     Event,
+    EventKind,
     Heartbeat,
     Knowledge,
     Message,
@@ -276,7 +277,7 @@ class Dispatcher(PlanningLoop, Commands, AgentEvents, OperatorEvents, Resuming, 
                 flight.deadline = now + flight.timeout  # from when it really leaves
             # announced first: a monitor (the factory's coordinator) never sees work begun
             # that it was not told of, even if the daemon dies between the two
-            self._emit("dispatch", action_id=batch[0][1].action_id, step=step.index,
+            self._emit(EventKind.DISPATCH, action_id=batch[0][1].action_id, step=step.index,
                        what=describe(step))
             for key, cmd in batch:
                 self._bus.publish(key, cmd)
@@ -460,7 +461,7 @@ class Dispatcher(PlanningLoop, Commands, AgentEvents, OperatorEvents, Resuming, 
         left = f"until the deadline in {deadline - now:.0f} s" if deadline < float("inf") \
             else "until it is stopped"
         self._say(f"holding: no plan without {who}; waiting for them {left}", "warning")
-        self._emit("holding", missing=missing, reason=short(self._no_plan or ""))
+        self._emit(EventKind.HOLDING, missing=missing, reason=short(self._no_plan or ""))
 
     def _hold_journal(self, deadline: float) -> str | None:
         """The journal cannot be written: handle and dispatch nothing, retry with a bounded
@@ -471,7 +472,7 @@ class Dispatcher(PlanningLoop, Commands, AgentEvents, OperatorEvents, Resuming, 
         self._held = f"{self._journal.path}: {code} ({err.strerror or err})"
         self._say(f"HOLD: cannot write the journal {self._held}; nothing new is dispatched "
                   "until it can be written (retrying)", "warning")
-        self._emit("journal_held", journal=str(self._journal.path), error=self._held)
+        self._emit(EventKind.JOURNAL_HELD, journal=str(self._journal.path), error=self._held)
         began, wait = time.monotonic(), RETRY_FIRST
         while not self._journal.retry():
             if time.monotonic() + wait > deadline:
@@ -489,7 +490,7 @@ class Dispatcher(PlanningLoop, Commands, AgentEvents, OperatorEvents, Resuming, 
             flight.deadline += held  # nothing was watched meanwhile
         self._held = None
         self._say(f"journal {self._journal.path} writable again after {held:.1f} s: going on")
-        self._emit("journal_ok", journal=str(self._journal.path), held_s=round(held, 1))
+        self._emit(EventKind.JOURNAL_OK, journal=str(self._journal.path), held_s=round(held, 1))
         self._send_outbox()
         return None
 
@@ -511,9 +512,9 @@ class Dispatcher(PlanningLoop, Commands, AgentEvents, OperatorEvents, Resuming, 
 
     def announce_end(self, reason: str) -> None:
         """Tell monitors the run is over."""
-        self._emit("finished", reason=reason, goal_reached=self._kb.goal_reached())
+        self._emit(EventKind.FINISHED, reason=reason, goal_reached=self._kb.goal_reached())
 
-    def _emit(self, kind: str, **data: Any) -> None:
+    def _emit(self, kind: EventKind, **data: Any) -> None:
         self._bus.publish(self._bus.keys.events(), Event(cell=self._bus.cell, kind=kind,
                                                          plan_version=self._run.version, data=data))
 

@@ -12,6 +12,7 @@ import time
 
 from runtime.bus.messages import (
     ActionState,
+    EventKind,
     Heartbeat,
     Knowledge,
     Status,
@@ -96,7 +97,7 @@ class AgentEvents:
         self._record(J.BAN, {"agent": place[0], "action": place[1], "place": place[2],
                              "reason": short(reason), "until_done": until_done, "until": until},
                      sync=False)
-        self._emit("ban", **self._run.bans[place].to_json())
+        self._emit(EventKind.BAN, **self._run.bans[place].to_json())
 
     def _lift_bans(self, places: list[Place], why: str, by: str = "") -> None:
         """Lift bans (expired, or an operator's); the plan may use those places again."""
@@ -105,7 +106,7 @@ class AgentEvents:
         self._record(J.UNBAN, {"places": [list(p) for p in places], "why": short(why),
                                "by": short(by, 60)}, sync=False)
         what = ", ".join(" ".join(p) for p in places)
-        self._emit("unban", places=[list(p) for p in places], why=short(why), by=short(by, 60))
+        self._emit(EventKind.UNBAN, places=[list(p) for p in places], why=short(why), by=short(by, 60))
         self._say(f"ban lifted ({why}): {what}")
         self._want("unban", f"ban lifted ({why}): {what}", True)
 
@@ -119,7 +120,7 @@ class AgentEvents:
             cause = self._health.failing()[agent]
             self._say(f"{agent} keeps failing: {short(cause, 120)}; held out until it succeeds, "
                       "restarts or an order comes", "warning")
-            self._emit("failing", agent=agent, cause=short(cause))
+            self._emit(EventKind.FAILING, agent=agent, cause=short(cause))
 
     def _on_late(self, flight: Flight, st: Status) -> None:
         """A status for an action that timed out: its agent is free once it is final, and a
@@ -147,7 +148,7 @@ class AgentEvents:
                               "action": step.action, "args": list(step.args),
                               "agents": list(step.agents), "cost": step.cost,
                               "learned": flight.learned}, sync=False)
-        self._emit("late", action_id=aid, what=describe(step), applied=problem is None,
+        self._emit(EventKind.LATE, action_id=aid, what=describe(step), applied=problem is None,
                    reason=problem)
         if problem is not None:
             self._say(f"<- {aid} succeeded after its timeout, NOT applied: {problem}", "warning")
@@ -180,7 +181,7 @@ class AgentEvents:
                               "learned": flight.learned}, sync=False)
         if result == ActionState.SUCCEEDED:  # a ban may count successes down
             self._expire_bans()
-        self._emit("done", action_id=flight.action_id, result=result, reason=reason,
+        self._emit(EventKind.DONE, action_id=flight.action_id, result=result, reason=reason,
                    what=describe(flight.step), agents=list(flight.step.agents),
                    action_version=flight.plan_version)
         self._say(f"<- {flight.action_id} {result}{': ' + reason if reason else ''}",
@@ -199,19 +200,19 @@ class AgentEvents:
                                       security=False, msg_type=hb.type, agent=agent)
         if change == Change.BACK:
             self._say(f"{agent} is back")
-            self._emit("back", agent=agent)
+            self._emit(EventKind.BACK, agent=agent)
             self._want("agent_back", f"{agent} sends heartbeats again", self._no_plan is None)
         elif change == Change.REACHABLE:
             for flight in self._run.flights.values():
                 if agent in flight.step.agents:
                     flight.deadline += outage  # the time it could not be heard is not its fault
             self._say(f"{agent} answers again after {outage:.1f} s: asking about its actions")
-            self._emit("reachable", agent=agent, silent_s=round(outage, 1))
+            self._emit(EventKind.REACHABLE, agent=agent, silent_s=round(outage, 1))
             self._requery(agent, "after it came back")
         elif change == Change.RESTARTED:
             self._say(f"{agent} restarted (heartbeat {hb.seq}): asking about its actions",
                       "warning")
-            self._emit("restarted", agent=agent)
+            self._emit(EventKind.RESTARTED, agent=agent)
             self._requery(agent, "after its restart")
             self._want("agent_back", f"{agent} restarted", self._no_plan is None)
         elif change == Change.MISSED:
@@ -245,7 +246,7 @@ class AgentEvents:
                 self._record(J.KNOWLEDGE, data, sync=False)
             else:  # nothing new: a repeat, journaled within the budget for such
                 self._noise.ignored(J.KNOWLEDGE, data)
-            self._emit("knowledge", agent=agent, item=item, known=k.known, changed=changed,
+            self._emit(EventKind.KNOWLEDGE, agent=agent, item=item, known=k.known, changed=changed,
                        updates=count)
             if changed and item in self._costed.get(agent, ()):
                 verb = "learned" if k.known else "lost"
@@ -268,10 +269,10 @@ class AgentEvents:
                 self._say(f"{agent} unreachable: no heartbeat for {silent:.1f} s; its "
                           f"{len(mine)} action(s) stay in flight for up to "
                           f"{self._health.grace:g} s", "warning")
-                self._emit("unreachable", agent=agent, silent_s=round(silent, 1))
+                self._emit(EventKind.UNREACHABLE, agent=agent, silent_s=round(silent, 1))
                 continue
             self._say(f"{agent} lost: no heartbeat for {silent:.1f} s", "warning")
-            self._emit("lost", agent=agent, silent_s=round(silent, 1))
+            self._emit(EventKind.LOST, agent=agent, silent_s=round(silent, 1))
             for flight in mine:
                 self._finish(flight, ActionState.FAILED, f"{agent} lost")
             self._want("agent_lost", f"no heartbeat from {agent} for {silent:.1f} s")

@@ -9,6 +9,7 @@ from typing import Any
 from runtime.bus.messages import (
     Control,
     ControlCommand,
+    EventKind,
     Order,
 )
 from runtime.exec import journal as J
@@ -26,7 +27,7 @@ class OperatorEvents:
         if problem is None and self._run.controls.cancelled:
             problem = "the run is being cancelled"
         if problem is not None:
-            self._noise.refuse(problem, security=False, msg_type=o.type, event="order_rejected")
+            self._noise.refuse(problem, security=False, msg_type=o.type, event=EventKind.ORDER_REJECTED)
             self._answer(ControlCommand.ORDER_ADD, None, False, problem, "", o.stamp)
             return
         self._add_order(o.goal, "", o.stamp)
@@ -52,7 +53,7 @@ class OperatorEvents:
                   "reason": short(reason), "by": short(by, 60), "stamp": stamp,
                   "detail": short(detail)}
         self._answers.append(answer)
-        self._emit("control", **answer)
+        self._emit(EventKind.CONTROL, **answer)
 
     def _on_control(self, c: Control) -> None:
         """An operator's control: refused with a reason, or journaled, then applied."""
@@ -72,12 +73,12 @@ class OperatorEvents:
             case ControlCommand.PAUSE:
                 self._record(J.CONTROL, record)
                 detail = f"paused: nothing new is dispatched; {len(self._run.flights)} in flight finish"
-                self._emit("paused", reason=record["reason"], by=record["by"],
+                self._emit(EventKind.PAUSED, reason=record["reason"], by=record["by"],
                            in_flight=len(self._run.flights))
             case ControlCommand.RESUME:
                 self._record(J.CONTROL, record)
                 detail = "resumed"
-                self._emit("resumed", reason=record["reason"], by=record["by"])
+                self._emit(EventKind.RESUMED, reason=record["reason"], by=record["by"])
             case ControlCommand.CANCEL:
                 self._record(J.CONTROL, record)
                 self._cancel_background()
@@ -93,13 +94,13 @@ class OperatorEvents:
                 busy = [f.action_id for f in self._run.flights.values() if c.target in f.step.agents]
                 detail = f"{c.target} out of service" + (
                     f"; {', '.join(busy)} in flight finishes" if busy else "")
-                self._emit("agent_out", agent=c.target, reason=record["reason"], by=record["by"])
+                self._emit(EventKind.AGENT_OUT, agent=c.target, reason=record["reason"], by=record["by"])
                 self._want("agent_out", f"{c.target} out of service{why}")
             case ControlCommand.AGENT_IN:
                 self._record(J.CONTROL, record)
                 self._lift_bans(self._bans_of(c.target), f"{c.target} back in service", c.by)
                 detail = f"{c.target} back in service"
-                self._emit("agent_in", agent=c.target, reason=record["reason"], by=record["by"])
+                self._emit(EventKind.AGENT_IN, agent=c.target, reason=record["reason"], by=record["by"])
                 self._want("agent_in", f"{c.target} back in service{why}", self._no_plan is None)
             case ControlCommand.UNBAN:
                 places = self._bans_of(c.target)

@@ -15,6 +15,7 @@ from typing import Any
 
 from runtime.bus.messages import (
     ActionState,
+    EventKind,
     PlanUpdate,
 )
 from runtime.cell.actions import ground
@@ -140,7 +141,7 @@ class PlanningLoop:
             self._record(J.REPLAN, {"trigger": trigger, "detail": detail,
                                     "events": meta["events"], "outcome": outcome,
                                     "reason": reason, "seconds": round(d.seconds, 4), **status})
-            self._emit("replan", trigger=trigger, detail=detail, events=meta["events"],
+            self._emit(EventKind.REPLAN, trigger=trigger, detail=detail, events=meta["events"],
                        outcome=outcome, reason=reason, seconds=round(d.seconds, 4), **status)
         if outcome == ReplanOutcome.KEPT:
             self._say(f"replan ({trigger}: {detail}): kept plan v{self._run.version}, {reason}")
@@ -225,7 +226,7 @@ class PlanningLoop:
         self._record(J.REPLAN, {"trigger": "improved", "detail": detail, "events": 0,
                                 "outcome": ReplanOutcome.ADOPTED, "reason": "",
                                 "seconds": round(out.seconds, 4), **status})
-        self._emit("replan", trigger="improved", detail=detail, events=0,
+        self._emit(EventKind.REPLAN, trigger="improved", detail=detail, events=0,
                    outcome=ReplanOutcome.ADOPTED, reason="", seconds=round(out.seconds, 4),
                    **status)
         self._adopt(found.steps, "improved", detail, round(found.cost, 6), proven=better.optimal,
@@ -244,7 +245,7 @@ class PlanningLoop:
                 "cost": entry["cost"], "better_cost": better_cost, "reason": reason,
                 "seconds": round(seconds, 4), "restart": restart}
         self._record(J.PROOF, data)
-        self._emit("proof", **data)
+        self._emit(EventKind.PROOF, **data)
         what = {"proven": "proven optimal", "bound": f"not proven, lower bound "
                 f"{_num(entry['lower_bound'])}", "improved": f"a cheaper plan ({better_cost})",
                 "discarded": f"a cheaper plan ({better_cost}) not adoptable: {reason}",
@@ -294,7 +295,7 @@ class PlanningLoop:
                               "waits": {str(i): w for i, w in waits.items() if w}})
         self._bus.publish(self._bus.keys.plan(), PlanUpdate(
             cell=self._bus.cell, plan_version=version, steps=doc, cost=cost))
-        self._emit("plan", plan_version=self._run.version, trigger=trigger, steps=len(steps),
+        self._emit(EventKind.PLAN, plan_version=self._run.version, trigger=trigger, steps=len(steps),
                    **status)
         proof = "proven optimal" if proven else f"not proven (bound {_num(lower_bound)})"
         self._say(f"plan v{self._run.version} ({trigger}{': ' + detail if detail else ''}): "

@@ -18,7 +18,7 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
-from runtime.bus.messages import Order, shorten
+from runtime.bus.messages import EventKind, Order, shorten
 from runtime.exec import journal as J
 from runtime.exec.knowledge import KnowledgeBase
 from runtime.planning.task import achieved, bind_units
@@ -83,7 +83,7 @@ class Noise:
     def refuse(self, reason: str, *, security: bool, key: str | None = None,
                msg_type: str | None = None, agent: str | None = None,
                action_id: str | None = None, size: int | None = None,
-               event: str = "rejected") -> None:
+               event: EventKind = EventKind.REJECTED) -> None:
         """Record a refused message: its key, type, sender and reason, never its payload;
         monitors hear of it as `event`."""
         self.refused += 1
@@ -119,7 +119,7 @@ class Noise:
                        f"journaled (over {self._per_minute} a minute)", "security": False,
                        "left_out": self._left_out, "left_out_security": self._left_out_security}
             self._record(J.REJECTED, summary, False)
-            self._emit("rejected", **summary)
+            self._emit(EventKind.REJECTED, **summary)
             self._say(summary["reason"], "warning")
         self._window, self._journaled, self._said = now, 0, 0
         self._left_out = self._left_out_security = 0

@@ -129,7 +129,7 @@ def test_typed_decode_refuses_another_type_and_bad_commands() -> None:
     with pytest.raises(BusMessageError, match="goal entries"):
         Order(cell=CELL, goal=[{"kind": "x", "at": "y"}])
     with pytest.raises(BusMessageError, match="cannot encode"):
-        Event(cell=CELL, kind="x", data={"bad": float("nan")}).to_json()
+        Event(cell=CELL, kind="plan", data={"bad": float("nan")}).to_json()
 
 
 # ---------------------------------------------------------------------- configs
@@ -257,7 +257,7 @@ def test_undecodable_and_foreign_cell_messages_are_dropped_not_fatal(
 
 def test_publish_refuses_a_message_of_another_cell(bus_pair: tuple[Bus, Bus]) -> None:
     with pytest.raises(BusMessageError):
-        bus_pair[0].publish(bus_pair[0].keys.events(), Event(cell="elsewhere", kind="x"))
+        bus_pair[0].publish(bus_pair[0].keys.events(), Event(cell="elsewhere", kind="plan"))
 
 
 def test_queue_subscribe_merges_keys_into_one_queue(bus_pair: tuple[Bus, Bus]) -> None:

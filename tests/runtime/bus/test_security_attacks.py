@@ -242,7 +242,7 @@ def _attack_and_judge(cell: Cell, label: str, config: BusConfig) -> None:
         daemon.publish(daemon.keys.cmd(victim), Command(
             cell=CELL, action_id="legit-cmd", agent=victim, action="move",
             args=[victim, "a", "b"], duration=1.0))
-        daemon.publish(daemon.keys.events(), Event(cell=CELL, kind="legit"))
+        daemon.publish(daemon.keys.events(), Event(cell=CELL, kind="plan"))
         wait_until(lambda: any(m.action_id == "legit" for m in cell["daemon"].received()),
                    10.0, "the victim's own status at the daemon")
         wait_until(lambda: any(m.action_id == "legit-cmd" for m in cell[victim].received()),

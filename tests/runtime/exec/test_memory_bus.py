@@ -46,10 +46,10 @@ def test_what_cannot_cross_the_wire_fails_and_other_cells_are_dropped():
     got: list[Message] = []
     bus.subscribe("shopfloor/**", got.append)
     with pytest.raises(BusMessageError):
-        bus.publish(bus.keys.events(), Event(cell=CELL, kind="x", data={"bad": object()}))
+        bus.publish(bus.keys.events(), Event(cell=CELL, kind="plan", data={"bad": object()}))
     with pytest.raises(BusMessageError):
-        bus.publish(bus.keys.events(), Event(cell="othercell", kind="x"))
-    other.publish(other.keys.events(), Event(cell="othercell", kind="x"))
+        bus.publish(bus.keys.events(), Event(cell="othercell", kind="plan"))
+    other.publish(other.keys.events(), Event(cell="othercell", kind="plan"))
     assert got == []
 
 
@@ -64,5 +64,5 @@ def test_the_state_query_goes_through_json_and_undeclared_entities_are_gone():
     client.subscribe(client.keys.events(), got.append)
     client.close()
     assert client.closed and not daemon.wait_for_subscriber(daemon.keys.events(), 0.0)
-    daemon.publish(daemon.keys.events(), Event(cell=CELL, kind="x"))
+    daemon.publish(daemon.keys.events(), Event(cell=CELL, kind="plan"))
     assert got == []
