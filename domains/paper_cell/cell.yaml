@@ -75,11 +75,11 @@ execution:
 # What a failure costs an agent (these values are the defaults). An action that failed bans
 # its (agent, action, place) from plans until `after_actions` other actions succeeded or
 # `after_seconds` passed, whichever comes first (`ban: never`: until an operator lifts it
-# with `shopfloor unban` or `shopfloor service in`). The same failure `attempts` times in a
-# row holds the agent out of the plan until it succeeds, restarts or gets another chance.
+# with `shopfloor unban` or `shopfloor service in`). The same failure more than `attempts`
+# times in a row takes the agent out of service until an operator puts it back.
 # An action interrupted by a restart of its agent is no failure: it is tried again.
 retry:
-  attempts: 3              # the same failure in a row before an agent is held out
+  attempts: 3              # the same failure in a row before an agent goes out of service
   backoff: 1.0             # s a failed agent waits for new work; doubles with each failure
   ban: {after_actions: 10, after_seconds: 60}
   # agents: {robot1: {attempts: 1, ban: never}}   # an agent's own rule

@@ -159,11 +159,10 @@ class Execution:
 @dataclass(frozen=True)
 class Retry:
     """What one agent's failure costs it. `attempts`: the same failure in a row before the
-    agent is held out of the plan (until it succeeds, restarts, or an operator or an order
-    gives it another chance); `backoff`: seconds before a failed agent gets work again,
-    doubling per failure; a failure bans its (agent, action, place) from plans until
-    `ban_actions` other actions have succeeded or `ban_seconds` have passed, whichever
-    comes first (both None: until an operator lifts it)."""
+    agent goes out of service (until an operator puts it back); `backoff`: seconds before a
+    failed agent gets work again, doubling per failure; a failure bans its (agent, action,
+    place) from plans until `ban_actions` other actions have succeeded or `ban_seconds` have
+    passed, whichever comes first (both None: until an operator lifts it)."""
 
     attempts: int = 3
     backoff: float = 1.0
@@ -174,7 +173,7 @@ class Retry:
         until = [f"{self.ban_actions} other actions succeeded"] if self.ban_actions else []
         until += [f"{self.ban_seconds:g} s passed"] if self.ban_seconds else []
         ban = " or ".join(until) if until else "an operator lifts it"
-        return (f"held out after {self.attempts} failure(s) in a row; back-off "
+        return (f"out of service after {self.attempts} failure(s) in a row; back-off "
                 f"{self.backoff:g} s, doubling; a failed place banned until {ban}")
 
 

@@ -10,9 +10,9 @@ the old one yet, and a counter anyone with the key can reset. A heartbeat from a
 was already replaced, or going back in its own sequence, is stale and changes nothing.
 
 An agent that fails gets new work only after a backoff (`retry.backoff`, doubling); failing
-the same way more than `retry.attempts` times in a row makes it *failing*: held out of the
-plan until it succeeds again, restarts, an order comes or an operator lifts it (the cell's
-retry policy, `runtime.cell.model.RetryPolicy`, per agent). A timed-out agent is *stuck* on that
+the same way more than `retry.attempts` times in a row makes it *failing*, and the
+dispatcher takes it out of service until an operator puts it back (the cell's retry
+policy, `runtime.cell.model.RetryPolicy`, per agent). A timed-out agent is *stuck* on that
 action until it reports a final status for it.
 """
 
@@ -143,13 +143,6 @@ class Health:
         was = a.failing
         a.failing, a.failures, a.cause, a.retry_at = False, 0, None, 0.0
         return was
-
-    def clear_failing(self) -> list[str]:
-        """Give every failing agent another chance (an operator's order); returns them."""
-        names = [n for n, a in self._agents.items() if a.failing]
-        for name in names:
-            self.succeeded(name)
-        return names
 
     def failing(self) -> dict[str, str]:
         return {n: f"{a.cause} ({a.failures} times)" for n, a in self._agents.items()

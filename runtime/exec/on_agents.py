@@ -12,6 +12,7 @@ import time
 
 from runtime.bus.messages import (
     ActionState,
+    ControlCommand,
     EventKind,
     Heartbeat,
     Knowledge,
@@ -116,11 +117,22 @@ class AgentEvents:
                         "expired by the retry policy")
 
     def _backoff(self, agent: str, reason: str) -> None:
-        if self._health.failed(agent, reason, time.monotonic()) is None:
-            cause = self._health.failing()[agent]
-            self._say(f"{agent} keeps failing: {short(cause, 120)}; held out until it succeeds, "
-                      "restarts or an order comes", "warning")
-            self._emit(EventKind.FAILING, agent=agent, cause=short(cause))
+        """Slow down an agent that failed; one that keeps failing the same way goes out of
+        service by the retry policy (journaled: a restart keeps it out), until an operator
+        puts it back."""
+        if self._health.failed(agent, reason, time.monotonic()) is not None:
+            return
+        cause = short(self._health.failing()[agent])
+        self._emit(EventKind.FAILING, agent=agent, cause=cause)
+        if agent in self._run.controls.out_of_service:
+            return
+        why = f"the retry policy: it keeps failing: {cause}"
+        self._record(J.CONTROL, {"command": str(ControlCommand.AGENT_OUT), "target": agent,
+                                 "reason": why, "by": "retry policy"})
+        self._emit(EventKind.AGENT_OUT, agent=agent, reason=why, by="retry policy")
+        self._say(f"{agent} keeps failing: {cause}; out of service until an operator puts "
+                  f"it back (shopfloor service in {self._kb.cell.name} {agent})", "warning")
+        self._want("agent_out", f"{agent} out of service by the retry policy")
 
     def _on_late(self, flight: Flight, st: Status) -> None:
         """A status for an action that timed out: its agent is free once it is final, and a

@@ -37,9 +37,6 @@ class OperatorEvents:
         order_id = self._run.controls.next_order_id()
         self._record(J.GOAL, {"units": [[u.kind, u.at] for u in units], "order": order_id,
                               "goal": goal, "by": short(by, 60)})
-        cleared = self._health.clear_failing()
-        if cleared:
-            self._say(f"the order gives {', '.join(cleared)} another chance")
         what = ", ".join(f"{g['count']} {g['kind']} at {g['at']}" for g in goal if g["count"])
         self._answer(ControlCommand.ORDER_ADD, order_id, True, "", by, stamp,
                      f"order {order_id}: {what}")
@@ -98,6 +95,7 @@ class OperatorEvents:
                 self._want("agent_out", f"{c.target} out of service{why}")
             case ControlCommand.AGENT_IN:
                 self._record(J.CONTROL, record)
+                self._health.succeeded(c.target)  # a fresh start: its failures are forgiven
                 self._lift_bans(self._bans_of(c.target), f"{c.target} back in service", c.by)
                 detail = f"{c.target} back in service"
                 self._emit(EventKind.AGENT_IN, agent=c.target, reason=record["reason"], by=record["by"])

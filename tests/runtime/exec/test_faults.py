@@ -7,7 +7,7 @@ from __future__ import annotations
 import threading
 
 from runtime.bus.messages import ActionState, Event, Knowledge, Status
-from runtime.exec.journal import DISPATCH, LATE, replay
+from runtime.exec.journal import CONTROL, DISPATCH, LATE, replay
 from runtime.exec.knowledge import KnowledgeBase
 from runtime.exec.run_state import RunState
 from runtime.planning.task import goal_units, initial_state
@@ -124,6 +124,10 @@ def test_an_agent_failing_the_same_way_is_retried_with_backoff_then_held_out(tmp
     assert snapshot["missing"]["worker"] == "failing: scripted failure (4 times)"
     assert any(line.startswith("worker keeps failing: scripted failure (4 times)")
                for line in said)
+    # escalated: out of service by the retry policy, journaled, until an operator says
+    (out,) = [r["data"] for r in replay(journal) if r["kind"] == CONTROL]
+    assert (out["command"], out["target"], out["by"]) == ("agent_out", "worker", "retry policy")
+    assert d.controls.out_of_service == {"worker": out["reason"]}
     assert all("worker" not in e.step.agents for e in d.executed
                if e.status == ActionState.SUCCEEDED)
 
