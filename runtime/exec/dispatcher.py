@@ -375,7 +375,7 @@ class Dispatcher(PlanningLoop, Commands, AgentEvents, OperatorEvents, Resuming, 
         """Handle what is queued: the first event waits up to `timeout`, then up to
         MAX_BATCH more for at most BATCH_SECONDS, stopping at once if the journal fails;
         then take up the batch's knowledge."""
-        self._loop_thread = threading.get_ident()
+        self._loop_thread, self._drained_at = threading.get_ident(), time.monotonic()
         try:
             msg = self._events.get(timeout=timeout)
         except queue.Empty:
@@ -391,6 +391,7 @@ class Dispatcher(PlanningLoop, Commands, AgentEvents, OperatorEvents, Resuming, 
                 except queue.Empty:
                     break
                 self._handle(msg)
+        self._drained_at = time.monotonic()
         if self._knowledge and self._journal.fault is None and \
                 time.monotonic() >= self._knowledge_due:
             self._take_knowledge()
@@ -416,6 +417,7 @@ class Dispatcher(PlanningLoop, Commands, AgentEvents, OperatorEvents, Resuming, 
         finally:  # what agents said last is journaled, however the run ends
             if self._knowledge and self._journal.fault is None:
                 self._take_knowledge()
+            self._drained_at = float("-inf")  # no loop to answer state queries: read them
 
     def _loop(self, deadline: float) -> str:
         while not self._stop.is_set():

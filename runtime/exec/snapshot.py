@@ -11,6 +11,7 @@ from runtime.exec.run_state import Flight
 from runtime.planning.plan import describe
 
 ASK_TIMEOUT = 0.5  # s a state query waits for the loop to answer it
+LOOP_GONE = 0.2  # s without a drain, and the loop is taken to have stopped
 
 
 class Asked:
@@ -25,13 +26,15 @@ class Snapshots:
     """The state answer, built from the dispatcher's fields on the thread that owns them."""
 
     _loop_thread: int | None = None  # the thread that last drained the events
+    _drained_at = float("-inf")  # monotonic: when it last did
 
     def snapshot(self) -> dict[str, Any]:
         """The daemon's state as `shopfloor status` shows it. From another thread (a bus
-        query), the loop builds it between two events, so it is never read while it
-        changes; when no loop runs (before its start, after its end) nothing changes it and
-        it is read here."""
-        if threading.get_ident() != self._loop_thread:
+        query) while the loop runs, the loop builds it between two events, so it is never
+        read while it changes; when no loop runs (before its start, after its end) nothing
+        changes it and it is read here at once."""
+        if threading.get_ident() != self._loop_thread and \
+                time.monotonic() - self._drained_at < LOOP_GONE:
             asked = Asked()
             self._events.put(asked)
             if asked.done.wait(ASK_TIMEOUT) and asked.answer is not None:

@@ -17,6 +17,7 @@ from pathlib import Path
 import pytest
 from playwright.sync_api import TimeoutError as PlaywrightTimeout
 
+from runtime.exec.journal import REPLAN, replay
 from tests.runtime.dashboard.browser import chromium_page
 from tests.support.processes import REPO, SHOPFLOOR, read_line, spawn, stop, wait_until
 
@@ -244,6 +245,9 @@ def test_runs_one_after_another_kept_apart_on_a_desk_a_tablet_and_a_phone(tmp_pa
         assert done.returncode == 0, done.stderr[-2000:]
         return json.loads(done.stdout)
 
+    def replans(name: str) -> int:
+        return sum(r["kind"] == REPLAN for r in replay(tmp_path / f"{name}.journal"))
+
     def ended(page, report: dict) -> None:
         page.wait_for_function(f"document.querySelector('#run-id .value').textContent === "
                                f"{json.dumps(report['run_id'])} && document.querySelector("
@@ -262,7 +266,8 @@ def test_runs_one_after_another_kept_apart_on_a_desk_a_tablet_and_a_phone(tmp_pa
 
             # the second run alone: its plan version, its replans, its planned bars
             assert card(page, "plan-version") == f"v{second['plan_versions']}"
-            assert page.locator("#replans tbody tr").count() == len(second["replans"])
+            # one row per replan, adopted or kept (an expired ban's replan may keep the plan)
+            assert page.locator("#replans tbody tr").count() == replans("second")
             shown(page, ".vis-item.planned")
             cycle = float(card(page, "cycle-time").split()[0])
             assert cycle <= second["timing"]["execution_s"] + 1.0  # one run's parts, one run's time
@@ -306,7 +311,7 @@ def test_runs_one_after_another_kept_apart_on_a_desk_a_tablet_and_a_phone(tmp_pa
                                    timeout=WAIT_MS)
             assert card(page, "run-id") == first["run_id"]
             assert card(page, "plan-version") == f"v{first['plan_versions']}"
-            assert page.locator("#replans tbody tr").count() == len(first["replans"])
+            assert page.locator("#replans tbody tr").count() == replans("first")
             assert "read-only" in page.inner_text("#daemon")
             assert page.is_disabled("#pause") and page.is_disabled("#order-add")
             page.select_option("#run-choice", "")
