@@ -1,7 +1,7 @@
 """Voice confirmations: how often "finish" gets through, in how many turns, and whether
 anything else ever does.
 
-    .venv/bin/python -m benchmarks.asr [--set test|v1|...|v9|held-out|enrolment-test|enrolment|all]
+    .venv/bin/python -m benchmarks.asr [--set test|v1|...|v10|held-out|enrolment-test|enrolment|all]
                                        [--limit N] [--audio-dir DIR] [--json]
                                        [--no-finish-detector]
 
@@ -17,11 +17,11 @@ as in the phrasebook).
 Sets:
 - `test`: the tuning corpus (tests/support/speechgen.py: the tests' and the issue's voices,
   quiet and 50 Hz factory noise) - the numbers the thresholds were tuned on;
-- `v1` ... `v9`: earlier held-out sets (tests/corpora/held_out_v1.json, v3-v9, each
+- `v1` ... `v10`: earlier held-out sets (tests/corpora/held_out_v1.json, v3-v10, each
   reported once; v2, looked at during tuning): tuning data since;
-- `held-out`: the frozen set v10, tests/corpora/held_out_v10.json (neural voices, a kind
-  no set before had, and other distractors), checked against HELD_OUT_SHA256 so a changed set
-  cannot be reported;
+- `held-out`: the frozen set v11, tests/corpora/held_out_v11.json (espeak-ng's Icelandic
+  voice and hibari's heart by British rules, and other distractors), checked against
+  HELD_OUT_SHA256 so a changed set cannot be reported;
 - `enrolment`: the held-out trials again, each voice first enrolled (`shopfloor enroll`'s
   code) with three samples of each command under conditions of its own;
   `enrolment-test` does the same on the tuning corpus (where its thresholds were set).
@@ -51,7 +51,7 @@ from hmi.phrasing import Phrasebook
 from runtime.bus.messages import Command
 from tests.support import speechgen  # the corpus generator, shared with the tests
 
-HELD_OUT_SHA256 = "af46cd452993e1ea5169f2335b6684dcaaf9eb0cffbdc8ee1080050390f203b7"  # v10
+HELD_OUT_SHA256 = "4c1ca2e68259ddd94ad3b8f126273cf547c7be8a1ab4037b5c3c2018c8fb10d8"  # v11
 EARLIER_SHA256 = {  # the sets in speechgen.EARLIER_MANIFESTS, as they were frozen
     "v1": "e5ac9b64749512bbd2d466f6a29f60153f54c109b25ff0a22297b15827aa9911",
     "v2": "35af501b98d7d0a46def01a42b9042c398d99cd6f1b250c88506f4b96dd7ba41",
@@ -62,6 +62,7 @@ EARLIER_SHA256 = {  # the sets in speechgen.EARLIER_MANIFESTS, as they were froz
     "v7": "3d4554f9182b5484dcd4182fb0084e879a1b53a6a4702b93297d7e49dab61d73",
     "v8": "417e438f8fd1b9a584e9e4cb0e43daaaf7adf73c73c345ecebd516b746e70951",
     "v9": "be3c724a09c3eaf3b30f832f35d2e585e1d93e3932a1c5dc7e1faa4b255c29e0",
+    "v10": "af46cd452993e1ea5169f2335b6684dcaaf9eb0cffbdc8ee1080050390f203b7",
 }
 TARGETS = {"within_two": 0.95, "within_one": 0.85, "latency_p95_ms": 300.0}
 ENROL_SAMPLES = 3

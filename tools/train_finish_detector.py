@@ -7,8 +7,8 @@
 1. *Voices*: espeak-ng accent+variant pairs at 110-230 wpm (English accents, and a few
    other languages' voices speaking English, as a worker with an accent would), flite
    kal/kal16/rms/slt/awb and festival kal/ked/HTS slt, pitch-shifted by sox by at most
-   PITCH_LIMIT cents. Nothing of the frozen held-out set (`tests/corpora/held_out_v10.json`)
-   is used: not its engines (v10's neural voices are none of this tool's), not its
+   PITCH_LIMIT cents. Nothing of the frozen held-out set (`tests/corpora/held_out_v11.json`)
+   is used: not its engines (v10's and v11's neural voices are none of this tool's), not its
    espeak-ng variants or languages nor its other voices shifted further than PITCH_LIMIT
    (where a set has them), and none of its distractor words but "finished" and
    "finishing", which the issue names.

@@ -100,9 +100,9 @@ def test_training_leaves_the_held_out_set_alone() -> None:
     espeak = [v.name.split("+") for v in drawn if v.engine == "espeak"]
     assert not {parts[-1] for parts in espeak if len(parts) > 1} & variants
     assert not {parts[0] for parts in espeak} & languages
-    # Another engine's held-out voice is of an engine the tool never draws from (set v10's
-    # neural voices), or shifted further in pitch (sox moves the formants with it: another
-    # vocal tract) than the tool ever shifts one.
+    # Another engine's held-out voice is of an engine the tool never draws from (the
+    # neural voices of sets v10 and v11), or shifted further in pitch (sox moves the
+    # formants with it: another vocal tract) than the tool ever shifts one.
     for voice in held_voices:
         if voice.engine != "espeak":
             assert voice.engine not in engines or abs(voice.pitch) > shift, voice

@@ -1,6 +1,6 @@
 """Test utterances made offline: flite, espeak-ng and festival voices at several speeds,
-and two neural voices (piper's en_US joe, hibari's heart; held-out set v10 only), 16 kHz
-mono.
+and two neural voices (piper's en_US joe, hibari's heart; held-out sets v10 and v11 only:
+"heart-gb" is heart speaking by hibari's British spelling-to-sound rules), 16 kHz mono.
 
 Each utterance is padded with half a second of room noise on both sides, as a headset
 microphone would deliver it; digital silence is not what a recognizer meets in a cell.
@@ -9,8 +9,8 @@ Used by the ASR tests and by benchmarks/asr.py, so both measure the same audio.
 
 `render` makes the harder audio of a shop floor: mains hum plus broadband noise at a given
 signal-to-noise ratio, and a breath or a click after the word. The frozen held-out corpus
-(`tests/corpora/held_out_v10.json`, read by `held_out_set`) is described in those terms, so
-it is a few kilobytes of manifest instead of megabytes of WAVs. Sets v1-v9 are tuning data
+(`tests/corpora/held_out_v11.json`, read by `held_out_set`) is described in those terms, so
+it is a few kilobytes of manifest instead of megabytes of WAVs. Sets v1-v10 are tuning data
 now (see docs/speech.md).
 """
 
@@ -190,9 +190,15 @@ def _piper(name: str):
 
 @functools.cache
 def _hibari(name: str):
+    from hibari.g2p import G2P
     from hibari.tts import Hibari
 
-    return Hibari(voice=name)  # only "heart" ships inside the package
+    # Only "heart" ships inside the package; "heart-gb" is heart with British rules
+    # ("finish" as fˈɪnɪʃ, not fˈɪnəʃ): another accent on the same vocal model.
+    voice, _, accent = name.partition("-")
+    if voice != "heart" or accent not in ("", "gb"):
+        raise ValueError(f"no hibari voice {name!r} is installed; use 'heart' or 'heart-gb'")
+    return Hibari(voice=voice, g2p=G2P(british=accent == "gb"))
 
 
 def speech_rms(speech: np.ndarray) -> float:
@@ -337,10 +343,10 @@ def tuning_finish_items() -> list[Item]:
 
 
 CORPORA = Path(__file__).resolve().parents[1] / "corpora"
-HELD_OUT_MANIFEST = CORPORA / "held_out_v10.json"  # frozen; reported once (docs/speech.md)
-# The earlier held-out sets, tuning data now: v1 and v3-v9 were reported once each, v2 was
+HELD_OUT_MANIFEST = CORPORA / "held_out_v11.json"  # frozen; reported once (docs/speech.md)
+# The earlier held-out sets, tuning data now: v1 and v3-v10 were reported once each, v2 was
 # looked at during tuning.
-EARLIER_MANIFESTS = {f"v{n}": CORPORA / f"held_out_v{n}.json" for n in range(1, 10)}
+EARLIER_MANIFESTS = {f"v{n}": CORPORA / f"held_out_v{n}.json" for n in range(1, 11)}
 
 
 @dataclass(frozen=True)
