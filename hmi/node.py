@@ -164,10 +164,15 @@ class SpeechResponder:
             try:
                 outcome = gate.finish(nonce, gate.agent, transcript=transcript,
                                       confidence=confidence)
-            except FinishRefused as err:  # the order timed out while the worker spoke
+            except FinishRefused as err:
                 log.warning("finish not taken: %s", err)
-                self._say(self.phrasebook.reply("timed_out"))
-                return gate.timed_out()
+                if gate.left() <= 0:  # the order timed out while the worker spoke
+                    self._say(self.phrasebook.reply("timed_out"))
+                    return gate.timed_out()
+                # Delivered anew while this channel was asking (the worker screen took
+                # it): a yes to the old question answers nothing.
+                self._say(self.phrasebook.reply("not_taken"))
+                return Outcome(False, f"finish not taken: {err}")
             self._say(self.phrasebook.reply("confirm.finish"))
             return outcome
         self._say(self.phrasebook.reply("confirm.problem"))

@@ -49,6 +49,7 @@ confirm.no: "All right. Say finish when you are done."
 unclear: "Sorry, I did not understand. Say yes or no."
 fallback: "I cannot hear you well. Please answer on the screen or the console."
 timed_out: "This order timed out. The cell plans on without it; do not finish it now, wait for the next order."
+not_taken: "That finish was not taken: the order was given again elsewhere. Answer it there."
 
 # Settings, not sentences. dialogue: per command, confirm is yes-no (ask "did you say"),
 # repeat (ask for the word again) or off (ignore unverified answers), and turns is how many

@@ -10,12 +10,13 @@ from pathlib import Path
 
 import pytest
 
-from agents.human import ScriptedResponder
+from agents.human import FinishGate, ScriptedResponder
 from hmi.asr.recognizer import make_recognizer
 from hmi.audio import DirectorySink, PcmSource
 from hmi.node import SpeechResponder, directory_input
 from hmi.phrasing import Phrasebook
 from hmi.tts import Pyttsx3Speaker
+from runtime.bus.evidence import Delivery, Finish, finish_problem
 from runtime.bus.messages import Command
 from tests.support import speechgen
 from tests.support.processes import CELL
@@ -64,6 +65,53 @@ def test_a_finish_in_machine_noise_is_asked_back_and_confirmed(tmp_path, recogni
     first, second = [e for e in hmi.dialogue if e.speaker == "worker"]
     assert (first.command, first.candidate) == (None, "finish") and first.doubt
     assert second.command == "yes"
+
+
+class AskingSpeaker(Pyttsx3Speaker):
+    """The real TTS, and a hook run right after the HMI says `line` (the moment between
+    "did you say finish?" and the worker's answer)."""
+
+    def __init__(self, sink: DirectorySink, line: str, hook) -> None:
+        super().__init__(sink, rate=220)
+        self._line, self._hook = line, hook
+
+    def say(self, text: str) -> Path:
+        out = super().say(text)
+        if text == self._line:
+            self._hook()
+        return out
+
+
+@pytest.mark.parametrize("redeliver", [False, True], ids=["bound", "delivered-anew"])
+def test_a_confirmed_finish_is_bound_to_the_order_it_confirms(tmp_path, recognizer,
+                                                              redeliver):
+    """The order-bound finish rule holds for the confirmation turn too: the yes settles
+    the order only as the delivery the daemon was told of (its nonce, channel, time and
+    worker); once the order has been delivered anew elsewhere while the question was open
+    (the worker screen took it over), the yes to the old question finishes nothing."""
+    book = Phrasebook()
+    answers(tmp_path, speechgen.Item("finish", SLT, NOISY), speechgen.Item("yes", SLT, QUIET))
+    reported: list[Delivery] = []
+    gate = FinishGate(order(), report=reported.append)
+    speaker = AskingSpeaker(DirectorySink(tmp_path / "headset"), book.reply("ask.finish"),
+                            lambda: redeliver and gate.deliver("screen"))
+    hmi = SpeechResponder(speaker, recognizer, directory_input(str(tmp_path / "answers")),
+                          book, silence_s=3.0, max_prompts=1)
+    outcome = hmi.order(order(), gate)
+    worker = [e for e in hmi.dialogue if e.speaker == "worker"]
+    assert [e.candidate for e in worker] == ["finish", None], worker  # asked, answered
+    assert worker[1].command == "yes"
+    if redeliver:
+        assert not outcome.succeeded and outcome.evidence is None, outcome
+        assert "another order" in (outcome.reason or ""), outcome
+        assert [d.channel for d in reported] == ["speech", "screen"]
+        return
+    assert outcome.succeeded, outcome
+    finish = Finish.parse(outcome.evidence)
+    assert (finish.channel, finish.confidence) == ("speech", "confirmed")
+    assert [d.nonce for d in reported] == [finish.nonce]
+    assert finish_problem(reported[0], finish, "worker", set()) is None
+    assert finish_problem(reported[0], finish, "worker", {finish.nonce}) is not None
 
 
 def test_finished_is_never_taken_and_unclear_answers_go_to_the_fallback(tmp_path, recognizer):
