@@ -3,7 +3,7 @@ anything else ever does.
 
     .venv/bin/python -m benchmarks.asr [--set test|v1|...|v10|held-out|enrolment-test|enrolment|all]
                                        [--limit N] [--audio-dir DIR] [--json]
-                                       [--no-finish-detector]
+                                       [--no-finish-detector] [--enrolled]
 
 Every trial is a real dialogue: the real `SpeechResponder` (its confirmation policy from the
 phrasebook) hears synthesized audio through the real recognizer. The simulated worker says
@@ -24,7 +24,10 @@ Sets:
   HELD_OUT_SHA256 so a changed set cannot be reported;
 - `enrolment`: the held-out trials again, each voice first enrolled (`shopfloor enroll`'s
   code) with three samples of each command under conditions of its own;
-  `enrolment-test` does the same on the tuning corpus (where its thresholds were set).
+  `enrolment-test` does the same on the tuning corpus (where its thresholds were set),
+  and `--enrolled` on an earlier set (`--set v10 --enrolled`). An enrolled voice's profile
+  holds its word embeddings too, so with the detector on its finish candidates are
+  scored by the enrolled fusion (hmi/asr/fusion.py).
 
 Targets: "finish" accepted within two turns >= 95 %, within one >= 85 %, no distractor
 taken for finish, p95 end of speech -> event < 300 ms.
@@ -199,6 +202,21 @@ def summarize(label: str, trials: list[Trial]) -> dict:
     }
 
 
+def enrolment_samples(voice: speechgen.Voice, audio: Path,
+                      words: tuple[str, ...] = ("finish", "yes", "no", "repeat", "problem")
+                      ) -> dict[str, list[bytes]]:
+    """A voice's enrolment: ENROL_SAMPLES recordings of each word, in the quiet room and
+    at 16 and 12 dB, with seeds no trial uses."""
+    samples: dict[str, list[bytes]] = {}
+    for word in words:
+        for k in range(ENROL_SAMPLES):
+            condition = speechgen.Condition(None if k == 0 else 20 - 4 * k, 60.0, "none",
+                                            ENROL_SEED_OFFSET + 10 * k)
+            samples.setdefault(word, []).append(
+                read_wav(speechgen.Item(word, voice, condition).render(audio)))
+    return samples
+
+
 def enrolled_rows(finish: list[speechgen.Item], distractors: list[speechgen.Item],
                   audio: Path, offset: int, label: str, detector: bool = False) -> dict:
     """A set's trials, each voice enrolled first with samples of its own (`detector`: with
@@ -209,15 +227,8 @@ def enrolled_rows(finish: list[speechgen.Item], distractors: list[speechgen.Item
     book = Phrasebook()
     voices = sorted({i.voice for i in finish}, key=lambda v: v.label)
     for n, voice in enumerate(voices, 1):
-        samples: dict[str, list[bytes]] = {}
-        for word in ("finish", "yes", "no", "repeat", "problem"):
-            for k in range(ENROL_SAMPLES):
-                condition = speechgen.Condition(None if k == 0 else 20 - 4 * k, 60.0, "none",
-                                                ENROL_SEED_OFFSET + 10 * k)
-                item = speechgen.Item(word, voice, condition)
-                samples.setdefault(word, []).append(read_wav(item.render(audio)))
         recognizer = make_recognizer(finish_detector=detector)
-        recognizer.profile = enrol(voice.label, samples)
+        recognizer.profile = enrol(voice.label, enrolment_samples(voice, audio))
         for item in [i for i in finish if i.voice == voice]:
             recognizer.new_stream()
             trials.append(run_trial(recognizer, book, item, True, audio, offset))
@@ -237,6 +248,9 @@ def main() -> int:
                         help="at most N trials of each kind per set (a quick look)")
     parser.add_argument("--audio-dir", default=None, help="keep/reuse generated audio here")
     parser.add_argument("--json", action="store_true", help="print rows as JSON")
+    parser.add_argument("--enrolled", action="store_true",
+                        help="with --set v1 ... v10: each voice enrolled first, as for "
+                             "`enrolment`")
     parser.add_argument("--finish-detector", action=argparse.BooleanOptionalAction,
                         default=Phrasebook().speech("finish_detector") is True,
                         help="with the learned finish detector (default: as the phrasebook "
@@ -267,7 +281,11 @@ def main() -> int:
             rows.append(measure(recognizer, finish, other, audio, speechgen.ANSWER_SEED_OFFSET,
                                 f"test (tuning corpus){tag}"))
         for name, old in earlier.items():
-            if args.set in (name, "all"):
+            if args.set in (name, "all") and args.enrolled:
+                rows.append(enrolled_rows(old.finish[cut], old.distractors[cut], audio,
+                                          old.answer_offset,
+                                          f"{name} enrolled (now tuning data){tag}", detector))
+            elif args.set in (name, "all"):
                 rows.append(measure(recognizer, old.finish[cut], old.distractors[cut], audio,
                                     old.answer_offset, f"{name} (now tuning data){tag}"))
         if args.set in ("held-out", "all"):

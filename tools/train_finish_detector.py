@@ -22,7 +22,7 @@
    finish?"), with words a yes may be taken for. Voices are split 85/15 into training and
    validation; the weights with the lowest validation loss are kept. `--models` networks
    are trained from successive seeds.
-4. *Thresholds and choice*: the tuning corpora (`speechgen`'s test set and sets v1-v8),
+4. *Thresholds and choice*: the tuning corpora (`speechgen`'s test set and sets v1-v10),
    and each trial's answer, go through the real recognizer. For each network alone, and
    for all of them averaged, the finish threshold is the highest score of any distractor,
    plus a margin; the yes threshold the highest yes score of anything that is not a yes
@@ -43,6 +43,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing
+import pickle
 import random
 import subprocess
 import sys
@@ -54,7 +55,6 @@ from pathlib import Path
 import numpy as np
 from scipy.signal import fftconvolve, lfilter
 
-from hmi.asr import Hypothesis
 from hmi.asr.detector import (
     CLASSES,
     FINISH_CLASS,
@@ -66,7 +66,7 @@ from hmi.asr.detector import (
     FinishDetector,
     features,
 )
-from hmi.asr.recognizer import Recognizer
+from hmi.asr.recognizer import EndpointOnly, Recognizer, first_utterance
 from hmi.audio import PcmSource, read_wav
 from tests.support import speechgen
 
@@ -90,6 +90,7 @@ VARIANTS = tuple(v for v in (
     "miguel norbert pablo paul pedro quincy rob robert sandro shelby steph steph2 steph3 "
     "travis victor zac Alex anika m1 Lee Alicia Hugo").split() if v not in HELD_OUT_VARIANTS)
 RECIPE = 2  # the version of the data recipe below: a cache of another is not reused
+PASS = 1  # the version of the decoder's verdicts (`tuning_pass`): raise it when they change
 FINISH = ("finish", "finish.")
 YES = ("yes", "yes.")  # the answer to "did you say finish?" that settles it
 NO = ("no", "no.")
@@ -204,34 +205,9 @@ def mix(speech: np.ndarray, rng: np.random.Generator) -> bytes:
     return np.clip(np.round(signal), -32768, 32767).astype(np.int16).tobytes()
 
 
-class _Cut:
-    """A decoder that decodes nothing: the recognizer's endpointer still cuts the
-    utterance (`Recognizer.last_utterance`), at a fraction of a decode's cost."""
-
-    def start(self) -> None:
-        pass
-
-    def feed(self, pcm: bytes) -> None:
-        pass
-
-    def finish(self) -> Hypothesis:
-        return Hypothesis("")
-
-    def expect(self, commands: frozenset[str]) -> None:
-        pass
-
-
-def utterance(recognizer: Recognizer, pcm: bytes) -> bytes | None:
-    """What the decoder would get of a recording: its first utterance."""
-    recognizer.new_stream()
-    if recognizer.listen(PcmSource(pcm).chunks()) is None:
-        return None
-    return recognizer.last_utterance
-
-
 def _render(job: tuple[int, speechgen.Voice, str, int]) -> list[tuple[int, str, np.ndarray]]:
     index, voice, text, copies = job
-    recognizer = Recognizer(_Cut())
+    recognizer = Recognizer(EndpointOnly())
     try:
         speech = speechgen.speak(text, voice)
     except subprocess.CalledProcessError:  # an engine that cannot say it: skipped
@@ -239,7 +215,7 @@ def _render(job: tuple[int, speechgen.Voice, str, int]) -> list[tuple[int, str, 
     rng = np.random.default_rng(zlib.crc32(f"{index}|{text}|{voice.label}".encode()))
     out = []
     for _ in range(copies):
-        cut = utterance(recognizer, mix(speech, rng))
+        cut = first_utterance(mix(speech, rng), recognizer)
         if cut is not None:
             out.append((index, text, features(cut)))
     return out
@@ -315,11 +291,24 @@ class Calibration:
 _WATCHED: tuple[Recognizer, _Watched] | None = None  # one per calibration process
 
 
-def _asked(job: tuple[str, speechgen.Item, Path]) -> tuple[str, bool, np.ndarray | None]:
+@dataclass
+class Heard:
+    """One tuning utterance as the decoder heard it: its kind ("finish" trial, "other"
+    distractor, "yes" or "no" answer), its item, whether the decoder verified it alone, and
+    the audio it handed to the detector (of a negative, what the decoder heard, asked or
+    not; None: nothing to hand over)."""
+
+    kind: str
+    item: speechgen.Item
+    verified: bool
+    pcm: bytes | None
+
+
+def _asked(job: tuple[str, speechgen.Item, Path]) -> Heard:
     """One tuning utterance through the real recognizer (asked "did you say finish?" first
-    if it is an answer): whether the decoder verified it alone, and the features of what it
-    handed to the detector; of a negative (a distractor, a "no"), the features of what the
-    decoder heard, whether it asked the detector or not."""
+    if it is an answer): whether the decoder verified it alone, and what it handed to the
+    detector; of a negative (a distractor, a "no"), what the decoder heard, whether it asked
+    the detector or not."""
     from hmi.asr.pocketsphinx_decoder import ANSWERS, AWAITED, PocketsphinxDecoder
 
     global _WATCHED
@@ -334,40 +323,58 @@ def _asked(job: tuple[str, speechgen.Item, Path]) -> tuple[str, bool, np.ndarray
     heard = recognizer.listen(PcmSource(read_wav(item.render(audio))).chunks(),
                               expect=ANSWERS | {AWAITED} if answer else frozenset())
     if heard is None:  # nothing heard: nothing to hand over
-        return kind, False, None
+        return Heard(kind, item, False, None)
     verified = heard.command == ("yes" if answer else AWAITED)
     if kind in ("other", "no"):
-        return kind, verified, features(detector.asked or recognizer.last_utterance)
+        return Heard(kind, item, verified, detector.asked or recognizer.last_utterance)
     taken = detector.asked is not None and (answer or heard.candidate == AWAITED)
-    return kind, verified, features(detector.asked) if taken else None
+    return Heard(kind, item, verified, detector.asked if taken else None)
 
 
-def calibration(audio: Path) -> Calibration:
-    """The tuning corpora (`speechgen.tuning_sets`: the test set and v1-v8) through the
-    real recognizer: what the decoder would hand to the detector (a "finish" candidate of
-    at most DETECT_WORDS pass-1 words, an answer it left in doubt), and every negative as
-    the decoder heard it. Each trial's answer is its voice under its condition with a fresh
-    seed, as the benchmark's worker answers."""
+def tuning_pass(audio: Path, cache: Path | None = None) -> list[Heard]:
+    """The tuning corpora (`speechgen.tuning_sets`: the test set and the earlier held-out
+    sets) through the real recognizer, each trial's answer too (its voice under its
+    condition with a fresh seed, as the benchmark's worker answers). Cached in `cache`
+    under a key of the tuning manifests and PASS, so new tuning data makes a new pass."""
     finish, other = speechgen.tuning_sets()
+    key = zlib.crc32(b"".join(m.read_bytes() for m in speechgen.EARLIER_MANIFESTS.values()))
+    path = cache / f"tuning-pass-{PASS}-{key:08x}.pickle" if cache else None
+    if path is not None and path.exists():
+        return pickle.loads(path.read_bytes())
     offset = speechgen.ANSWER_SEED_OFFSET
     jobs = [*(("finish", i, audio) for i in finish), *(("other", i, audio) for i in other),
             *(("yes", i.answer("yes", offset), audio) for i in finish),
             *(("no", i.answer("no", offset), audio) for i in other)]
-    asked: dict[str, list[np.ndarray]] = {k: [] for k in ("finish", "other", "yes", "no")}
-    verified = {"finish": 0, "yes": 0}
+    out: list[Heard] = []
     t0 = time.perf_counter()
     with multiprocessing.Pool() as workers:
-        for n, (kind, ok, x) in enumerate(workers.imap_unordered(_asked, jobs, chunksize=8), 1):
-            if ok and kind in verified:
-                verified[kind] += 1
-            elif x is not None:
-                asked[kind].append(x)
+        for n, heard in enumerate(workers.imap(_asked, jobs, chunksize=8), 1):
+            out.append(heard)
             if n % 400 == 0:
-                print(f"  calibration: {n}/{len(jobs)} ({time.perf_counter() - t0:.0f} s)",
+                print(f"  tuning pass: {n}/{len(jobs)} ({time.perf_counter() - t0:.0f} s)",
                       file=sys.stderr)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(pickle.dumps(out))
+    return out
+
+
+def calibration(audio: Path, cache: Path | None = None) -> Calibration:
+    """What the decoder would hand to the detector on the tuning corpora (`tuning_pass`: a
+    "finish" candidate of at most DETECT_WORDS pass-1 words, an answer it left in doubt),
+    and every negative as the decoder heard it, as features."""
+    heard = tuning_pass(audio, cache)
+    asked: dict[str, list[np.ndarray]] = {k: [] for k in ("finish", "other", "yes", "no")}
+    verified = {"finish": 0, "yes": 0}
+    for h in heard:
+        if h.verified and h.kind in verified:
+            verified[h.kind] += 1
+        elif h.pcm is not None:
+            asked[h.kind].append(features(h.pcm))
     empty = np.zeros((0, MELS, FRAMES), np.float32)
     arrays = {k: np.array(v) if v else empty for k, v in asked.items()}
-    return Calibration(**arrays, finish_items=len(finish), other_items=len(other),
+    return Calibration(**arrays, finish_items=sum(h.kind == "finish" for h in heard),
+                       other_items=sum(h.kind == "other" for h in heard),
                        finish_verified=verified["finish"], yes_verified=verified["yes"])
 
 
@@ -437,13 +444,13 @@ def train(data: dict[str, np.ndarray], epochs: int, seed: int) -> tuple[dict, fl
     return best_state, best
 
 
-def write_weights(weights: dict[str, np.ndarray], out: Path, margin: float, audio: Path
-                  ) -> dict:
+def write_weights(weights: dict[str, np.ndarray], out: Path, margin: float, audio: Path,
+                  cache: Path | None = None) -> dict:
     """Calibrate on the tuning corpora, keep the networks that take the most tuning
     "finish" trials in one turn (each alone, or all averaged), and write them to `out` with
     their thresholds; the calibration's figures. The yes threshold sits over every
     tuning utterance that is not a yes (the noes, and the trials themselves)."""
-    data = calibration(audio)
+    data = calibration(audio, cache)
     models = sorted({k.split(".", 1)[0] for k in weights})
     choices = [[m] for m in models] + ([models] if len(models) > 1 else [])
     not_yes = np.concatenate([data.no, data.finish, data.other])
@@ -497,7 +504,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.recalibrate:
         with np.load(args.out) as stored:
             weights = {k: stored[k] for k in stored.files if "." in k}  # not the thresholds
-        summary = write_weights(weights, args.out, args.margin, audio)
+        summary = write_weights(weights, args.out, args.margin, audio, args.cache)
     else:
         data = training_data(args.samples, args.seed, args.cache)
         print(f"  {len(data['y'])} utterances, {int((data['y'] == 0).sum())} of them finish",
@@ -508,7 +515,7 @@ def main(argv: list[str] | None = None) -> int:
             weights.update({f"m{k}.{name}": v.astype(np.float16) for name, v in state.items()})
             losses.append(loss)
         summary = {"utterances": int(len(data["y"])), "validation_loss": losses,
-                   **write_weights(weights, args.out, args.margin, audio)}
+                   **write_weights(weights, args.out, args.margin, audio, args.cache)}
     print(json.dumps(summary, indent=1) if args.json else
           "\n".join(f"{k:>24}: {v}" for k, v in summary.items()))
     return 0

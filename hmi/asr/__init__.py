@@ -3,8 +3,10 @@
 This package's top level is only what the command line needs without loading a speech
 stack (no numpy, scipy or decoder): the command phrases, the backend names and the verdict
 type. The recognizer is in `hmi.asr.recognizer`, its noise front end in `hmi.asr.frontend`,
-its backends in `hmi.asr.pocketsphinx_decoder` and `hmi.asr.vosk_decoder`, and per-worker
-voice profiles in `hmi.asr.enrolment`.
+its backends in `hmi.asr.pocketsphinx_decoder` and `hmi.asr.vosk_decoder`, the learned
+"finish" detector in `hmi.asr.detector`, per-worker voice profiles in `hmi.asr.enrolment`,
+and for enrolled workers the word embedding (`hmi.asr.embedding`) and its fusion with the
+detector (`hmi.asr.fusion`).
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ from __future__ import annotations
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Protocol
 
 # Spoken phrase -> command, in English (a phrasebook may bring another language's).
 # Several phrases may mean one command. "yes" and "no" answer a confirmation question.
@@ -50,6 +53,21 @@ class Hypothesis:
     command: str | None = None
     candidate: str | None = None
     doubt: str = ""
+
+
+class Enrolled(Protocol):
+    """An enrolled worker's voice as the recognizer and its decoder use it
+    (`hmi.asr.enrolment.VoiceProfile`)."""
+
+    worker: str
+
+    def confirms(self, command: str, pcm: bytes) -> bool:
+        """Whether `pcm` matches the worker's samples of `command` and no other command."""
+        ...
+
+    def similarity(self, command: str, pcm: bytes) -> float | None:
+        """The word-embedding cosine of `pcm` to the worker's samples of `command`."""
+        ...
 
 
 # The doubt of a strict command that passed every check but was heard in too much noise to

@@ -10,6 +10,12 @@ the worker's own spread of it (times `slack`), and clearly nearer than any other
 (`margin`). The profile never lifts any other doubt (a sound after the word, a rival word
 winning) and never turns other speech into a command.
 
+The profile also keeps the word embeddings (`hmi.asr.embedding`, a model trained on real
+speech) of the worker's samples of EMBEDDED commands. With the learned detector on, a
+"finish" candidate the decoder hands to the detector is then scored by the enrolled fusion
+(`hmi.asr.fusion`): the detector's score together with the candidate's cosine to the
+worker's own "finish" samples.
+
 A profile is a small `.npz` file per worker (`profile_path`), written by `shopfloor enroll`.
 """
 
@@ -19,7 +25,7 @@ import functools
 import os
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +38,7 @@ PROFILE_DIR_ENV = "SHOPFLOOR_VOICE_PROFILES"
 N_MEL, N_CEPS = 26, 13
 HOP = 320  # 20 ms: a coarser step than the decoders', enough for templates, 4x less DTW
 SPEECH_DB = 30.0  # frames within this of the loudest are the speech
+EMBEDDED = ("finish", "yes", "no")  # commands whose samples' word embeddings are kept
 
 
 @dataclass
@@ -47,6 +54,9 @@ class VoiceProfile:
     # only a clear margin over the other enrolled commands is safe, and rarely reached.
     slack: float = 0.5
     margin: float = 0.55
+    # Unit word embeddings (samples x DIMENSIONS) of EMBEDDED commands; empty in a profile
+    # written before they were kept (then the fusion is not used).
+    embeddings: dict[str, np.ndarray] = field(default_factory=dict)
 
     def confirms(self, command: str, pcm: bytes) -> bool:
         """Whether `pcm` matches this worker's samples of `command` and no other command."""
@@ -60,12 +70,23 @@ class VoiceProfile:
         rival = min(nearest.values(), default=np.inf)
         return own <= self.limits[command] * self.slack and own <= self.margin * rival
 
+    def similarity(self, command: str, pcm: bytes) -> float | None:
+        """The highest cosine of the utterance `pcm` (the endpointer's cut) to this
+        worker's samples of `command`; None when none of them were embedded."""
+        samples = self.embeddings.get(command)
+        if samples is None or not len(samples):
+            return None
+        from hmi.asr.embedding import load_embedder
+
+        return float(np.max(samples @ load_embedder().embed(pcm)))
+
     def save(self, path: Path) -> Path:
         """Write the profile (atomically, so a reader never sees half of one)."""
         path.parent.mkdir(parents=True, exist_ok=True)
         arrays = {f"{c}__{i}": t for c, ts in self.templates.items() for i, t in enumerate(ts)}
         arrays["__limits__"] = np.array([self.limits[c] for c in sorted(self.limits)])
         arrays["__commands__"] = np.array(sorted(self.limits))
+        arrays.update({f"__embedding__{c}": e for c, e in self.embeddings.items()})
         tmp = path.with_name(path.name + f".{os.getpid()}.tmp.npz")
         np.savez(tmp, **arrays)
         tmp.replace(path)
@@ -79,17 +100,22 @@ class VoiceProfile:
                 commands = [str(c) for c in data["__commands__"]]
                 limits = dict(zip(commands, map(float, data["__limits__"])))
                 templates: dict[str, list[np.ndarray]] = {}
+                embeddings: dict[str, np.ndarray] = {}
                 for key in data.files:
-                    if not key.startswith("__"):
+                    if key.startswith("__embedding__"):
+                        embeddings[key.removeprefix("__embedding__")] = data[key]
+                    elif not key.startswith("__"):
                         templates.setdefault(key.rsplit("__", 1)[0], []).append(data[key])
         except (OSError, KeyError, ValueError) as err:
             raise ShopfloorError(f"voice profile {path} cannot be read: {err}") from err
-        return cls(worker, templates, limits)
+        return cls(worker, templates, limits, embeddings=embeddings)
 
 
 def enrol(worker: str, samples: Mapping[str, Sequence[bytes]]) -> VoiceProfile:
     """Build a worker's profile from PCM samples per command (at least two of each, so
-    that the samples can say how much the worker's own rendition varies)."""
+    that the samples can say how much the worker's own rendition varies): recordings or
+    the endpointer's cuts of them, either. The word embeddings are of each sample as the
+    endpointer cuts it, the audio the decoder hands the detector."""
     templates = {c: [features(_cleaned(p)) for p in pcms] for c, pcms in samples.items()}
     limits = {}
     for command, ts in templates.items():
@@ -101,7 +127,23 @@ def enrol(worker: str, samples: Mapping[str, Sequence[bytes]]) -> VoiceProfile:
         # How far each sample is from the nearest other one: the worker's own spread.
         limits[command] = max(min(dtw(a, b) for j, b in enumerate(ts) if j != i)
                               for i, a in enumerate(ts))
-    return VoiceProfile(worker, templates, limits)
+    return VoiceProfile(worker, templates, limits, embeddings=_embeddings(samples))
+
+
+def _embeddings(samples: Mapping[str, Sequence[bytes]]) -> dict[str, np.ndarray]:
+    """The word embeddings of the samples of EMBEDDED commands, each cut as the decoder
+    gets it (a sample without speech in it has none)."""
+    from hmi.asr.embedding import load_embedder
+    from hmi.asr.recognizer import EndpointOnly, Recognizer, first_utterance
+
+    embedder, cutter = load_embedder(), Recognizer(EndpointOnly())
+    out = {}
+    for command in EMBEDDED:
+        cuts = [c for c in (first_utterance(p, cutter) for p in samples.get(command, ()))
+                if c is not None]
+        if cuts:
+            out[command] = np.stack([embedder.embed(c) for c in cuts])
+    return out
 
 
 def _cleaned(pcm: bytes) -> bytes:

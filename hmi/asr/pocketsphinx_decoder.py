@@ -17,9 +17,18 @@ import numpy as np
 from pocketsphinx import Config, LogMath, NGramModel
 from pocketsphinx import Decoder as PsDecoder
 
-from hmi.asr import COMMAND_WORDS, NOISE_DOUBT, PHRASES, STRICT, Hypothesis, command_for
+from hmi.asr import (
+    COMMAND_WORDS,
+    NOISE_DOUBT,
+    PHRASES,
+    STRICT,
+    Enrolled,
+    Hypothesis,
+    command_for,
+)
 from hmi.asr.detector import FinishDetector
 from hmi.asr.frontend import voiced
+from hmi.asr.fusion import EnrolledFusion
 from hmi.audio import SAMPLE_RATE
 from runtime.errors import ShopfloorError
 
@@ -109,14 +118,17 @@ class PocketsphinxDecoder:
     checks leave in doubt (a rival won the verification, pass 1 heard another word, too
     much noise) is taken after all when the detector scores the utterance over its
     threshold and pass 1 heard no more than a word or two; otherwise it stays a candidate,
-    and the HMI asks back.
+    and the HMI asks back. With a `fusion` (`hmi.asr.fusion`) and an enrolled worker whose
+    profile holds word embeddings (`enrol`), that score is the fusion of the detector's
+    with the candidate's cosine to the worker's own "finish" samples instead.
     """
 
     def __init__(self, background_words: int = 3000, command_prior: float = 0.07,
                  cohort_distance: int = 2, cohort_vocabulary: int = 30000,
                  command_weight: float = 2.0,
                  cache_dir: str | Path | None = None,
-                 detector: FinishDetector | None = None) -> None:
+                 detector: FinishDetector | None = None,
+                 fusion: EnrolledFusion | None = None) -> None:
         # No built-in dither: its random stream runs on across utterances, so a verdict
         # would depend on what was heard before. feed() dithers with a per-utterance seed.
         config = Config(loglevel="FATAL", dither=False, fwdflat=False, bestpath=False)
@@ -160,7 +172,8 @@ class PocketsphinxDecoder:
         self._decoder.add_jsgf_string(
             "verify_answer",
             f"#JSGF V1.0;\ngrammar a;\npublic <w> = {' | '.join(ANSWER_GRAMMAR)};\n")
-        self._detector = detector
+        self._detector, self._fusion = detector, fusion
+        self._enrolled: Enrolled | None = None
         self._expect: frozenset[str] = frozenset()
         self._pcm = bytearray()
         self._shape: _Contour | None = None  # of self._pcm, made once it is asked for
@@ -168,6 +181,13 @@ class PocketsphinxDecoder:
 
     def expect(self, commands: frozenset[str]) -> None:
         self._expect = commands
+
+    def enrol(self, profile: Enrolled | None) -> None:
+        self._enrolled = profile
+        if profile is not None and self._fusion is not None and self._detector is not None:
+            from hmi.asr.embedding import load_embedder
+
+            load_embedder()  # now, not on the worker's first finish (half a second)
 
     def start(self) -> None:
         self._pcm.clear()
@@ -233,8 +253,21 @@ class PocketsphinxDecoder:
         learned detector scores it over its threshold; any other verdict as it is."""
         if self._detector is None or verdict.candidate != AWAITED or words > DETECT_WORDS:
             return verdict
-        return self._vouched(verdict, AWAITED, self._detector.score(bytes(self._pcm)),
-                             self._detector.threshold, "taken by the detector")
+        pcm = bytes(self._pcm)
+        score = self._detector.score(pcm)
+        cosine = (self._enrolled.similarity(AWAITED, pcm)
+                  if self._enrolled is not None and self._fusion is not None else None)
+        if self._fusion is None or cosine is None:
+            return self._vouched(verdict, AWAITED, score, self._detector.threshold,
+                                 "taken by the detector")
+        if self._fusion.detector_alone and score >= self._fusion.detector_threshold:
+            return self._vouched(verdict, AWAITED, score, self._fusion.detector_threshold,
+                                 "taken by the detector")
+        return self._vouched(verdict, AWAITED, self._fusion.score(score, cosine),
+                             self._fusion.threshold,
+                             f"taken by the detector ({score:.2f}) with "
+                             f"{self._enrolled.worker}'s enrolled voice (cosine {cosine:.2f}), "
+                             "rank-sum")
 
     def _answered(self, verdict: Hypothesis) -> Hypothesis:
         """An answer the decoder left in doubt, taken as yes when the learned detector

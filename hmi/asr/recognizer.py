@@ -20,9 +20,9 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Protocol
 
-from hmi.asr import BACKENDS, NOISE_DOUBT, PHRASES, Hypothesis
+from hmi.asr import BACKENDS, NOISE_DOUBT, PHRASES, Enrolled, Hypothesis
 from hmi.asr.frontend import NoiseSuppressor, voiced
-from hmi.audio import CHUNK_SECONDS, SAMPLE_RATE, AudioSource
+from hmi.audio import CHUNK_SECONDS, SAMPLE_RATE, AudioSource, PcmSource
 from runtime.errors import ShopfloorError
 
 if TYPE_CHECKING:
@@ -69,6 +69,41 @@ class Decoder(Protocol):
         any command. A decoder may verify the expected answers against each other."""
         ...
 
+    def enrol(self, profile: Enrolled | None) -> None:
+        """The worker's enrolled voice profile (None: nobody's); a decoder may use it."""
+        ...
+
+
+class EndpointOnly:
+    """A decoder that decodes nothing: the recognizer's endpointer still cuts the
+    utterance (`Recognizer.last_utterance`), at a fraction of a decode's cost."""
+
+    def start(self) -> None:
+        pass
+
+    def feed(self, pcm: bytes) -> None:
+        pass
+
+    def finish(self) -> Hypothesis:
+        return Hypothesis("")
+
+    def expect(self, commands: frozenset[str]) -> None:
+        pass
+
+    def enrol(self, profile: Enrolled | None) -> None:
+        pass
+
+
+def first_utterance(pcm: bytes, recognizer: Recognizer | None = None) -> bytes | None:
+    """What a decoder would get of a recording: its first utterance as the front end and
+    the endpointer cut it (None: no speech in it). `recognizer`: one to reuse, best one
+    made on `EndpointOnly`."""
+    recognizer = recognizer or Recognizer(EndpointOnly())
+    recognizer.new_stream()
+    if recognizer.listen(PcmSource(pcm).chunks()) is None:
+        return None
+    return recognizer.last_utterance
+
 
 class Recognizer:
     """Endpointing plus a backend decoder: turns an audio stream into `Recognition`s.
@@ -81,10 +116,7 @@ class Recognizer:
                  preroll_s: float = 0.25, frontend: NoiseSuppressor | None = None) -> None:
         self.decoder = decoder
         self.frontend = frontend or NoiseSuppressor()
-        # An enrolled worker's voice (hmi.asr.enrolment.VoiceProfile): it may confirm a
-        # candidate that passed every check but was heard in too much noise, never create
-        # one or overrule a check.
-        self.profile = None
+        self._profile: Enrolled | None = None
         self._utterance = bytearray()
         self._vad_window = vad_window
         self._preroll = preroll_s
@@ -162,6 +194,19 @@ class Recognizer:
         return heard or Recognition(None, "", 0.0)
 
     @property
+    def profile(self) -> Enrolled | None:
+        """An enrolled worker's voice (`hmi.asr.enrolment.VoiceProfile`): it may confirm a
+        candidate that passed every check but was heard in too much noise, never create
+        one or overrule a check; the decoder gets it too (its embeddings feed the learned
+        detector's enrolled fusion, `hmi.asr.fusion`)."""
+        return self._profile
+
+    @profile.setter
+    def profile(self, profile: Enrolled | None) -> None:
+        self._profile = profile
+        self.decoder.enrol(profile)
+
+    @property
     def last_utterance(self) -> bytes:
         """The audio of the last utterance as the decoder heard it (for enrolment)."""
         return bytes(self._utterance)
@@ -201,17 +246,20 @@ def make_recognizer(backend: str = "pocketsphinx", vosk_model: str | Path | None
     command) make the vosk grammar; pocketsphinx ships an en-us model only and hears the
     English phrases against its own background vocabulary. `finish_detector` (on, as in
     the shipped phrasebook) lets the learned English "finish" detector take what the
-    pocketsphinx checks leave in doubt."""
+    pocketsphinx checks leave in doubt, fused with an enrolled worker's word embeddings
+    (`hmi.asr.fusion`) when the profile has them."""
     # Each backend module loads its engine and model tables: import only the one asked for.
     if backend == "pocketsphinx":
         if phrases is not None and dict(phrases) != PHRASES:
             raise ShopfloorError("pocketsphinx hears the English command phrases only; use "
                                  "the vosk backend with a model of the phrasebook's language")
         from hmi.asr.detector import load_detector
+        from hmi.asr.fusion import load_fusion
         from hmi.asr.pocketsphinx_decoder import PocketsphinxDecoder
 
         return Recognizer(PocketsphinxDecoder(
-            detector=load_detector() if finish_detector else None))
+            detector=load_detector() if finish_detector else None,
+            fusion=load_fusion() if finish_detector else None))
     if backend == "vosk":
         from hmi.asr.vosk_decoder import VoskDecoder
 

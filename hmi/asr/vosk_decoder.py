@@ -12,7 +12,7 @@ from pathlib import Path
 
 import vosk
 
-from hmi.asr import PHRASES, STRICT, VOSK_MODEL_ENV, Hypothesis, command_for, normalize
+from hmi.asr import PHRASES, STRICT, VOSK_MODEL_ENV, Enrolled, Hypothesis, command_for, normalize
 from hmi.audio import SAMPLE_RATE
 from runtime.errors import ShopfloorError
 
@@ -60,6 +60,9 @@ class VoskDecoder:
 
     def expect(self, commands: frozenset[str]) -> None:
         pass  # the grammar already holds only the phrases; yes and no share no sound
+
+    def enrol(self, profile: Enrolled | None) -> None:
+        pass  # the word embedding is of English speech; vosk here is Korean
 
     def finish(self) -> Hypothesis:
         result = json.loads(self._rec.FinalResult())

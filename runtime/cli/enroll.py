@@ -3,6 +3,9 @@
 A few samples of each command (WAV files, or spoken into the microphone) become a voice
 profile; the HMI then takes a command the recognizer found only "finish-like" when it
 matches the worker's own samples of that command and no other (hmi/asr/enrolment.py).
+The profile also keeps the word embeddings of the "finish", "yes" and "no" samples
+(hmi/asr/embedding.py): with the learned detector on, the worker's finish candidates are
+scored by the detector fused with them (hmi/asr/fusion.py).
 """
 
 from __future__ import annotations
@@ -28,7 +31,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "yes-2.wav); with --mic each command is asked for --count times on the microphone. "
         "The profile goes to --profiles DIR (default $SHOPFLOOR_VOICE_PROFILES or "
         "~/.local/share/shopfloor/voices); `shopfloor hmi` and `shopfloor hear --worker` "
-        "use it.",
+        "use it. It keeps cepstral templates of every command and the word embeddings "
+        "of the finish, yes and no samples (the enrolled fusion with the finish detector).",
     )
     p.add_argument("worker", metavar="WORKER", help="the worker's name (the agent id)")
     source = p.add_mutually_exclusive_group(required=True)
@@ -53,12 +57,14 @@ def _enroll(args: argparse.Namespace) -> int:
     profile = enrol(args.worker, samples)
     profile.save(target)
     result = {"worker": args.worker, "profile": str(target),
-              "samples": {c: len(v) for c, v in samples.items()}}
+              "samples": {c: len(v) for c, v in samples.items()},
+              "embedded": {c: len(e) for c, e in profile.embeddings.items()}}
     if args.json:
         print(json.dumps(result))
     else:
         counts = ", ".join(f"{c} x{n}" for c, n in result["samples"].items())
-        print(f"enrolled {args.worker} ({counts}) -> {target}")
+        embedded = ", ".join(f"{c} x{n}" for c, n in result["embedded"].items()) or "none"
+        print(f"enrolled {args.worker} ({counts}; word embeddings: {embedded}) -> {target}")
     return 0
 
 

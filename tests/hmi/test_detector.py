@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from hmi.asr.detector import FinishDetector, features, load_detector
-from hmi.asr.recognizer import Recognizer, make_recognizer
+from hmi.asr.recognizer import Recognizer, first_utterance, make_recognizer
 from hmi.audio import PcmSource, read_wav
 from runtime.errors import ShopfloorError
 from tests.support import speechgen
@@ -32,7 +32,7 @@ def sphinx() -> Recognizer:
 
 def cut(recognizer: Recognizer, item: speechgen.Item, tmp_path: Path) -> bytes:
     """The utterance as the decoder got it: the recognizer's front end and endpointer."""
-    pcm = training.utterance(recognizer, read_wav(item.render(tmp_path)))
+    pcm = first_utterance(read_wav(item.render(tmp_path)), recognizer)
     assert pcm is not None, f"no utterance in {item.label}"
     return pcm
 
@@ -145,3 +145,29 @@ def test_the_detector_hears_a_yes_the_decoder_doubts(tmp_path) -> None:
         taken = heard(detecting, "yes", condition)
         assert taken.command == "yes" and "yes by the detector" in taken.doubt, taken
         assert heard(detecting, "no", condition).command != "yes"
+
+
+@pytest.mark.slow
+def test_an_enrolled_workers_noisy_finish_is_taken_by_the_fusion(tmp_path) -> None:
+    """With a worker enrolled, the detector's score is fused with the word embedding's
+    cosine to the worker's own "finish" samples: a "finish" at 11 dB with a click after it
+    is taken so, the same voice's "finished" there is not, and a profile without
+    embeddings (written before they were kept) leaves the detector alone to decide."""
+    from benchmarks.asr import enrolment_samples
+    from hmi.asr.enrolment import VoiceProfile, enrol
+
+    voice = speechgen.Voice("espeak", "en-us", 150)
+    condition = speechgen.Condition(11, 50, "click", 3)
+    recognizer = make_recognizer()
+    profile = enrol("anna", enrolment_samples(voice, tmp_path, ("finish", "yes", "no")))
+    recognizer.profile = profile
+
+    def hear(text: str):
+        return recognizer.recognize(PcmSource.from_wav(
+            speechgen.Item(text, voice, condition).render(tmp_path)))
+
+    finish = hear("finish")
+    assert finish.command == "finish" and "anna's enrolled voice" in finish.doubt, finish
+    assert hear("finished").command is None
+    recognizer.profile = VoiceProfile(profile.worker, profile.templates, profile.limits)
+    assert "enrolled voice" not in hear("finish").doubt

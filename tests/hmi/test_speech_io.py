@@ -71,6 +71,7 @@ def test_enrolment_never_confirms_another_command(tmp_path) -> None:
     command's audio (whether it confirms the worker's own "finish" is measured by the
     benchmark's enrolment sets, not asserted here)."""
     from hmi.asr.enrolment import VoiceProfile, enrol
+    from hmi.asr.recognizer import first_utterance
     from hmi.audio import read_wav
 
     voice = speechgen.Voice("espeak", "en-us", 150)
@@ -85,6 +86,15 @@ def test_enrolment_never_confirms_another_command(tmp_path) -> None:
     assert loaded.limits == profile.limits
     assert not loaded.confirms("finish", say("repeat", 7))
     assert not loaded.confirms("problem", say("finish", 7))  # never enrolled
+    # The word embeddings of the finish and yes samples (no "no" was enrolled) come back
+    # from the file, and a new "finish" lies nearer the finish samples than a "repeat".
+    assert {c: e.shape for c, e in loaded.embeddings.items()} == {
+        "finish": (2, 2048), "yes": (2, 2048)}
+    cut = first_utterance(say("finish", 7))
+    other = first_utterance(say("repeat", 7))
+    assert cut is not None and other is not None
+    assert loaded.similarity("finish", cut) > loaded.similarity("finish", other)
+    assert loaded.similarity("no", cut) is None
 
 
 def test_enroll_cli_writes_a_profile_and_names_missing_samples(tmp_path) -> None:
@@ -98,7 +108,8 @@ def test_enroll_cli_writes_a_profile_and_names_missing_samples(tmp_path) -> None
                           "finish,yes", "--profiles", str(tmp_path / "p"), "--json"],
                          capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr
-    assert json.loads(run.stdout)["samples"] == {"finish": 2, "yes": 2}
+    result = json.loads(run.stdout)
+    assert result["samples"] == result["embedded"] == {"finish": 2, "yes": 2}
     assert (tmp_path / "p" / "anna.npz").exists()
     bad = subprocess.run([*SHOPFLOOR, "enroll", "anna", "--samples", str(samples), "--commands",
                           "finish,no", "--profiles", str(tmp_path / "p")],
