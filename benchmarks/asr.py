@@ -1,9 +1,9 @@
 """Voice confirmations: how often "finish" gets through, in how many turns, and whether
 anything else ever does.
 
-    .venv/bin/python -m benchmarks.asr [--set test|v1|...|v9|held-out|enrolment-test|enrolment|all]
+    .venv/bin/python -m benchmarks.asr [--set test|v1|...|v10|held-out|enrolment-test|enrolment|all]
                                        [--limit N] [--audio-dir DIR] [--json]
-                                       [--no-finish-detector]
+                                       [--no-finish-detector] [--enrolled]
 
 Every trial is a real dialogue: the real `SpeechResponder` (its confirmation policy from the
 phrasebook) hears synthesized audio through the real recognizer. The simulated worker says
@@ -15,16 +15,19 @@ orders are not rendered (the transcript is kept): what is measured is hearing.
 as in the phrasebook).
 
 Sets:
-- `test`: the tuning corpus (tests/support/speechgen.py: the tests' and the issue's voices,
+- `test`: the tuning corpus (lab/speechgen.py: the tests' and the issue's voices,
   quiet and 50 Hz factory noise) - the numbers the thresholds were tuned on;
-- `v1` ... `v9`: earlier held-out sets (tests/corpora/held_out_v1.json, v3-v9, each
+- `v1` ... `v10`: earlier held-out sets (tests/corpora/held_out_v1.json, v3-v10, each
   reported once; v2, looked at during tuning): tuning data since;
-- `held-out`: the frozen set v10, tests/corpora/held_out_v10.json (neural voices, a kind
-  no set before had, and other distractors), checked against HELD_OUT_SHA256 so a changed set
-  cannot be reported;
+- `held-out`: the frozen set v11, tests/corpora/held_out_v11.json (espeak-ng's Icelandic
+  voice and hibari's heart by British rules, and other distractors), checked against
+  HELD_OUT_SHA256 so a changed set cannot be reported;
 - `enrolment`: the held-out trials again, each voice first enrolled (`shopfloor enroll`'s
   code) with three samples of each command under conditions of its own;
-  `enrolment-test` does the same on the tuning corpus (where its thresholds were set).
+  `enrolment-test` does the same on the tuning corpus (where its thresholds were set),
+  and `--enrolled` on an earlier set (`--set v10 --enrolled`). An enrolled voice's profile
+  holds its word embeddings too, so with the detector on its finish candidates are
+  scored by the enrolled fusion (hmi/asr/fusion.py).
 
 Targets: "finish" accepted within two turns >= 95 %, within one >= 85 %, no distractor
 taken for finish, p95 end of speech -> event < 300 ms.
@@ -51,7 +54,7 @@ from hmi.phrasing import Phrasebook
 from lab import speechgen  # the corpus generator, shared with the tests
 from runtime.bus.messages import Command
 
-HELD_OUT_SHA256 = "af46cd452993e1ea5169f2335b6684dcaaf9eb0cffbdc8ee1080050390f203b7"  # v10
+HELD_OUT_SHA256 = "4c1ca2e68259ddd94ad3b8f126273cf547c7be8a1ab4037b5c3c2018c8fb10d8"  # v11
 EARLIER_SHA256 = {  # the sets in speechgen.EARLIER_MANIFESTS, as they were frozen
     "v1": "e5ac9b64749512bbd2d466f6a29f60153f54c109b25ff0a22297b15827aa9911",
     "v2": "35af501b98d7d0a46def01a42b9042c398d99cd6f1b250c88506f4b96dd7ba41",
@@ -62,10 +65,9 @@ EARLIER_SHA256 = {  # the sets in speechgen.EARLIER_MANIFESTS, as they were froz
     "v7": "3d4554f9182b5484dcd4182fb0084e879a1b53a6a4702b93297d7e49dab61d73",
     "v8": "417e438f8fd1b9a584e9e4cb0e43daaaf7adf73c73c345ecebd516b746e70951",
     "v9": "be3c724a09c3eaf3b30f832f35d2e585e1d93e3932a1c5dc7e1faa4b255c29e0",
+    "v10": "af46cd452993e1ea5169f2335b6684dcaaf9eb0cffbdc8ee1080050390f203b7",
 }
 TARGETS = {"within_two": 0.95, "within_one": 0.85, "latency_p95_ms": 300.0}
-ENROL_SAMPLES = 3
-ENROL_SEED_OFFSET = 700000
 WAIT_CHUNKS = 100  # 3 s of room noise at most while the simulated worker waits to be asked
 
 
@@ -208,15 +210,8 @@ def enrolled_rows(finish: list[speechgen.Item], distractors: list[speechgen.Item
     book = Phrasebook()
     voices = sorted({i.voice for i in finish}, key=lambda v: v.label)
     for n, voice in enumerate(voices, 1):
-        samples: dict[str, list[bytes]] = {}
-        for word in ("finish", "yes", "no", "repeat", "problem"):
-            for k in range(ENROL_SAMPLES):
-                condition = speechgen.Condition(None if k == 0 else 20 - 4 * k, 60.0, "none",
-                                                ENROL_SEED_OFFSET + 10 * k)
-                item = speechgen.Item(word, voice, condition)
-                samples.setdefault(word, []).append(read_wav(item.render(audio)))
         recognizer = make_recognizer(finish_detector=detector)
-        recognizer.profile = enrol(voice.label, samples)
+        recognizer.profile = enrol(voice.label, speechgen.enrolment_samples(voice, audio))
         for item in [i for i in finish if i.voice == voice]:
             recognizer.new_stream()
             trials.append(run_trial(recognizer, book, item, True, audio, offset))
@@ -236,6 +231,9 @@ def main() -> int:
                         help="at most N trials of each kind per set (a quick look)")
     parser.add_argument("--audio-dir", default=None, help="keep/reuse generated audio here")
     parser.add_argument("--json", action="store_true", help="print rows as JSON")
+    parser.add_argument("--enrolled", action="store_true",
+                        help="with --set v1 ... v10: each voice enrolled first, as for "
+                             "`enrolment`")
     parser.add_argument("--finish-detector", action=argparse.BooleanOptionalAction,
                         default=Phrasebook().speech("finish_detector") is True,
                         help="with the learned finish detector (default: as the phrasebook "
@@ -266,7 +264,11 @@ def main() -> int:
             rows.append(measure(recognizer, finish, other, audio, speechgen.ANSWER_SEED_OFFSET,
                                 f"test (tuning corpus){tag}"))
         for name, old in earlier.items():
-            if args.set in (name, "all"):
+            if args.set in (name, "all") and args.enrolled:
+                rows.append(enrolled_rows(old.finish[cut], old.distractors[cut], audio,
+                                          old.answer_offset,
+                                          f"{name} enrolled (now tuning data){tag}", detector))
+            elif args.set in (name, "all"):
                 rows.append(measure(recognizer, old.finish[cut], old.distractors[cut], audio,
                                     old.answer_offset, f"{name} (now tuning data){tag}"))
         if args.set in ("held-out", "all"):

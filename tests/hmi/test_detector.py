@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from hmi.asr.detector import FinishDetector, features, load_detector
-from hmi.asr.recognizer import Recognizer, make_recognizer
+from hmi.asr.recognizer import Recognizer, first_utterance, make_recognizer
 from hmi.audio import PcmSource, read_wav
 from lab import speechgen
 from runtime.errors import ShopfloorError
@@ -32,7 +32,7 @@ def sphinx() -> Recognizer:
 
 def cut(recognizer: Recognizer, item: speechgen.Item, tmp_path: Path) -> bytes:
     """The utterance as the decoder got it: the recognizer's front end and endpointer."""
-    pcm = training.utterance(recognizer, read_wav(item.render(tmp_path)))
+    pcm = first_utterance(read_wav(item.render(tmp_path)), recognizer)
     assert pcm is not None, f"no utterance in {item.label}"
     return pcm
 
@@ -100,9 +100,9 @@ def test_training_leaves_the_held_out_set_alone() -> None:
     espeak = [v.name.split("+") for v in drawn if v.engine == "espeak"]
     assert not {parts[-1] for parts in espeak if len(parts) > 1} & variants
     assert not {parts[0] for parts in espeak} & languages
-    # Another engine's held-out voice is of an engine the tool never draws from (set v10's
-    # neural voices), or shifted further in pitch (sox moves the formants with it: another
-    # vocal tract) than the tool ever shifts one.
+    # Another engine's held-out voice is of an engine the tool never draws from (the
+    # neural voices of sets v10 and v11), or shifted further in pitch (sox moves the
+    # formants with it: another vocal tract) than the tool ever shifts one.
     for voice in held_voices:
         if voice.engine != "espeak":
             assert voice.engine not in engines or abs(voice.pitch) > shift, voice
@@ -145,3 +145,29 @@ def test_the_detector_hears_a_yes_the_decoder_doubts(tmp_path) -> None:
         taken = heard(detecting, "yes", condition)
         assert taken.command == "yes" and "yes by the detector" in taken.doubt, taken
         assert heard(detecting, "no", condition).command != "yes"
+
+
+@pytest.mark.slow
+def test_an_enrolled_workers_noisy_finish_is_taken_by_the_fusion(tmp_path) -> None:
+    """With a worker enrolled, the detector's score is fused with the word embedding's
+    cosine to the worker's own "finish" samples: a "finish" at 11 dB with a click after it
+    is taken so, the same voice's "finished" there is not, and a profile without
+    embeddings (written before they were kept) leaves the detector alone to decide."""
+    from hmi.asr.enrolment import VoiceProfile, enrol
+    from lab.speechgen import enrolment_samples
+
+    voice = speechgen.Voice("espeak", "en-us", 150)
+    condition = speechgen.Condition(11, 50, "click", 3)
+    recognizer = make_recognizer()
+    profile = enrol("anna", enrolment_samples(voice, tmp_path, ("finish", "yes", "no")))
+    recognizer.profile = profile
+
+    def hear(text: str):
+        return recognizer.recognize(PcmSource.from_wav(
+            speechgen.Item(text, voice, condition).render(tmp_path)))
+
+    finish = hear("finish")
+    assert finish.command == "finish" and "anna's enrolled voice" in finish.doubt, finish
+    assert hear("finished").command is None
+    recognizer.profile = VoiceProfile(profile.worker, profile.templates, profile.limits)
+    assert "enrolled voice" not in hear("finish").doubt
