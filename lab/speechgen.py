@@ -19,6 +19,7 @@ from __future__ import annotations
 import functools
 import hashlib
 import json
+import os
 import re
 import subprocess
 import tempfile
@@ -255,11 +256,15 @@ def _noise(samples: int, level: float, seed: int) -> np.ndarray:
 
 
 def _write(out: Path, signal: np.ndarray) -> None:
-    with wave.open(str(out), "wb") as w:
+    # whole or not at all: another process reusing the file (`Item.render`) never reads a
+    # half-written one
+    part = out.with_name(f".{out.name}.{os.getpid()}.part")
+    with wave.open(str(part), "wb") as w:
         w.setnchannels(1)
         w.setsampwidth(2)
         w.setframerate(16000)
         w.writeframes(np.clip(np.round(signal), -32768, 32767).astype(np.int16).tobytes())
+    os.replace(part, out)
 
 
 def corpus(words: tuple[str, ...] | list[str], voices: list[Voice], out_dir: Path,

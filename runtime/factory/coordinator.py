@@ -53,6 +53,8 @@ POLL_EVERY = 1.0  # s between looks at each cell's orders
 CONTROL_TIMEOUT = 5.0  # s a cell has to answer the order it is given
 
 
+QUOTE_ROUNDS = 3  # calls for quotes before silent cells count as unable, each twice as long
+
 @dataclass
 class FactoryOrder:
     """One order to the factory and where it stands."""
@@ -272,23 +274,31 @@ class Coordinator:
             return [], [f"the factory makes no {kind} (it makes {known})"] if kind not in \
                 self.factory.products else ["no other cell makes it"]
         quotes: dict[str, dict[str, Any]] = {}
-        # One call per cell, all out at once: the cells plan their quotes side by side.
-        calls = {cell: self._session.get(f"{Keys(cell).quote()}?kind={kind};count={count}",
-                                         timeout=self.factory.routing.quote_timeout)
-                 for cell in sorted(makers)}
-        for cell, replies in calls.items():
-            for reply in replies:
-                if reply.ok is None:
-                    continue
-                try:
-                    answer = json.loads(reply.ok.payload.to_bytes())
-                except (UnicodeDecodeError, json.JSONDecodeError):
-                    continue
-                if isinstance(answer, dict) and answer.get("cell") == cell:
-                    quotes[cell] = answer
+        timeout = waited = self.factory.routing.quote_timeout
+        for _ in range(QUOTE_ROUNDS):
+            waited = timeout
+            # One call per cell, all out at once: the cells plan their quotes side by side.
+            calls = {cell: self._session.get(f"{Keys(cell).quote()}?kind={kind};count={count}",
+                                             timeout=timeout)
+                     for cell in sorted(makers - set(quotes))}
+            for cell, replies in calls.items():
+                for reply in replies:
+                    if reply.ok is None:
+                        continue
+                    try:
+                        answer = json.loads(reply.ok.payload.to_bytes())
+                    except (UnicodeDecodeError, json.JSONDecodeError):
+                        continue
+                    if isinstance(answer, dict) and answer.get("cell") == cell:
+                        quotes[cell] = answer
+            # a busy floor may answer late: ask the silent ones again, with more time,
+            # before an order one of them could make is refused
+            if any(q.get("able") for q in quotes.values()) or makers <= set(quotes):
+                break
+            timeout *= 2
         reasons = [f"{c}: {q.get('reason')}" for c, q in sorted(quotes.items())
                    if not q.get("able")]
-        reasons += [f"{c}: no quote within {self.factory.routing.quote_timeout:g} s"
+        reasons += [f"{c}: no quote in {QUOTE_ROUNDS} calls (the last waited {waited:g} s)"
                     for c in sorted(makers - set(quotes))]
         return [quotes[c] for c in sorted(quotes)], reasons
 
