@@ -11,12 +11,14 @@ Never import pylibfranka in a process that imports this module: the two bindings
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
+import os
 import tempfile
 import threading
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -87,10 +89,11 @@ class FrankaArm:
             try:
                 realtime = (franky.RealtimeConfig.Enforce if self.config.enforce_realtime
                             else franky.RealtimeConfig.Ignore)
-                robot = franky.Robot(self.config.host, realtime_config=realtime)
-                robot.relative_dynamics_factor = self.config.dynamics_factor
-                robot.recover_from_errors()
-                gripper = franky.Gripper(self.config.host)
+                with _time_shared(not self.config.enforce_realtime):
+                    robot = franky.Robot(self.config.host, realtime_config=realtime)
+                    robot.relative_dynamics_factor = self.config.dynamics_factor
+                    robot.recover_from_errors()
+                    gripper = franky.Gripper(self.config.host)
                 self._flange_to_tcp = robot.state.F_T_EE.matrix
                 self._ik = self._ik or self._load_chain(robot.model_urdf)
             except (franky.NetworkException, franky.IncompatibleVersionException,
@@ -410,3 +413,19 @@ class FrankaArm:
         except (franky.ControlException, franky.NetworkException, RuntimeError):
             self._recover()
 
+
+@contextlib.contextmanager
+def _time_shared(keep: bool) -> Iterator[None]:
+    """Keep the calling thread's scheduling (`keep`) across opening a robot: libfranka makes
+    the thread that opens one SCHED_FIFO 99 even with RealtimeConfig.Ignore (it succeeds as
+    root), and every process later spawned from that thread inherits it: a planner or a
+    browser at FIFO 99 then starves everything else on the machine."""
+    if not keep or not hasattr(os, "sched_getscheduler"):
+        yield
+        return
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        yield
+    finally:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, policy, param)

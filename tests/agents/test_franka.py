@@ -7,6 +7,7 @@ libfranka; nothing trusts the command that was sent.
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from collections.abc import Callable
@@ -147,6 +148,15 @@ def test_arms_sharing_one_world_hand_parts_over():
         assert_at(arm2, arm2.location("workspace").approach)
         arm1.disconnect()
         arm2.disconnect()
+
+
+def test_opening_an_arm_leaves_the_caller_time_shared(robot1):
+    """libfranka makes the thread that opens a robot SCHED_FIFO 99, even with realtime
+    ignored: the fixture opened robot1 on this thread, and a process it spawned would
+    inherit that (a planner at FIFO 99 starves the machine)."""
+    arm, _ = robot1
+    assert arm.connected
+    assert os.sched_getscheduler(0) == os.SCHED_OTHER
 
 
 def test_grasp_on_nothing_fails_with_a_reason(robot1):
