@@ -239,7 +239,9 @@ def _planned_bars(cell: Cell, shift: Shift) -> list[Bar]:
 
 CSS = """
 @page { size: A4 landscape; margin: 12mm; }
-body { font: 11px/1.35 "DejaVu Sans", sans-serif; color: #111827; margin: 0; }
+/* no ligatures: a run id or an agent name copied from the PDF must be the text itself */
+body { font: 11px/1.35 "DejaVu Sans", sans-serif; color: #111827; margin: 0;
+       font-variant-ligatures: none; }
 h1 { font-size: 18px; margin: 0 0 4px; } h2 { font-size: 14px; margin: 14px 0 4px; }
 .meta { color: #374151; margin-bottom: 8px; }
 .figures { display: flex; flex-wrap: wrap; gap: 8px; }
@@ -251,7 +253,7 @@ th, td { text-align: left; border-bottom: 1px solid #e5e7eb; padding: 2px 6px; v
 th { font-size: 10px; text-transform: uppercase; color: #4b5563; }
 .none { color: #6b7280; font-style: italic; }
 svg { display: block; margin: 4px 0 2px; page-break-inside: avoid; }
-svg text { font: 9px "DejaVu Sans", sans-serif; }
+svg text { font: 9px "DejaVu Sans", sans-serif; font-variant-ligatures: none; }
 .legend span { display: inline-block; width: 12px; height: 8px; margin: 0 3px 0 10px; }
 """
 COLOURS = {"succeeded": ("#86efac", "#16a34a"), "failed": ("#fca5a5", "#dc2626"),

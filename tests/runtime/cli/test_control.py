@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+import time
 
 import pytest
 
@@ -65,8 +66,18 @@ def test_an_operator_pauses_orders_services_and_cancels_a_run(capsys, tmp_path, 
         assert code == 0 and out.startswith("robot1 out of service"), out
         code, out = shopfloor(capsys, "order", "list", CELL, *ep, "--json")
         assert code == 0 and [o["id"] for o in json.loads(out)] == ["o1"]
-        code, out = shopfloor(capsys, "status", CELL, *ep, "--json")
-        state = json.loads(out)
+        # the first plan is made while paused, in the background: on a loaded machine it may
+        # still be on its way when the first status is answered
+        state = {}
+
+        def planned() -> bool:
+            nonlocal state
+            code, out = shopfloor(capsys, "status", CELL, *ep, "--json")
+            assert code == 0, out
+            state = json.loads(out)
+            return bool(state["plan_versions"]) or time.sleep(0.2)
+
+        wait_until(planned, 120, "a first plan version")
         assert state["paused"] and state["agents"]["robot1"]["out_of_service"]
         assert {"version", "trigger", "cost", "proven", "lower_bound"} <= set(
             state["plan_versions"][-1])

@@ -73,6 +73,8 @@ def test_the_shift_report_says_what_the_run_did_in_html_and_pdf(run):
     reader = pypdf.PdfReader(pdf)
     assert len(reader.pages) >= 2
     printed = " ".join(p.extract_text() for p in reader.pages)
+    # "shopfloor" is on every report: printed as the fl ligature, it copies out as another word
+    assert not re.search("[\ufb00-\ufb06]", printed), "ligatures in the PDF's text"
     assert f"Shift report: paper_cell, run {report['run_id']}" in printed
     ban = figures["bans"][0]
     assert "injected failure" in printed and f"{ban['agent']} {ban['action']} at" in printed
