@@ -7,8 +7,10 @@ Everything downstream (costs, PDDL, planning, dispatch) reads these objects and 
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import Any
 
 
 class AgentKind(StrEnum):
@@ -186,6 +188,15 @@ class RetryPolicy:
 
     def of(self, agent: str) -> Retry:
         return self.agents.get(agent, self.default)
+
+
+def ban_until(ban: dict[str, Any]) -> str:
+    """When a ban the policy set ends, as its record (`until_done`: successes in all,
+    `until`: a wall-clock stamp) says: `until 12 actions succeeded in all or 14:02:10`. The
+    console, the dashboard and the shift report all say it in these words."""
+    until = [f"{ban['until_done']} actions succeeded in all"] if ban.get("until_done") else []
+    until += [time.strftime("%H:%M:%S", time.localtime(ban["until"]))] if ban.get("until") else []
+    return "until " + " or ".join(until) if until else "until an operator lifts it"
 
 
 @dataclass(frozen=True)

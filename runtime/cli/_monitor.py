@@ -24,6 +24,7 @@ from typing import Any, TextIO
 
 from runtime.bus.interface import Bus
 from runtime.bus.messages import Event
+from runtime.cell.model import ban_until
 from runtime.errors import NoDaemonError
 from runtime.logs import timestamp
 
@@ -237,13 +238,6 @@ def _event_text(kind: str, data: dict[str, Any]) -> str:
         case "finished":
             return f"finished: {data['reason']}"
     return f"{kind}: {json.dumps(data)}"
-
-
-def ban_until(ban: dict[str, Any]) -> str:
-    """`until 3 more actions succeed or 14:02:10`, as a ban's record says."""
-    until = [f"{ban['until_done']} actions succeeded in all"] if ban.get("until_done") else []
-    until += [_clock(ban["until"])] if ban.get("until") else []
-    return "until " + " or ".join(until) if until else "until an operator lifts it"
 
 
 def _num(value: Any) -> str:

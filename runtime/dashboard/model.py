@@ -38,7 +38,7 @@ from runtime.bus.messages import (
     PlanUpdate,
     Status,
 )
-from runtime.cell.model import Cell
+from runtime.cell.model import Cell, ban_until
 from runtime.planning.task import Unit, achieved, bind_units
 
 EVENTS_KEPT = 200  # journal events the page lists
@@ -445,7 +445,7 @@ class CellView:
         a = self._agents.get(data.get("agent")) if isinstance(data.get("agent"), str) else None
         if a is not None:
             a["bans"] = [b for b in a["bans"] if (b.get("action"), b.get("place")) != (
-                data.get("action"), data.get("place"))] + [dict(data)]
+                data.get("action"), data.get("place"))] + [_with_until(data)]
             delta.setdefault("agents", {})[data["agent"]] = dict(a)
 
     def _event_unban(self, ev: Event, data: dict, delta: dict) -> None:
@@ -610,7 +610,7 @@ class CellView:
         for name, a in self._agents.items():
             before = dict(a)
             if "bans" in state:
-                a["bans"] = [b for b in bans if b.get("agent") == name]
+                a["bans"] = [_with_until(b) for b in bans if b.get("agent") == name]
             entry = given.get(name) if isinstance(given.get(name), dict) else {}
             a["health"] = ("lost" if name in lost else "unreachable" if name in unreachable
                            else "failing" if name in failing else None)
@@ -728,6 +728,11 @@ class CellView:
             "kinds": cell.kinds(),  # what an order may ask for
             "heartbeat_timeout": cell.execution.heartbeat_timeout,
         }
+
+
+def _with_until(ban: dict[str, Any]) -> dict[str, Any]:
+    """A ban's record, and until when it holds, in the console's words."""
+    return {**ban, "until_text": ban_until(ban)}
 
 
 def _trim(table: dict, keep: int) -> None:

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from runtime.cell.actions import ground
-from runtime.cell.model import Cell
+from runtime.cell.model import Cell, ban_until
 from runtime.dashboard.model import planned_steps
 from runtime.errors import ShopfloorError
 from runtime.planning.plan import PlanStep, describe
@@ -99,12 +99,6 @@ class Shift:
         made = Counter(int(t // 3600) for t in self.parts)
         return [(time.strftime("%Y-%m-%d %H:00", time.localtime(h * 3600)), made[h])
                 for h in range(hour, last + 1)]
-
-
-def _ban_until(ban: dict[str, Any]) -> str:
-    until = [f"{ban['until_done']} actions succeeded"] if ban.get("until_done") else []
-    until += [_clock(ban["until"])] if ban.get("until") else []
-    return " or ".join(until) or "an operator lifts it"
 
 
 def shift_from(records: list[dict[str, Any]], cell: Cell) -> Shift:
@@ -316,7 +310,7 @@ def html(shift: Shift) -> str:
         "<h2>Bans (the retry policy)</h2>",
         _table(["banned", "agent, action, place", "why", "until", "lifted"],
                [[_clock(b["stamp"]), f"{b['agent']} {b['action']} at {b['place']}", b["reason"],
-                 _ban_until(b), "not lifted" if b["lifted"] is None else
+                 ban_until(b), "not lifted" if b["lifted"] is None else
                  f"{_clock(b['lifted']['stamp'])}: {b['lifted']['why']}"
                  + (f" by {b['lifted']['by']}" if b["lifted"]["by"] else "")]
                 for b in shift.bans]),

@@ -247,7 +247,7 @@ function renderAgents() {
       el("td", {}, el("b", {}, a.name), el("div", { class: "note" }, a.kind)),
       el("td", { class: "state" }, statePill(a.state),
          ...(a.bans || []).map((b) => el("div", { class: "note ban" },
-           `banned: ${b.action} at ${b.place} (${b.reason}) ${banUntil(b)} `,
+           `banned: ${b.action} at ${b.place} (${b.reason}) ${b.until_text} `,
            el("button", { class: "small", "data-control": "unban",
                           onclick: () => control("unban", { target: `${b.agent}:${b.action}:${b.place}` }) },
               "Unban")))),
@@ -269,14 +269,6 @@ function heartbeatAge(a, now) {
   const left = daemonLeft(view);
   if (a.beat_at != null) return Math.max(0, (left != null && a.beat_at <= left ? left : now) - a.beat_at);
   return a.daemon_heartbeat_age ?? null;
-}
-
-// Until when the retry policy keeps the planner off it (the ban's own record says).
-function banUntil(b) {
-  const until = [];
-  if (b.until_done != null) until.push(`${b.until_done} actions done`);
-  if (b.until != null) until.push(new Date(b.until * 1000).toLocaleTimeString());
-  return until.length ? `until ${until.join(" or ")}` : "until lifted";
 }
 
 function ageText(age) { return age != null ? `${age.toFixed(1)} s` : "never"; }

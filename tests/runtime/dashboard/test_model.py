@@ -7,6 +7,7 @@ the bus path is covered in test_server.py and the browser in test_browser.py.
 from __future__ import annotations
 
 import json
+import time
 
 from prometheus_client.parser import text_string_to_metric_families
 
@@ -278,7 +279,9 @@ def test_a_ban_shows_on_its_agent_until_it_is_lifted():
     ban = {"agent": "robot1", "action": "move", "place": "path_1", "reason": "injected failure",
            "stamp": 1000.0, "until_done": 12, "until": 1060.0}
     view.apply(Event(cell=CELL.name, kind="ban", plan_version=1, data=ban, stamp=1000.0))
-    assert view.snapshot()["agents"]["robot1"]["bans"] == [ban]
+    clock = time.strftime("%H:%M:%S", time.localtime(1060.0))
+    assert view.snapshot()["agents"]["robot1"]["bans"] == [
+        {**ban, "until_text": f"until 12 actions succeeded in all or {clock}"}]
     assert view.snapshot()["agents"]["robot2"]["bans"] == []
     view.apply(event("unban", 1001.0, places=[["robot1", "move", "path_1"]],
                      why="lifted by an operator", by="op"))
