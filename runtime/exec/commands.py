@@ -53,7 +53,7 @@ class Commands:
         details = command_details(self._kb, step)
         roles = {step.agents[0]: Role.PARTNER, step.agents[1]: Role.LEAD} if \
             step.action == "cooperate" else {step.agents[0]: Role.LEAD}
-        self._record(J.DISPATCH, {"action_id": aid, "plan_version": self._run.version,
+        self.record(J.DISPATCH, {"action_id": aid, "plan_version": self._run.version,
                                   "index": step.index, "action": step.action,
                                   "args": list(step.args), "agents": list(step.agents),
                                   "cost": step.cost, "timeout": timeout}, sync=False)

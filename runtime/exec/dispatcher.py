@@ -112,7 +112,7 @@ class Dispatcher(PlanningLoop, Commands, AgentEvents, OperatorEvents, Resuming, 
                  on_tick: Callable[[], None] | None = None,
                  state: RunState | None = None) -> None:
         self._kb, self._bus, self._journal = kb, bus, journal
-        # Everything the journal determines changes only through `_record` (run_state.py).
+        # Everything the journal determines changes only through `record` (run_state.py).
         self._run = state if state is not None else RunState(kb)
         if self._run.kb is not kb:
             raise ValueError("the run state must hold the dispatcher's knowledge base")
@@ -147,7 +147,7 @@ class Dispatcher(PlanningLoop, Commands, AgentEvents, OperatorEvents, Resuming, 
         self._stop = threading.Event()
         self._health = Health(kb.cell, kb.lost)
         self._finishes = FinishCheck(kb.cell)  # a worker's finish, checked again here
-        self._noise = Noise(self._record, self._emit, self._say)
+        self._noise = Noise(self.record, self._emit, self._say)
         self._events: queue.Queue[Message | Rejected | Asked] = bus.queue_subscribe(
             [bus.keys.all_status(), bus.keys.all_heartbeats(), bus.keys.all_knowledge(),
              bus.keys.order(), bus.keys.control()])
@@ -218,8 +218,6 @@ class Dispatcher(PlanningLoop, Commands, AgentEvents, OperatorEvents, Resuming, 
         self._run.apply(rec)
         return rec
 
-    def _record(self, kind: str, data: dict[str, Any], sync: bool = True) -> None:
-        self.record(kind, data, sync=sync)
 
 
 
@@ -508,7 +506,7 @@ class Dispatcher(PlanningLoop, Commands, AgentEvents, OperatorEvents, Resuming, 
         """The run is over: journal its end (a later `--resume auto` starts afresh) and tell
         monitors (`shopfloor watch` ends on this event)."""
         self._noise.close()
-        self._record(J.END, {"run_id": self._run_id, "reason": short(reason),
+        self.record(J.END, {"run_id": self._run_id, "reason": short(reason),
                              "goal_reached": self._kb.goal_reached()})
         self.announce_end(reason)
 

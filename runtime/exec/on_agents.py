@@ -53,7 +53,7 @@ class AgentEvents:
         if flight is None:
             late = self._run.timed_out.get(aid)
             if late is not None and st.plan_version == late.plan_version:
-                self._record(J.STATUS, {**record, "ignored": False, "late": True,
+                self.record(J.STATUS, {**record, "ignored": False, "late": True,
                                         "learned": st.learned}, sync=False)
                 return self._on_late(late, st)
         if flight is None or st.plan_version != flight.plan_version:
@@ -65,7 +65,7 @@ class AgentEvents:
         if self._finishes.delivered(st) is not None or st.state == ActionState.SUCCEEDED \
                 and self._finishes.is_worker(st.agent):
             record["evidence"] = st.evidence  # checked: the order's delivery, or its finish
-        self._record(J.STATUS, {**record, "ignored": False, "learned": st.learned,
+        self.record(J.STATUS, {**record, "ignored": False, "learned": st.learned,
                                 "progress": st.progress}, sync=False)
         if st.state == ActionState.FAILED and st.interrupted:  # stopped, not failing: retry
             self._finish(flight, ActionState.FAILED, st.reason or "interrupted")
@@ -95,7 +95,7 @@ class AgentEvents:
         rule, place = self._kb.cell.retry.of(agent), cost_place(step)
         until_done = None if rule.ban_actions is None else self._run.succeeded + rule.ban_actions
         until = None if rule.ban_seconds is None else round(time.time() + rule.ban_seconds, 3)
-        self._record(J.BAN, {"agent": place[0], "action": place[1], "place": place[2],
+        self.record(J.BAN, {"agent": place[0], "action": place[1], "place": place[2],
                              "reason": short(reason), "until_done": until_done, "until": until},
                      sync=False)
         self._emit(EventKind.BAN, **self._run.bans[place].to_json())
@@ -104,7 +104,7 @@ class AgentEvents:
         """Lift bans (expired, or an operator's); the plan may use those places again."""
         if not places:
             return
-        self._record(J.UNBAN, {"places": [list(p) for p in places], "why": short(why),
+        self.record(J.UNBAN, {"places": [list(p) for p in places], "why": short(why),
                                "by": short(by, 60)}, sync=False)
         what = ", ".join(" ".join(p) for p in places)
         self._emit(EventKind.UNBAN, places=[list(p) for p in places], why=short(why), by=short(by, 60))
@@ -127,7 +127,7 @@ class AgentEvents:
         if agent in self._run.controls.out_of_service:
             return
         why = f"the retry policy: it keeps failing: {cause}"
-        self._record(J.CONTROL, {"command": str(ControlCommand.AGENT_OUT), "target": agent,
+        self.record(J.CONTROL, {"command": str(ControlCommand.AGENT_OUT), "target": agent,
                                  "reason": why, "by": "retry policy"})
         self._emit(EventKind.AGENT_OUT, agent=agent, reason=why, by="retry policy")
         self._say(f"{agent} keeps failing: {cause}; out of service until an operator puts "
@@ -155,7 +155,7 @@ class AgentEvents:
             self._health.succeeded(agent)
         step = flight.step
         problem = self._late_conflict(step)
-        self._record(J.LATE, {"action_id": aid, "applied": problem is None,
+        self.record(J.LATE, {"action_id": aid, "applied": problem is None,
                               "reason": problem, "plan_version": flight.plan_version,
                               "action": step.action, "args": list(step.args),
                               "agents": list(step.agents), "cost": step.cost,
@@ -186,7 +186,7 @@ class AgentEvents:
 
     def _finish(self, flight: Flight, result: ActionState, reason: str | None = None) -> None:
         reason = reason and short(reason)
-        self._record(J.DONE, {"action_id": flight.action_id, "result": result,
+        self.record(J.DONE, {"action_id": flight.action_id, "result": result,
                               "reason": reason, "plan_version": flight.plan_version,
                               "action": flight.step.action, "args": list(flight.step.args),
                               "agents": list(flight.step.agents), "cost": flight.step.cost,
@@ -255,7 +255,7 @@ class AgentEvents:
             data = {"agent": agent, "item": item, "known": k.known, "value": k.value,
                     "source": short(k.source, 120), **({"updates": count} if count > 1 else {})}
             if changed or (k.value is not None and k.value != old):
-                self._record(J.KNOWLEDGE, data, sync=False)
+                self.record(J.KNOWLEDGE, data, sync=False)
             else:  # nothing new: a repeat, journaled within the budget for such
                 self._noise.ignored(J.KNOWLEDGE, data)
             self._emit(EventKind.KNOWLEDGE, agent=agent, item=item, known=k.known, changed=changed,

@@ -35,7 +35,7 @@ class OperatorEvents:
     def _add_order(self, goal: list[dict[str, Any]], by: str, stamp: float) -> None:
         units = [Unit(g["kind"], g["at"]) for g in goal for _ in range(g["count"])]
         order_id = self._run.controls.next_order_id()
-        self._record(J.GOAL, {"units": [[u.kind, u.at] for u in units], "order": order_id,
+        self.record(J.GOAL, {"units": [[u.kind, u.at] for u in units], "order": order_id,
                               "goal": goal, "by": short(by, 60)})
         what = ", ".join(f"{g['count']} {g['kind']} at {g['at']}" for g in goal if g["count"])
         self._answer(ControlCommand.ORDER_ADD, order_id, True, "", by, stamp,
@@ -68,33 +68,33 @@ class OperatorEvents:
         why = f" ({short(c.reason, 120)})" if c.reason else ""
         match c.command:
             case ControlCommand.PAUSE:
-                self._record(J.CONTROL, record)
+                self.record(J.CONTROL, record)
                 detail = f"paused: nothing new is dispatched; {len(self._run.flights)} in flight finish"
                 self._emit(EventKind.PAUSED, reason=record["reason"], by=record["by"],
                            in_flight=len(self._run.flights))
             case ControlCommand.RESUME:
-                self._record(J.CONTROL, record)
+                self.record(J.CONTROL, record)
                 detail = "resumed"
                 self._emit(EventKind.RESUMED, reason=record["reason"], by=record["by"])
             case ControlCommand.CANCEL:
-                self._record(J.CONTROL, record)
+                self.record(J.CONTROL, record)
                 self._cancel_background()
                 detail = f"cancelling: the run ends once {len(self._run.flights)} in flight finish"
             case ControlCommand.ORDER_REMOVE:
                 units, left = self._run.controls.removable(self._kb, self._projected(), c.target)
-                self._record(J.CONTROL, {**record, "units": [[u.kind, u.at] for u in units]})
+                self.record(J.CONTROL, {**record, "units": [[u.kind, u.at] for u in units]})
                 detail = f"order {c.target}: {len(units)} unit(s) removed" + (
                     f"; {left}" if left else "")
                 self._want("order_removed", detail + why)
             case ControlCommand.AGENT_OUT:
-                self._record(J.CONTROL, record)
+                self.record(J.CONTROL, record)
                 busy = [f.action_id for f in self._run.flights.values() if c.target in f.step.agents]
                 detail = f"{c.target} out of service" + (
                     f"; {', '.join(busy)} in flight finishes" if busy else "")
                 self._emit(EventKind.AGENT_OUT, agent=c.target, reason=record["reason"], by=record["by"])
                 self._want("agent_out", f"{c.target} out of service{why}")
             case ControlCommand.AGENT_IN:
-                self._record(J.CONTROL, record)
+                self.record(J.CONTROL, record)
                 self._health.succeeded(c.target)  # a fresh start: its failures are forgiven
                 self._lift_bans(self._bans_of(c.target), f"{c.target} back in service", c.by)
                 detail = f"{c.target} back in service"
@@ -102,7 +102,7 @@ class OperatorEvents:
                 self._want("agent_in", f"{c.target} back in service{why}", self._no_plan is None)
             case ControlCommand.UNBAN:
                 places = self._bans_of(c.target)
-                self._record(J.CONTROL, record)
+                self.record(J.CONTROL, record)
                 self._lift_bans(places, "lifted by an operator", c.by)
                 detail = f"{len(places)} ban(s) lifted: " + ", ".join(" ".join(p) for p in places)
         self._say(f"{who}: {detail}{why}", "warning" if c.command in (

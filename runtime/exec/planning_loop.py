@@ -138,7 +138,7 @@ class PlanningLoop:
             status = {"cost_before": meta["cost_before"],
                       "cost_after": meta["cost_before"] if outcome == ReplanOutcome.KEPT else cost,
                       "proven": proven, "lower_bound": bound}
-            self._record(J.REPLAN, {"trigger": trigger, "detail": detail,
+            self.record(J.REPLAN, {"trigger": trigger, "detail": detail,
                                     "events": meta["events"], "outcome": outcome,
                                     "reason": reason, "seconds": round(d.seconds, 4), **status})
             self._emit(EventKind.REPLAN, trigger=trigger, detail=detail, events=meta["events"],
@@ -223,7 +223,7 @@ class PlanningLoop:
                   f"{entry['cost']:.3f})")
         status = {"cost_before": left, "cost_after": round(found.cost, 6),
                   "proven": better.optimal, "lower_bound": found.lower_bound}
-        self._record(J.REPLAN, {"trigger": "improved", "detail": detail, "events": 0,
+        self.record(J.REPLAN, {"trigger": "improved", "detail": detail, "events": 0,
                                 "outcome": ReplanOutcome.ADOPTED, "reason": "",
                                 "seconds": round(out.seconds, 4), **status})
         self._emit(EventKind.REPLAN, trigger="improved", detail=detail, events=0,
@@ -244,7 +244,7 @@ class PlanningLoop:
                 "lower_bound": entry["lower_bound"] if lower_bound is ... else lower_bound,
                 "cost": entry["cost"], "better_cost": better_cost, "reason": reason,
                 "seconds": round(seconds, 4), "restart": restart}
-        self._record(J.PROOF, data)
+        self.record(J.PROOF, data)
         self._emit(EventKind.PROOF, **data)
         what = {"proven": "proven optimal", "bound": f"not proven, lower bound "
                 f"{_num(entry['lower_bound'])}", "improved": f"a cheaper plan ({better_cost})",
@@ -290,7 +290,7 @@ class PlanningLoop:
         doc = [{"index": s.index, "action": s.action, "agents": list(s.agents),
                 "args": list(s.args), "cost": s.cost, "after": sorted(after[s.index])}
                for s in steps]
-        self._record(J.PLAN, {"plan_version": version, "trigger": trigger, "detail": detail,
+        self.record(J.PLAN, {"plan_version": version, "trigger": trigger, "detail": detail,
                               **status, "steps": doc,
                               "waits": {str(i): w for i, w in waits.items() if w}})
         self._bus.publish(self._bus.keys.plan(), PlanUpdate(

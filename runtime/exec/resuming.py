@@ -79,7 +79,7 @@ class Resuming:
         ids = sorted(found, key=lambda a: finished(found[a]))
         versions = [parse_action_id(a)[1] for a in ids]
         if max(versions) > self._run.version:  # ids of those versions are spoken for
-            self._record(J.PLAN, {"plan_version": max(versions), "trigger": "reconciled",
+            self.record(J.PLAN, {"plan_version": max(versions), "trigger": "reconciled",
                                   "detail": f"{len(ids)} action(s) the journal had lost, as "
                                   "the agents recorded them", "cost": 0.0, "steps": []})
         for aid in ids:
@@ -108,13 +108,13 @@ class Resuming:
             return self._noise.refuse(f"recovered {aid}: {problem}", security=False,
                                       msg_type="status", action_id=aid)
         if flight is None:
-            self._record(J.DISPATCH, {"action_id": aid, "plan_version": version, "index": index,
+            self.record(J.DISPATCH, {"action_id": aid, "plan_version": version, "index": index,
                                       "action": step.action, "args": list(step.args),
                                       "agents": list(step.agents), "cost": 0.0,
                                       "timeout": self._timeout(step), "recovered": True})
             flight = self._run.flights[aid]
         for st in statuses.values():  # what each said, as a live status would be journaled
-            self._record(J.STATUS, {
+            self.record(J.STATUS, {
                 "action_id": aid, "agent": st.agent, "state": st.state,
                 "reason": st.reason and short(st.reason), "plan_version": flight.plan_version,
                 "ignored": False, "learned": st.learned, "progress": None, "recovered": True,

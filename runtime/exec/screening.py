@@ -63,10 +63,11 @@ class Noise:
     """The refused and ignored messages of one run: journaled within the budget, counted
     beyond it."""
 
-    def __init__(self, record: Callable[[str, dict[str, Any], bool], None],
+    def __init__(self, record: Callable[..., object],
                  emit: Callable[..., None], say: Callable[..., None], *,
                  per_minute: int = PER_MINUTE) -> None:
-        """`record(kind, data, sync)` journals a record and applies it (the dispatcher's)."""
+        """`record(kind, data, sync=False)` journals a record, unsynced, and applies it (the
+        dispatcher's)."""
         self._record, self._emit, self._say = record, emit, say
         self._per_minute = per_minute
         self._window = 0.0  # monotonic start of the current minute
@@ -93,7 +94,7 @@ class Noise:
         self.last.append({**entry, "stamp": round(time.time(), 3)})
         if not self._admit(security):
             return
-        self._record(J.REJECTED, entry, False)
+        self._record(J.REJECTED, entry, sync=False)
         self._emit(event, **entry)
         if self._said < SAID_PER_MINUTE:
             self._said += 1
@@ -108,7 +109,7 @@ class Noise:
         a repeated knowledge update)."""
         self.ignored_count += 1
         if self._admit(False):
-            self._record(kind, data, False)
+            self._record(kind, data, sync=False)
 
     def tick(self, now: float) -> None:
         """Close the minute once it is over: one summary record for what was left out."""
@@ -118,7 +119,7 @@ class Noise:
             summary = {"reason": f"{self._left_out} more refused or ignored messages were not "
                        f"journaled (over {self._per_minute} a minute)", "security": False,
                        "left_out": self._left_out, "left_out_security": self._left_out_security}
-            self._record(J.REJECTED, summary, False)
+            self._record(J.REJECTED, summary, sync=False)
             self._emit(EventKind.REJECTED, **summary)
             self._say(summary["reason"], "warning")
         self._window, self._journaled, self._said = now, 0, 0

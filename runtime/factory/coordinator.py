@@ -274,9 +274,9 @@ class Coordinator:
             return [], [f"the factory makes no {kind} (it makes {known})"] if kind not in \
                 self.factory.products else ["no other cell makes it"]
         quotes: dict[str, dict[str, Any]] = {}
-        timeout = waited = self.factory.routing.quote_timeout
+        timeout = self.factory.routing.quote_timeout / 2
         for _ in range(QUOTE_ROUNDS):
-            waited = timeout
+            timeout *= 2  # the first call waits the quote timeout, each next one twice as long
             # One call per cell, all out at once: the cells plan their quotes side by side.
             calls = {cell: self._session.get(f"{Keys(cell).quote()}?kind={kind};count={count}",
                                              timeout=timeout)
@@ -295,10 +295,9 @@ class Coordinator:
             # before an order one of them could make is refused
             if any(q.get("able") for q in quotes.values()) or makers <= set(quotes):
                 break
-            timeout *= 2
         reasons = [f"{c}: {q.get('reason')}" for c, q in sorted(quotes.items())
                    if not q.get("able")]
-        reasons += [f"{c}: no quote in {QUOTE_ROUNDS} calls (the last waited {waited:g} s)"
+        reasons += [f"{c}: no quote in {QUOTE_ROUNDS} calls (the last waited {timeout:g} s)"
                     for c in sorted(makers - set(quotes))]
         return [quotes[c] for c in sorted(quotes)], reasons
 
