@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import re
+import shutil
 import signal
 import subprocess
 import threading
@@ -81,6 +82,9 @@ _lock = threading.Lock()
 _running: dict[subprocess.Popen, threading.Thread] = {}
 _ended: weakref.WeakSet[threading.Thread] = weakref.WeakSet()
 _REAP_S = 2.0  # a killed planner is reaped within this (SIGKILL cannot be caught)
+# A caller killed with SIGKILL cannot kill its planner: the kernel does, at once, instead of
+# leaving it to search to its own budget (util-linux's setpriv, where there is one).
+_ORPHAN_GUARD = ["setpriv", "--pdeathsig", "KILL", "--"] if shutil.which("setpriv") else []
 
 
 def run_until(cmd: list[str], deadline: float, cwd: str | os.PathLike, stdin=subprocess.DEVNULL) -> Run:
@@ -94,7 +98,7 @@ def run_until(cmd: list[str], deadline: float, cwd: str | os.PathLike, stdin=sub
     with _lock:  # so that `end_planners` sees every process started before it
         if me in _ended:
             return Run(-signal.SIGKILL, "", "", True)
-        proc = subprocess.Popen(cmd, cwd=cwd, stdin=stdin, stdout=subprocess.PIPE,
+        proc = subprocess.Popen([*_ORPHAN_GUARD, *cmd], cwd=cwd, stdin=stdin, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, errors="replace",
                                 start_new_session=True)
         _running[proc] = me

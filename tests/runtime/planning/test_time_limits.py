@@ -1,5 +1,9 @@
 """Time limits are wall-clock and hold for the whole `solve()`: every backend, every sub-call."""
 
+import os
+import signal
+import subprocess
+import sys
 import time
 
 import pytest
@@ -9,6 +13,7 @@ from runtime.errors import NoPlanError, PlanningError
 from runtime.planning.backends.base import run_until
 from runtime.planning.solve import solve
 from runtime.planning.task import goal_units, initial_state
+from tests.support.processes import REPO
 
 OVERRUN = 1.0  # s: what the issue allows beyond the limit
 
@@ -29,6 +34,35 @@ def test_run_until_kills_the_whole_process_group(tmp_path):
         time.sleep(0.02)
     else:
         pytest.fail("the planner's own child survived the deadline")
+
+
+def test_a_planner_ends_with_a_caller_killed_by_sigkill(tmp_path):
+    """kill -9 leaves no planner searching to its own budget (the daemon's replans, a test's)."""
+    marker = tmp_path / "planner.pid"
+    caller = subprocess.Popen(
+        [sys.executable, "-c", "import sys, time; from runtime.planning.backends.base import "
+         "run_until; run_until(['sh', '-c', 'echo $$ > planner.pid; exec sleep 60'], "
+         "time.monotonic() + 60, sys.argv[1])", str(tmp_path)], cwd=REPO)
+    try:
+        for _ in range(1000):
+            if marker.exists() and marker.read_text().strip():
+                break
+            time.sleep(0.01)
+        else:
+            pytest.fail("the planner did not start")
+        planner = int(marker.read_text())
+        caller.kill()
+        caller.wait(10)
+        for _ in range(200):
+            if not alive(planner):
+                break
+            time.sleep(0.01)
+        else:
+            os.kill(planner, signal.SIGKILL)
+            pytest.fail("the planner outlived its caller")
+    finally:
+        caller.kill()
+        caller.wait(10)
 
 
 def alive(pid: int) -> bool:
