@@ -601,7 +601,7 @@ def rolled_back_tail(c: Cluster, rng: random.Random) -> Result:
     """kill -9 the daemon mid-run and lose its journal's tail after a seeded `done` (a
     disk that acknowledged writes it then lost, fsync'd dispatches included), then resume:
     the agents' own records must fill the gap, so that nothing is executed twice or
-    behind the daemon's back, and nothing is lost."""
+    behind the daemon's back, and nothing is lost, its cost included."""
     c.start()
     d = c.daemon()
     c.wait_records(lambda r: _done(r) >= rng.randint(5, 8), 60, "some actions done", d)
@@ -611,8 +611,17 @@ def rolled_back_tail(c: Cluster, rng: random.Random) -> Result:
     keep = rng.choice(dones[1:-1] or dones)
     c.journal.write_bytes(b"".join(lines[:keep + 1]))
     what = f"kept {keep + 1} of {len(lines)} records (up to a done, {len(dones)} in all)"
+    gone = [json.loads(line) for line in lines[keep + 1:]]
+    priced = {r["data"]["action_id"]: r["data"]["cost"] for r in gone if r["kind"] == DISPATCH}
     end = c.finish(c.daemon("--resume"), timeout=90)
-    return Result("rolled-back journal tail", 0, 1, c.verdict(end), [], end, [what])
+    verdict = c.verdict(end)
+    taken_up = [r["data"] for r in c.records() if r["kind"] == DISPATCH and r["data"].get(
+        "recovered") and r["data"]["action_id"] in priced]
+    verdict.problems += [f"{d['action_id']} taken up at cost {d['cost']}, dispatched at "
+                         f"{priced[d['action_id']]}" for d in taken_up
+                         if abs(d["cost"] - priced[d["action_id"]]) > 1e-6]
+    return Result("rolled-back journal tail", 0, 1, verdict, [], end,
+                  [what, f"{len(taken_up)} taken up from the agents' records"])
 
 
 SCENARIOS: dict[str, Callable[[Cluster, random.Random], Result]] = {

@@ -21,6 +21,7 @@ from runtime.planning.task import (
     Unit,
     achieved,
     bind_units,
+    build_task,
     goal_units,
     initial_state,
     knowledge_of,
@@ -84,6 +85,13 @@ class KnowledgeBase:
         return CostModel(self.cell, knowledge=knowledge_of(self.state), computed=self.computed,
                          unavailable=frozenset(self.lost) | frozenset(unavailable),
                          banned=frozenset(self.banned))
+
+    def cost_of(self, step: PlanStep) -> float | None:
+        """What `step` costs with what the agents know now, as a plan prices it (bans and
+        lost agents aside: it is done already); None where no plan could offer it."""
+        model = CostModel(self.cell, knowledge=knowledge_of(self.state), computed=self.computed)
+        return build_task(self.cell, model, self.state, []).costs.get(
+            ground(step.action, step.args).cost_key)
 
     def atoms(self) -> list[list[str]]:
         """The state as JSON data, sorted."""

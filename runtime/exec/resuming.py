@@ -90,7 +90,7 @@ class Resuming:
         e = lead.execution or {}
         _, version, index = parse_action_id(aid)
         step = PlanStep(index, str(e.get("action")), tuple(e.get("args", [])),
-                        tuple(e.get("agents", [])), 0.0)  # the agents record no cost
+                        tuple(e.get("agents", [])), 0.0)
         states = {a: statuses[a].state if a in statuses else None for a in step.agents}
         flight = self._run.flights.get(aid)  # in flight when the journal ends: it knows it
         if flight is not None:
@@ -107,10 +107,12 @@ class Resuming:
                       "not taken up", "warning")
             return self._noise.refuse(f"recovered {aid}: {problem}", security=False,
                                       msg_type="status", action_id=aid)
-        if flight is None:
+        if flight is None:  # the agents record no cost: priced as the plan would have
+            cost = self._kb.cost_of(step)
             self.record(J.DISPATCH, {"action_id": aid, "plan_version": version, "index": index,
                                       "action": step.action, "args": list(step.args),
-                                      "agents": list(step.agents), "cost": 0.0,
+                                      "agents": list(step.agents),
+                                      "cost": 0.0 if cost is None else cost,
                                       "timeout": self._timeout(step), "recovered": True})
             flight = self._run.flights[aid]
         for st in statuses.values():  # what each said, as a live status would be journaled
