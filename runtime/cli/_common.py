@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 
 from agents.kinds import choices as adapter_choices
@@ -178,6 +179,26 @@ def positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
+    return value
+
+
+def positive_float(text: str) -> float:
+    """An option's number of seconds (or metres) above 0, for argparse's `type=`."""
+    return _number(text, lambda v: v > 0, "must be above 0")
+
+
+def non_negative_float(text: str) -> float:
+    """An option's number of at least 0 (a time scale, a delay), for argparse's `type=`."""
+    return _number(text, lambda v: v >= 0, "must be at least 0")
+
+
+def _number(text: str, ok: Callable[[float], bool], rule: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not ok(value):  # nan is neither above nor at least anything
+        raise argparse.ArgumentTypeError(f"{rule}, got {text}")
     return value
 
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
+from runtime.cli._common import positive_float, positive_int
 from runtime.errors import ShopfloorError
 
 HELP = """\
@@ -37,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("target", metavar="ROBOT_OR_CELL", help='"panda", a URDF path[#FRAME] or a cell dir')
-    p.add_argument("--resolution", type=float, default=0.05, help="voxel edge, m (default 0.05)")
+    p.add_argument("--resolution", type=positive_float, default=0.05, help="voxel edge, m (default 0.05)")
     p.add_argument("--directions", type=int, default=50,
                    help="approach directions per voxel, N (default 50)")
     p.add_argument("--at", type=_point, metavar="X,Y,Z",
@@ -48,17 +49,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--solver", choices=("auto", "analytic", "numerical"), default="auto",
                    help="IK: closed form where the arm allows it (auto, the default), or force "
                         "one; analytic fails on arms without the Panda's structure")
-    p.add_argument("--workers", type=_positive, default=None,
+    p.add_argument("--workers", type=positive_int, default=None,
                    help="processes for a cold computation (default: every core)")
     p.add_argument("--quiet", action="store_true", help="no progress bar on stderr")
     p.set_defaults(handler=run)
-
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive count, got {text}")
-    return value
 
 
 def _point(text: str) -> tuple[float, float, float]:

@@ -18,14 +18,14 @@ import socket
 from runtime.bus.exchange import exchange
 from runtime.bus.messages import Control, ControlCommand
 from runtime.cell.model import Cell
-from runtime.cli._common import bus_options, cell_of, factory_option, open_bus
+from runtime.cli._common import bus_options, cell_of, factory_option, open_bus, positive_float
 from runtime.errors import NoDaemonError, ShopfloorError
 
 
 def _common(p: argparse.ArgumentParser, reason: bool = True) -> None:
     bus_options(p)
     factory_option(p)
-    p.add_argument("--timeout", type=float, default=10.0,
+    p.add_argument("--timeout", type=positive_float, default=10.0,
                    help="seconds to wait for the daemon's answer (default 10)")
     p.add_argument("--json", action="store_true", help="print the daemon's answer as JSON")
     p.add_argument("--by", help="who asks, for the daemon's journal (default: the --as "
@@ -91,7 +91,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     listing.add_argument("cell")
     bus_options(listing)
     factory_option(listing)
-    listing.add_argument("--timeout", type=float, default=3.0)
+    listing.add_argument("--timeout", type=positive_float, default=3.0)
     listing.add_argument("--json", action="store_true")
     listing.set_defaults(handler=cmd_order_list)
 

@@ -18,7 +18,13 @@ import zenoh
 from runtime.bus.config import BusConfig
 from runtime.bus.keys import FactoryKeys
 from runtime.bus.session import open_session
-from runtime.cli._common import http_address, security, security_options
+from runtime.cli._common import (
+    http_address,
+    non_negative_float,
+    positive_float,
+    security,
+    security_options,
+)
 from runtime.errors import NoDaemonError, ShopfloorError
 from runtime.factory.model import Factory, load_factory
 from runtime.signals import Shutdown
@@ -54,7 +60,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("factory", help=FACTORY_HELP)
     r.add_argument("--sim-agents", action="store_true",
                    help="simulated arms and scripted workers for every cell")
-    r.add_argument("--time-scale", type=float, default=0.02,
+    r.add_argument("--time-scale", type=non_negative_float, default=0.02,
                    help="multiply the cells' action durations (default 0.02; 0: instant)")
     r.add_argument("--dir", metavar="DIR",
                    help="where journals, bus files and logs go (default .shopfloor/factory/"
@@ -64,10 +70,10 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "resume from their journals")
     r.add_argument("--http", metavar="HOST:PORT", type=http_address,
                    help="serve the factory view (every cell's card) on HOST:PORT")
-    r.add_argument("--restart-delay", type=float, default=2.0, metavar="S",
+    r.add_argument("--restart-delay", type=non_negative_float, default=2.0, metavar="S",
                    help="seconds before a process that died is started again (default 2)")
-    r.add_argument("--seconds", type=float, help="stop after this long (default: until a signal)")
-    r.add_argument("--ready-timeout", type=float, default=120.0, metavar="S",
+    r.add_argument("--seconds", type=positive_float, help="stop after this long (default: until a signal)")
+    r.add_argument("--ready-timeout", type=positive_float, default=120.0, metavar="S",
                    help="how long every cell's daemon and the coordinator have to come up "
                    "(default 120 s)")
     r.add_argument("--json", action="store_true",
@@ -111,7 +117,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     s.add_argument("factory", help=FACTORY_HELP)
     s.add_argument("--bus", metavar="FILE", help="bus config (default: a client of the "
                    "coordinator's routers)")
-    s.add_argument("--timeout", type=float, default=3.0, help="wait this long for an answer, s")
+    s.add_argument("--timeout", type=positive_float, default=3.0, help="wait this long for an answer, s")
     s.add_argument("--json", action="store_true", help="the state as JSON")
     security_options(s, "operator")
     s.set_defaults(handler=cmd_status)
@@ -176,8 +182,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     from runtime.factory.mesh import Mesh
 
     factory = load_factory(args.factory)
-    if not args.time_scale >= 0:
-        raise ShopfloorError(f"--time-scale must be >= 0, got {args.time_scale}")
     log = logging.getLogger("factory")
     if args.secure and args.http:
         raise ShopfloorError("--http with --secure is not supported yet: serve the view with "

@@ -11,7 +11,7 @@ from pathlib import Path
 
 from agents.kinds import choices as adapter_choices
 from runtime.cell.model import Cell
-from runtime.cli._common import open_cell, positive_int
+from runtime.cli._common import open_cell, positive_float, positive_int
 from runtime.errors import ShopfloorError
 from runtime.planning.costs import CostModel, cost_table
 from runtime.planning.plan import describe
@@ -71,7 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "cheap allocations; makespan: the shortest schedule unit by unit, at any "
                    "cost; balanced: cost + makespan weighed by the cell's cost per second "
                    "(fd-opt only)")
-    p.add_argument("--time-limit", type=float, default=60.0,
+    p.add_argument("--time-limit", type=positive_float, default=60.0,
                    help="seconds of wall-clock time for all of planning (default 60)")
     p.add_argument("--computed", action="store_true", help="costs without pinned terms")
     p.add_argument("--json", action="store_true", help="print the plan as JSON")

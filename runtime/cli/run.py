@@ -25,6 +25,8 @@ from runtime.cli._common import (
     factory_option,
     http_address,
     http_options,
+    non_negative_float,
+    positive_float,
     positive_int,
 )
 from runtime.cli._common import team_bus as _team_bus
@@ -65,7 +67,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="start the cell's agents in this process, each as the adapter kind "
                    "its `adapter:` in the cell file names (default: simulated arms and a "
                    "scripted worker; kinds: `shopfloor agent --help`)")
-    p.add_argument("--time-scale", type=float, default=0.02,
+    p.add_argument("--time-scale", type=non_negative_float, default=0.02,
                    help="multiply the cell's action durations (default 0.02: a fast rehearsal)")
     p.add_argument("--inject", action="append", default=[], metavar="AGENT:KIND:K",
                    help="fault for a simulated agent's K-th command: fail, hang, crash, silent "
@@ -96,16 +98,16 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--planner", default="fd-opt", choices=PLANNERS,
                    help="the planner of every plan and replan (default fd-opt: optimal, "
                    "proven with a lower bound; see `shopfloor plan --help`)")
-    p.add_argument("--time-limit", type=float, default=60.0,
+    p.add_argument("--time-limit", type=positive_float, default=60.0,
                    help="planning budget per plan, s (wall clock; default 60)")
-    p.add_argument("--quick-limit", type=float, default=None,
+    p.add_argument("--quick-limit", type=positive_float, default=None,
                    help="the budget of the plan adopted at once, s (default 1): a plan "
                    "not proven optimal by then is adopted and its proof, or a better plan, is "
                    "sought in the background")
     p.add_argument("--computed", action="store_true", help="costs without pinned terms")
     p.add_argument("--keep-running", action="store_true",
                    help="stay up after the goal is reached, waiting for orders (until SIGTERM)")
-    p.add_argument("--max-seconds", type=float, help="give up after this long (default: generous)")
+    p.add_argument("--max-seconds", type=positive_float, help="give up after this long (default: generous)")
     p.add_argument("--json", action="store_true", help="end with one JSON report on stdout")
     p.add_argument("--quiet", action="store_true",
                    help="log only warnings and errors (no progress lines)")
@@ -129,7 +131,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                        "of service), open orders, and what it waits for or refused.")
     p.add_argument("cell")
     _bus_options(p)
-    p.add_argument("--timeout", type=float, default=3.0, help="wait this long for an answer, s")
+    p.add_argument("--timeout", type=positive_float, default=3.0, help="wait this long for an answer, s")
     p.add_argument("--json", action="store_true", help="the daemon's state snapshot as JSON")
     factory_option(p)
     p.set_defaults(handler=cmd_status)
@@ -143,10 +145,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "with exit 7, saying so; no daemon within --timeout: exit 7 too.")
     p.add_argument("cell")
     _bus_options(p)
-    p.add_argument("--seconds", type=float, default=3600.0, help="stop after this long")
-    p.add_argument("--timeout", type=float, default=10.0,
+    p.add_argument("--seconds", type=positive_float, default=3600.0, help="stop after this long")
+    p.add_argument("--timeout", type=positive_float, default=10.0,
                    help="how long to look for the daemon at the start, s (default 10)")
-    p.add_argument("--stale", type=float, default=STALE_S, metavar="S",
+    p.add_argument("--stale", type=positive_float, default=STALE_S, metavar="S",
                    help="a daemon whose state query goes unanswered this long stopped "
                    f"answering (default {STALE_S:g} s)")
     p.add_argument("--lines", action="store_true", help="one line per event even on a terminal")
@@ -337,8 +339,6 @@ def cmd_run(args: argparse.Namespace) -> int:
 
         args.cycles = load_factory(args.factory).cell_of(args.cell).cycles
         args.keep_running = True
-    if not args.time_scale >= 0:
-        raise ShopfloorError(f"--time-scale must be >= 0, got {args.time_scale}")
     faults = _faults(args.inject)
     unknown = sorted(set(faults) - set(cell.agents))
     if unknown:

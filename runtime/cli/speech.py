@@ -11,7 +11,7 @@ import json
 import sys
 
 from hmi.asr import BACKENDS
-from runtime.cli._common import security, security_options
+from runtime.cli._common import positive_float, security, security_options
 from runtime.errors import ShopfloorError
 
 # Every `shopfloor` call imports this module to build its parser, so the handlers import
@@ -49,7 +49,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    "--device) for the first utterance")
     p.add_argument("--device", default=None, metavar="DEV",
                    help="with --mic: input device index or name (see python -m sounddevice)")
-    p.add_argument("--timeout", type=float, default=10.0, metavar="S",
+    p.add_argument("--timeout", type=positive_float, default=10.0, metavar="S",
                    help="with --mic: give up after S seconds without speech (default 10)")
     p.add_argument("--templates", metavar="FILE", default=None,
                    help="phrasebook YAML (its language, commands and speech settings); "
@@ -80,7 +80,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--device", default=None, metavar="DEV",
                    help="microphone: input device index or name (default: the system's)")
     _recognizer_options(p)
-    p.add_argument("--silence", type=float, default=30.0, metavar="S",
+    p.add_argument("--silence", type=positive_float, default=30.0, metavar="S",
                    help="re-prompt after S seconds without speech (default 30)")
     p.set_defaults(handler=_hmi)
 

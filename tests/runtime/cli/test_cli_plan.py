@@ -58,6 +58,26 @@ def test_bad_cycles_and_bad_cell_exit_codes(capsys):
     assert "Traceback" not in err and "--cycles: must be at least 1, got 0" in err
 
 
+@pytest.mark.parametrize("argv, said", [
+    (["plan", "domains/paper_cell", "--time-limit", "-3"], "--time-limit: must be above 0, got -3"),
+    (["plan", "domains/paper_cell", "--time-limit", "nan"], "--time-limit: must be above 0"),
+    (["run", "domains/paper_cell", "--time-scale", "-1"], "--time-scale: must be at least 0"),
+    (["run", "domains/paper_cell", "--quick-limit", "0"], "--quick-limit: must be above 0"),
+    (["pause", "domains/paper_cell", "--timeout", "soon"], "--timeout: expected a number, got"),
+    (["capability", "domains/paper_cell", "robot1", "--workers", "0"],
+     "--workers: must be at least 1"),
+    (["factory", "run", "domains/factory", "--restart-delay", "-2"],
+     "--restart-delay: must be at least 0"),
+])
+def test_a_bad_number_of_seconds_is_a_usage_error(capsys, argv, said):
+    """Not accepted and then planned with (a negative time limit planned, unproven)."""
+    with pytest.raises(SystemExit) as bad:
+        main(argv)
+    assert bad.value.code == 2
+    err = capsys.readouterr().err
+    assert said in err and "Traceback" not in err
+
+
 def test_unreachable_goal_exit_code(tmp_path, capsys):
     text = open("domains/paper_cell/cell.yaml").read().replace("weight: 0.135", "weight: 25")
     (tmp_path / "cell.yaml").write_text(text)
