@@ -250,8 +250,7 @@ class Daemon:
         actions that were in flight, and replans."""
         d = self.dispatcher
         who = {k: self.identity[k] for k in ("host", "pid")}
-        if self.resuming:
-            d.record(J.RESUME, {"run_id": self.run_id, **who})
+        if self.resuming:  # its `resume` record is written: the dispatcher took the run up
             self._say(f"resumed run {self.run_id} from {self.journal_path}: "
                       f"{len(d.executed)} actions recorded, {len(d.in_flight)} in flight")
             d.reconcile(timeout=self.cell.execution.heartbeat_timeout)

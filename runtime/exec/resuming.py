@@ -21,10 +21,14 @@ class Resuming:
 
     def resume(self) -> None:
         """Take up a run replayed from its journal (the state given at construction): its
-        refusal counts and the workers' evidence it holds; the actions it shows in flight
-        are to be asked about (`query_in_flight`)."""
+        refusal counts and the workers' evidence it holds; journal the `resume`, which sets
+        aside what agents said of the actions in flight before the restart: they are to be
+        asked again (`query_in_flight`)."""
         self._noise.restore(self._run.refused, self._run.security)
         self._finishes.restore(self._run.evidence)
+        self.record(J.RESUME, {"run_id": self._run_id,
+                               **{k: self._identity[k] for k in ("host", "pid")
+                                  if k in self._identity}})
 
     def reconcile(self, timeout: float) -> None:
         """After a restart, before anything is dispatched: ask every agent what it has
@@ -135,8 +139,7 @@ class Resuming:
         """After a restart: ask each agent about the actions the journal shows in flight
         (and those that timed out, whose success may have come meanwhile)."""
         for flight in self._run.flights.values():
-            flight.requery = "after restart"
-            flight.states = dict.fromkeys(flight.step.agents)  # what they say now counts
+            flight.requery = "after restart"  # what they said before was set aside on resume
             self._query(flight, flight.step.agents)
         for flight in self._run.timed_out.values():
             self._query(flight, [a for a in flight.step.agents

@@ -198,6 +198,8 @@ class RunState:
 
     def _resume(self, _data: dict[str, Any], _stamp: float) -> None:
         self.ended = False
+        for flight in self.flights.values():  # what its agents say after the restart counts
+            flight.states = dict.fromkeys(flight.step.agents)
 
     def _plan(self, data: dict[str, Any], _stamp: float) -> None:
         version = data["plan_version"]
@@ -277,6 +279,10 @@ class RunState:
             raise RunStateError(f"done {action_id} says {describe(named)}, but "
                                 f"{describe(flight.step)} was dispatched")
         result = ActionState(data["result"])
+        if result == ActionState.FAILED and all(
+                s == ActionState.SUCCEEDED for s in flight.states.values()):
+            raise RunStateError(f"done {action_id} failed, though each of its agents had said "
+                                "it succeeded")
         if result == ActionState.SUCCEEDED:
             self._succeed(flight.step, action_id, data.get("learned", []))
             if flight.plan_version == self.version:

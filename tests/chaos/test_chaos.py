@@ -145,21 +145,12 @@ def test_a_second_daemon_for_the_cell_is_refused_naming_the_first(tmp_path) -> N
     check(result, tmp_path)
 
 
-# Damage that a valid seq and checksum hide, and that the daemon's journal alone cannot
-# show: only a cross-check with the agents could (their journals say otherwise).
-# (A status record emptied to data {} is refused now: replay applies status records too.)
-UNSEEN_WHEN_RESEALED = {
-    "flipped last result": "a forgery with a valid checksum: a recorded success turned into a "
-    "failure, with nothing after it relying on it, is believed; resume does not ask the "
-    "agents about recorded failures, so the step is done again",
-}
-
-
+# Damage that a valid seq and checksum hide is refused by its meaning: a success deleted or
+# flipped that a later one builds on, and the last success flipped to a failure (its agents'
+# statuses, journaled, said it succeeded).
 @pytest.mark.parametrize("reseal", [False, True], ids=["edited", "resealed"])
 @pytest.mark.parametrize("how", MUTATIONS)
-def test_a_damaged_journal_is_refused_on_resume(tmp_path, request, how, reseal) -> None:
-    if reseal and how in UNSEEN_WHEN_RESEALED:
-        request.applymarker(pytest.mark.xfail(strict=True, reason=UNSEEN_WHEN_RESEALED[how]))
+def test_a_damaged_journal_is_refused_on_resume(tmp_path, how, reseal) -> None:
     with cluster(tmp_path) as c:
         result = play(c, journal_mutation, 8, how, reseal)
     assert not result.verdict.problems, "\n".join(result.verdict.problems + result.notes)

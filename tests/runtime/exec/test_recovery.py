@@ -178,6 +178,8 @@ def first_of(records: list[dict], kind: str, what: str) -> int:
                  else r for i, r in enumerate(rs)],
      r"robot1 moves storage_1 -> workspace along path_1 carrying base\) succeeded, but its "
      r"preconditions do not hold: carries robot1 base"),
+    (lambda rs: [failed(r) if i == last_success(rs) else r for i, r in enumerate(rs)],
+     r"done \S+ failed, though each of its agents had said it succeeded"),
 ])
 def test_a_journal_that_does_not_prove_its_state_is_refused(tmp_path, interrupted, edit,
                                                            problem):
@@ -185,6 +187,28 @@ def test_a_journal_that_does_not_prove_its_state_is_refused(tmp_path, interrupte
     with pytest.raises(JournalError, match=problem) as err:
         RunState.replay(fresh_kb(), bad, "bad.journal")
     assert re.match(r"bad\.journal:(\d+): seq \1: ", str(err.value))
+
+
+def test_what_agents_said_before_a_restart_is_set_aside(tmp_path, interrupted):
+    """An action whose agents all said it succeeded, its `done` not yet written when the
+    daemon died, may fail after the restart (its agents, asked again, do not answer)."""
+    def edit(rs: list[dict]) -> list[dict]:
+        i = last_success(rs)
+        resume = {"kind": "resume", "data": {"run_id": "r1", "host": "h", "pid": 1}}
+        return [*rs[:i], resume, failed(rs[i]), *rs[i + 1:]]
+
+    state = RunState.replay(fresh_kb(), rewritten(interrupted[0], tmp_path / "ok.journal", edit),
+                            "ok.journal")
+    assert [e.status for e in state.executed].count(ActionState.FAILED) == 1
+
+
+def last_success(records: list[dict]) -> int:
+    return max(i for i, r in enumerate(records)
+               if r["kind"] == DONE and r["data"]["result"] == "succeeded")
+
+
+def failed(done: dict) -> dict:
+    return {**done, "data": {**done["data"], "result": "failed", "reason": NOT_KNOWN}}
 
 
 def moved_first(done: dict) -> dict:
