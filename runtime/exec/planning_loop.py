@@ -64,8 +64,10 @@ class PlanningLoop:
     def _start_planning(self, trigger: str, detail: str, *, keep_if_no_worse: bool,
                         events: int) -> None:
         """Start the quick plan for a trigger; a better plan being sought for the current
-        version is moot now."""
+        version is moot now. Once the run is stopping, no planner starts."""
         self._cancel_background()
+        if self._stop.is_set():
+            return
         remaining = [self._run.steps[i] for i in self._run.pending] if trigger != "start" else None
         problem = Problem.of(self._kb, self._projected(), self._unavailable())
         # The quick budget is fixed: the planner is anytime and hands back the best valid
@@ -167,6 +169,8 @@ class PlanningLoop:
         `restart`: from the state now projected, after a better plan from the version's own
         start could not be used."""
         self._cancel_background()
+        if self._stop.is_set():
+            return
         self._background = Background(problem, planner=self._planner,
                                       time_limit=self._time_limit, plan_version=self._run.version)
         self._bg_for = {"banned": problem.banned, "restart": restart,

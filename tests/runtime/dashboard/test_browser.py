@@ -319,3 +319,45 @@ def test_runs_one_after_another_kept_apart_on_a_desk_a_tablet_and_a_phone(tmp_pa
                                    f"{json.dumps(second['run_id'])}", timeout=WAIT_MS)
     finally:
         stop(dashboard)
+
+
+def test_a_ban_shows_on_its_agent_until_an_operator_lifts_it_from_the_page(tmp_path, router):
+    """robot1's rule keeps a failed place banned until an operator lifts it: its row says
+    what is banned, why and until when, and its Unban button lifts it, journaled as the
+    operator's."""
+    cell = tmp_path / "paper_cell"
+    cell.mkdir()
+    text = (REPO / CELL / "cell.yaml").read_text()
+    rule = "  # agents: {robot1: {attempts: 1, ban: never}}   # an agent's own rule\n"
+    assert rule in text
+    (cell / "cell.yaml").write_text(text.replace(rule, "  agents: {robot1: {ban: never}}\n"))
+    bus = ["--bus", client_config(tmp_path, router)]
+    journal = tmp_path / "run.journal"
+    dashboard = spawn([*SHOPFLOOR, "dashboard", str(cell), "--http", "127.0.0.1:0", "--json",
+                       *bus])
+    daemon = None
+    try:
+        url = json.loads(read_line(dashboard, 30))["url"]
+        with chromium_page() as page:
+            page.goto(f"{url}/cell/paper_cell")
+            page.wait_for_selector("#daemon.waiting", timeout=WAIT_MS)
+            daemon = spawn([*SHOPFLOOR, "run", str(cell), "--sim-agents", "--cycles", "2",
+                            "--time-scale", "0.05", "--inject", "robot1:fail:2",
+                            "--keep-running", "--json", "--journal", str(journal), *bus])
+            ban = "#agents tr[data-agent='robot1'] .note.ban"
+            page.wait_for_selector(ban, timeout=WAIT_MS)
+            said = page.inner_text(ban)
+            assert said.startswith("banned: ") and "(injected failure)" in said, said
+            assert "until an operator lifts it" in said, said
+            page.click(f"{ban} button")
+            page.wait_for_function(f"document.querySelectorAll({json.dumps(ban)}).length === 0",
+                                   timeout=WAIT_MS)
+            page.wait_for_function("document.querySelector('#parts-done .value').textContent"
+                                   " === '2/2'", timeout=60_000)
+    finally:
+        if daemon is not None:
+            stop(daemon)
+        stop(dashboard)
+    lifted = [r["data"] for r in replay(journal) if r["kind"] == "unban"]
+    assert len(lifted) == 1 and lifted[0]["by"], lifted
+    assert [p[0] for p in lifted[0]["places"]] == ["robot1"]
