@@ -12,7 +12,7 @@ import time
 import pytest
 
 from tests.runtime.dashboard.browser import chromium_page
-from tests.support.processes import REPO, SHOPFLOOR, stop
+from tests.support.processes import REPO, SHOPFLOOR, endpoint, stop
 
 pytestmark = pytest.mark.slow
 PHONE = (390, 844)
@@ -31,13 +31,13 @@ ON_SCREEN = """(ids) => {
 }"""
 
 
-def test_a_whole_run_on_the_worker_screen_ends_saying_the_work_is_done(tmp_path):
+def test_a_whole_run_on_the_worker_screen_ends_saying_the_work_is_done(tmp_path, free_port):
     log = tmp_path / "daemon.log"
     with open(log, "w") as err:
         daemon = subprocess.Popen(
             [*SHOPFLOOR, "run", "domains/paper_cell", "--sim-agents", "--human", "screen",
              "--screen", "127.0.0.1:0", "--cycles", "1", "--time-scale", "0.05",
-             "--journal", str(tmp_path / "run.journal")],
+             "--journal", str(tmp_path / "run.journal"), "--listen", endpoint(free_port())],
             cwd=REPO, stdout=subprocess.DEVNULL, stderr=err)
     try:
         deadline = time.monotonic() + 30

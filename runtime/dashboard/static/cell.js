@@ -124,13 +124,24 @@ function updateGantt(delta) {
   moveWindow();
 }
 
-// "Now" for the window: the clock while the run goes on, its last moment once it is over
-// (a short run that ended must not leave an empty window).
+// The action that ended last, and "now" for the window: the clock while the run goes on,
+// the end of its last action once it is over (a short run that ended must not leave an
+// empty window; the moment its daemon said so may come well after, on a loaded machine).
+const endOf = (a) => a.end ?? a.start ?? 0;
+
+function lastAction() {
+  let last = null;
+  for (const a of Object.values(view.actions)) if (!last || endOf(a) > endOf(last)) last = a;
+  return last;
+}
+
+function overAt() { return view.run.finished?.at ?? daemonLeft(view); } // null: going on
+
 function followedNow() {
-  const over = view.run.finished?.at ?? daemonLeft(view);
+  const over = overAt();
   if (over == null) return serverNow(view);
-  const ends = Object.values(view.actions).map((a) => a.end ?? a.start ?? 0);
-  return Math.max(over, ...ends);
+  const last = lastAction();
+  return last ? endOf(last) : over;
 }
 
 // The span "Follow now" keeps in view, in nominal seconds: a minute, or less when the
@@ -145,7 +156,9 @@ function moveWindow() {
   if (follow === "fit") timeline.fit({ animation: false });
   else if (follow === "now") {
     const now = followedNow() * 1000;
-    const span = followSpan() * (view.scale || 1) * 1000;
+    let span = followSpan() * (view.scale || 1) * 1000;
+    const last = overAt() != null ? lastAction() : null;
+    if (last?.start != null) span = Math.max(span, (now - last.start * 1000) * 1.1); // whole
     timeline.setWindow(now - span, now + span / 2, { animation: false });
   }
 }

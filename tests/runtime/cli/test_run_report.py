@@ -8,7 +8,7 @@ import re
 import subprocess
 
 from runtime.cli.run import report_lines
-from tests.support.processes import REPO, SHOPFLOOR
+from tests.support.processes import REPO, SHOPFLOOR, endpoint
 
 PLAN = "shopfloor plan domains/paper_cell --cycles 2 --planner fd-opt"
 
@@ -48,7 +48,7 @@ def test_proven_bounded_and_the_outcome_said_once():
     assert "goal NOT reached: cancelled; cost 37.348; 1 plan version(s)" in missed
 
 
-def test_a_real_run_and_plan_agree(tmp_path):
+def test_a_real_run_and_plan_agree(tmp_path, free_port):
     """However the race between the run's end and its proof goes, the report and `plan`
     never contradict each other, and the outcome is said once."""
     planned = subprocess.run([*SHOPFLOOR, "plan", "domains/paper_cell", "--cycles", "2",
@@ -56,7 +56,8 @@ def test_a_real_run_and_plan_agree(tmp_path):
     assert json.loads(planned.stdout)["optimal"] is True
     ran = subprocess.run([*SHOPFLOOR, "run", "domains/paper_cell", "--cycles", "2",
                           "--sim-agents", "--time-scale", "0.01", "--quick-limit", "0.05",
-                          "--journal", str(tmp_path / "run.journal")],
+                          "--journal", str(tmp_path / "run.journal"),
+                          "--listen", endpoint(free_port())],
                          cwd=REPO, capture_output=True, text=True, timeout=120)
     assert ran.returncode == 0, ran.stderr[-2000:]
     (line,) = [ln for ln in ran.stdout.splitlines() if ln.startswith("plan v1 ")]

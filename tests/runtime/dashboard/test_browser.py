@@ -324,7 +324,8 @@ def test_runs_one_after_another_kept_apart_on_a_desk_a_tablet_and_a_phone(tmp_pa
 def test_a_ban_shows_on_its_agent_until_an_operator_lifts_it_from_the_page(tmp_path, router):
     """robot1's rule keeps a failed place banned until an operator lifts it: its row says
     what is banned, why and until when, and its Unban button lifts it, journaled as the
-    operator's."""
+    operator's. Then the run is cancelled well after its last action, as a loaded machine
+    ends a run late: "Follow now" still shows that action."""
     cell = tmp_path / "paper_cell"
     cell.mkdir()
     text = (REPO / CELL / "cell.yaml").read_text()
@@ -354,6 +355,18 @@ def test_a_ban_shows_on_its_agent_until_an_operator_lifts_it_from_the_page(tmp_p
                                    timeout=WAIT_MS)
             page.wait_for_function("document.querySelector('#parts-done .value').textContent"
                                    " === '2/2'", timeout=60_000)
+            # cancelled a while after its last action: "Follow now" on a phone still shows
+            # that action whole, not the empty moment the run was said to end
+            time.sleep(1.0)
+            page.once("dialog", lambda dialog: dialog.accept())
+            page.click("#cancel")
+            page.wait_for_selector("#daemon.finished", timeout=WAIT_MS)
+            page.set_viewport_size({"width": WIDTHS[-1], "height": 1000})
+            page.click("#view-follow")
+            with contextlib.suppress(PlaywrightTimeout):
+                page.wait_for_function(f"() => ({CUT_LABELS})().shown > 0", timeout=5_000)
+            labels = page.evaluate(CUT_LABELS)
+            assert labels["shown"] > 0 and not labels["cut"], labels
     finally:
         if daemon is not None:
             stop(daemon)

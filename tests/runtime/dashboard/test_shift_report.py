@@ -12,6 +12,7 @@ import subprocess
 import pypdf
 import pytest
 
+from lab.loopback import claim_port, endpoint
 from tests.support.processes import REPO, SHOPFLOOR
 
 pytestmark = pytest.mark.slow
@@ -30,7 +31,7 @@ def run(tmp_path_factory):
     journal = folder / "cell.journal"
     ran = shopfloor("run", "domains/paper_cell", "--sim-agents", "--cycles", str(CYCLES),
                     "--time-scale", "0.005", "--inject", "robot1:fail:3", "--json",
-                    "--journal", str(journal))
+                    "--journal", str(journal), "--listen", endpoint(claim_port()))
     assert ran.returncode == 0, ran.stderr[-2000:]
     return folder, journal, json.loads(ran.stdout)
 
