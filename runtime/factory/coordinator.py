@@ -231,7 +231,8 @@ class Coordinator:
         self._emit("quotes", order=order.id, quotes=quotes)
         able = sorted((q for q in quotes if q.get("able")), key=self._rank)
         for best in able:
-            reason = self._why(best, able)
+            # the cells that did not quote, or could not, are part of why this one got it
+            reason = "; ".join([self._why(best, able), *reasons])
             with self._mutex:
                 order.quotes, order.offered = quotes, best["cell"]
             self._journal.append(J.OFFER, {"order": order.id, "cell": best["cell"],
@@ -274,9 +275,9 @@ class Coordinator:
             return [], [f"the factory makes no {kind} (it makes {known})"] if kind not in \
                 self.factory.products else ["no other cell makes it"]
         quotes: dict[str, dict[str, Any]] = {}
-        timeout = self.factory.routing.quote_timeout / 2
-        for _ in range(QUOTE_ROUNDS):
-            timeout *= 2  # the first call waits the quote timeout, each next one twice as long
+        for calls_made in range(1, QUOTE_ROUNDS + 1):
+            # the first call waits the quote timeout, each next one twice as long
+            timeout = self.factory.routing.quote_timeout * 2 ** (calls_made - 1)
             # One call per cell, all out at once: the cells plan their quotes side by side.
             calls = {cell: self._session.get(f"{Keys(cell).quote()}?kind={kind};count={count}",
                                              timeout=timeout)
@@ -297,7 +298,7 @@ class Coordinator:
                 break
         reasons = [f"{c}: {q.get('reason')}" for c, q in sorted(quotes.items())
                    if not q.get("able")]
-        reasons += [f"{c}: no quote in {QUOTE_ROUNDS} calls (the last waited {timeout:g} s)"
+        reasons += [f"{c}: no quote in {calls_made} call(s) (the last waited {timeout:g} s)"
                     for c in sorted(makers - set(quotes))]
         return [quotes[c] for c in sorted(quotes)], reasons
 

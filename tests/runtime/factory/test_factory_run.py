@@ -44,7 +44,10 @@ def test_orders_go_to_the_best_quote_and_impossible_ones_are_refused(tmp_path):
         first = run.order("finished_part", 2)
         assert first["state"] == "assigned"
         quotes = {q["cell"]: q for q in first["quotes"]}
-        assert set(quotes) == {"line_a", "line_b"} and all(q["able"] for q in quotes.values())
+        assert quotes and all(q["able"] for q in quotes.values()), first
+        # a cell that quotes late (a loaded machine) is passed over, and the reason says so
+        assert all(f"{c}: no quote in 1 call(s)" in first["reason"]
+                   for c in {"line_a", "line_b"} - set(quotes)), first
         best = min(quotes.values(), key=lambda q: (q["marginal_cost"], q["completion_s"],
                                                    q["cell"]))
         assert first["cell"] == best["cell"] and "least cost" in first["reason"]

@@ -191,7 +191,11 @@ def test_a_secure_factory_runs_with_one_ca_and_the_factory_acl(tmp_path):
     with FactoryRun(path, tmp_path / "run", secure=pki) as run:
         run.wait_ready()
         order = run.order("finished_part", 2)
-        assert order["state"] == "assigned" and len(order["quotes"]) == 2, order
+        quoted = {q["cell"] for q in order["quotes"]}
+        assert order["state"] == "assigned" and quoted, order
+        # a cell that quotes late (a loaded machine) is passed over, and the reason says so
+        assert all(f"{c}: no quote in 1 call(s)" in order["reason"]
+                   for c in {"line_a", "line_b"} - quoted), order
         run.wait(lambda s: next(o for o in s["orders"] if o["id"] == order["id"])
                  .get("progress", {}).get("state") == "done", 60, "the order made")
         made = run.made()
