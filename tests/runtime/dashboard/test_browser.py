@@ -300,7 +300,10 @@ def test_runs_one_after_another_kept_apart_on_a_desk_a_tablet_and_a_phone(tmp_pa
                 assert labels["shown"] > 0, f"{width} px: Follow now shows an empty Gantt"
                 assert not labels["cut"], f"{width} px: labels cut: {labels['cut']}"
                 page.click("#view-fit")
-                page.wait_for_timeout(300)
+                # the markers are stacked anew once the timeline has redrawn: wait for it
+                # (bounded), as for the bars above; markers that stay on top of each other fail
+                with contextlib.suppress(PlaywrightTimeout):
+                    page.wait_for_function(f"() => !({MARKERS_OVERLAP})()", timeout=WAIT_MS)
                 assert not page.evaluate(MARKERS_OVERLAP), f"{width} px: replan markers overlap"
                 page.screenshot(path=str(tmp_path / f"dashboard-{width}.png"), full_page=True)
 
