@@ -128,12 +128,20 @@ def test_a_run_live_in_the_browser_with_replan_pause_and_resume(tmp_path, router
                                    " === '4/4'", timeout=60_000)
             page.wait_for_function("document.querySelector('#orders td.order-state')?.textContent"
                                    " === 'done 1/1'", timeout=WAIT_MS)
-            # another, removed at once: the daemon answers the removal
+            # another, removed before anything is done for it (paused meanwhile: an order
+            # already begun cannot be removed, and the daemon would say so)
+            page.click("#pause")
+            page.wait_for_function("document.querySelector('#run-state .value').textContent"
+                                   " === 'PAUSED'", timeout=WAIT_MS)
             page.click("#order-add")
             page.wait_for_selector("#orders tr[data-order='o2'] button", timeout=WAIT_MS)
             page.click("#orders tr[data-order='o2'] button")
             page.wait_for_function("document.getElementById('events').textContent"
-                                   ".includes('control order_remove o2')", timeout=WAIT_MS)
+                                   ".includes('control order_remove o2: applied')",
+                                   timeout=WAIT_MS)
+            page.click("#resume")
+            page.wait_for_function("document.querySelector('#run-state .value').textContent"
+                                   " !== 'PAUSED'", timeout=WAIT_MS)
             # robot2 out of service and back, from its row
             robot2 = "#agents tr[data-agent='robot2']"
             page.click(f"{robot2} button")
