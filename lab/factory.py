@@ -122,7 +122,7 @@ class FactoryRun:
 
     def order(self, kind: str, count: int = 1) -> dict[str, Any]:
         answer = self.ask(FactoryKeys(self.name).order(), {"kind": kind, "count": count,
-                                                           "by": "test"}, timeout=20.0)
+                                                           "by": "test"}, timeout=40.0)
         assert answer is not None, "no coordinator answered the order"
         return answer
 

@@ -275,9 +275,11 @@ class Coordinator:
             return [], [f"the factory makes no {kind} (it makes {known})"] if kind not in \
                 self.factory.products else ["no other cell makes it"]
         quotes: dict[str, dict[str, Any]] = {}
+        began = time.monotonic()
         for calls_made in range(1, QUOTE_ROUNDS + 1):
             # the first call waits the quote timeout, each next one twice as long
             timeout = self.factory.routing.quote_timeout * 2 ** (calls_made - 1)
+            called = time.monotonic()
             # One call per cell, all out at once: the cells plan their quotes side by side.
             calls = {cell: self._session.get(f"{Keys(cell).quote()}?kind={kind};count={count}",
                                              timeout=timeout)
@@ -296,9 +298,14 @@ class Coordinator:
             # before an order one of them could make is refused
             if any(q.get("able") for q in quotes.values()) or makers <= set(quotes):
                 break
+            # a call no route reaches ends at once (a cell failing over to its next router):
+            # the next one comes only when this one's time is up
+            if calls_made < QUOTE_ROUNDS:
+                time.sleep(max(0.0, called + timeout - time.monotonic()))
+        spent = time.monotonic() - began
         reasons = [f"{c}: {q.get('reason')}" for c, q in sorted(quotes.items())
                    if not q.get("able")]
-        reasons += [f"{c}: no quote in {calls_made} call(s) (the last waited {timeout:g} s)"
+        reasons += [f"{c}: no quote in {calls_made} call(s) over {spent:.1f} s"
                     for c in sorted(makers - set(quotes))]
         return [quotes[c] for c in sorted(quotes)], reasons
 

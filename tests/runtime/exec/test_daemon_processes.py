@@ -7,7 +7,6 @@ import json
 import os
 import signal
 import subprocess
-import time
 from collections import Counter
 from pathlib import Path
 
@@ -17,7 +16,7 @@ from runtime.bus.config import BusConfig
 from runtime.bus.interface import Bus
 from runtime.bus.messages import Event, Knowledge, Status
 from runtime.bus.session import ZenohBus
-from runtime.exec.journal import DONE, PLAN, STATUS, replay
+from runtime.exec.journal import DONE, PLAN, STATUS, JournalError, replay
 from tests.support.processes import REPO, SHOPFLOOR, endpoint, spawn, stop, wait_until
 
 pytestmark = pytest.mark.slow
@@ -39,6 +38,14 @@ def report(proc: subprocess.Popen, tmp_path: Path, timeout: float = 120.0, name:
     log = (tmp_path / f"{name}.log").read_text()
     assert out.strip(), f"no report; log:\n{log[-3000:]}"
     return json.loads(out), log
+
+
+def planned(journal: Path) -> bool:
+    """The journal holds a plan (read while it is written: a half-written line is no plan)."""
+    try:
+        return any(r["kind"] == PLAN for r in replay(journal))
+    except (JournalError, OSError):
+        return False
 
 
 def stored(rep: dict) -> list[str]:
@@ -184,7 +191,8 @@ def test_daemon_and_agents_in_two_processes(tmp_path, free_port, router, via_rou
 def test_order_added_at_run_time(tmp_path, free_port):
     port = free_port()
     proc = daemon(tmp_path, port, "--sim-agents", "--time-scale", "0.2")
-    time.sleep(0.5)
+    # after the first plan (an order that comes before it is planned with it, no replan)
+    wait_until(lambda: planned(tmp_path / "cell.journal"), 60, "the first plan")
     order = subprocess.run([*SHOPFLOOR, "order", "add", CELL, "finished_part", "storage_3",
                             "--connect", endpoint(port)], cwd=REPO, capture_output=True,
                            text=True, timeout=60)

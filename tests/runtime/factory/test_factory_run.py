@@ -167,12 +167,10 @@ def test_a_router_down_leaves_the_cells_with_a_path_working(tmp_path):
         for agent in ("robot1", "robot2", "worker"):
             assert run.control("line_a", Control(cell="line_a", target=agent, by="test",
                                                  command=ControlCommand.AGENT_OUT))["applied"]
-        run.kill("router:hall_2")  # line_b's first router: it fails over to hall_3
-        # The coordinator sees line_b's token go with hall_2 and come back through hall_3
-        # (often within milliseconds: the client fails over at once).
-        run.wait(lambda s: any(e["event"] == "cell_lost" and e["cell"] == "line_b"
-                               for e in s["events"]) and s["cells"]["line_b"]["alive"], 60,
-                 "line_b cut off and back through hall_3")
+        # line_b's first router: line_b fails over to hall_3 within milliseconds, or was on
+        # hall_3 all along (started before hall_2 listened, on a loaded machine). A call for
+        # quotes that finds it silent meanwhile asks again, longer, before refusing.
+        run.kill("router:hall_2")
         for kind in ("finished_part", "finished_part", "gearbox"):
             order = run.order(kind)
             assert order["state"] == "assigned", order["reason"]
